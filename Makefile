@@ -1,0 +1,45 @@
+# ma2cl: `make setup`, `make test`, `make demo`. Every target sets up first if needed.
+SHELL := /bin/bash
+PYTHON312 ?= $(shell command -v python3.12 2>/dev/null || ls -d $$HOME/.pyenv/versions/3.12*/bin/python 2>/dev/null | tail -n 1)
+VENV := .venv
+PY := $(VENV)/bin/python
+WHEELS ?= $(HOME)/.cache/ma2cl/wheels
+PYBULLET := pybullet==3.2.7
+STAMP := $(VENV)/.ma2cl-setup
+SETUP_KEY = $(shell cat requirements.lock pyproject.toml | sha256sum | cut -c1-16)
+
+.PHONY: setup test demo bench clean-venv
+
+setup:
+	@if [ -f $(STAMP) ] && [ "$$(cat $(STAMP))" = "$(SETUP_KEY)" ]; then echo "setup: up to date ($(VENV))"; exit 0; fi; \
+	set -euo pipefail; \
+	if [ ! -x $(PY) ]; then \
+	  [ -n "$(PYTHON312)" ] || { echo "setup: Python 3.12 not found (set PYTHON312=/path/to/python3.12)"; exit 2; }; \
+	  $(PYTHON312) -m venv $(VENV); \
+	fi; \
+	$(PY) -m pip install -q --upgrade "pip>=25" wheel; \
+	$(PY) -m pip install -q -r requirements.lock; \
+	whl=$$(ls $(WHEELS)/pybullet-3.2.7-*cp312*.whl 2>/dev/null | head -n 1); \
+	if [ -z "$$whl" ]; then \
+	  echo "setup: building pybullet 3.2.7 from source with NumPy support (about 5 minutes, once)"; \
+	  mkdir -p $(WHEELS); \
+	  $(PY) -m pip wheel -q --no-build-isolation --no-deps -w $(WHEELS) $(PYBULLET); \
+	  whl=$$(ls $(WHEELS)/pybullet-3.2.7-*cp312*.whl | head -n 1); \
+	fi; \
+	$(PY) -m pip install -q --no-deps "$$whl"; \
+	$(PY) -m pip install -q --no-deps --no-build-isolation -e .; \
+	$(PY) -m pip check; \
+	$(PY) -c "import pybullet as p; assert p.isNumpyEnabled() == 1, 'pybullet built without NumPy'"; \
+	echo "$(SETUP_KEY)" > $(STAMP); echo "setup: done ($(VENV))"
+
+test: setup
+	$(PY) -m pytest
+
+demo: setup
+	$(VENV)/bin/ma2cl demo
+
+bench: setup
+	$(PY) bench/run_all.py
+
+clean-venv:
+	rm -rf $(VENV)

@@ -1,0 +1,135 @@
+"""The environment contract every simulator implements and every job uses.
+
+A ``TeamEnv`` steps all N agents of a team jointly:
+
+    step = env.reset(seed)            # TeamStep
+    step = env.step(actions)          # actions: [N, A] float32 in [-1, 1] (or int64 [N] discrete)
+
+``TeamStep.obs`` is ``[N, D]`` float32 for state observations (padded to a common D; agent i's
+real size is ``spec.obs_valid_size[i]``) or ``[N, H, W, C]`` uint8 for images.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+from typing import Any, Literal
+
+import numpy as np
+
+from ma2cl.core.errors import UserError
+
+ObsKind = Literal["state", "image"]
+ActKind = Literal["continuous", "discrete"]
+
+
+@dataclass(frozen=True)
+class TeamSpec:
+    """What a job needs to know about an environment, without stepping it."""
+
+    env_id: str
+    """Registry id, e.g. ``drones/flock`` or ``mamujoco/HalfCheetah-6x1``."""
+    n_agents: int
+    obs_kind: ObsKind
+    obs_shape: tuple[int, ...]
+    """Per-agent observation shape: (D,) for state vectors, (H, W, C) for images."""
+    obs_dtype: str
+    """``float32`` for state vectors, ``uint8`` for images."""
+    obs_valid_size: tuple[int, ...]
+    """Per agent, how many leading entries of a padded state vector are real (= D when unpadded)."""
+    act_kind: ActKind
+    act_size: int
+    """Per-agent action size (continuous, padded to the largest agent) or number of choices (discrete)."""
+    act_valid_size: tuple[int, ...]
+    """Per agent, how many leading action entries it really uses (continuous)."""
+    global_state_size: int
+    labels: dict[str, tuple[int, ...]]
+    """Per-step ground-truth labels for probes: name -> shape (e.g. ``position``: (N, 3))."""
+    control_hz: float
+    max_steps: int
+    """Episode step limit (truncation)."""
+    options: dict[str, Any] = field(default_factory=dict)
+    """The full resolved environment options, so a dataset or policy can rebuild the env."""
+
+    def to_json(self) -> dict:
+        d = asdict(self)
+        d["labels"] = {k: list(v) for k, v in self.labels.items()}
+        return d
+
+    @classmethod
+    def from_json(cls, d: dict) -> "TeamSpec":
+        d = dict(d)
+        for k in ("obs_shape", "obs_valid_size", "act_valid_size"):
+            d[k] = tuple(d[k])
+        d["labels"] = {k: tuple(v) for k, v in d["labels"].items()}
+        return cls(**d)
+
+    def check_compatible(self, other: "TeamSpec", what: str, fields: tuple[str, ...] = (
+            "n_agents", "obs_kind", "obs_shape", "obs_dtype", "act_kind", "act_size")) -> None:
+        """Raise a UserError naming the first field where ``other`` differs from this spec."""
+        for f in fields:
+            a, b = getattr(self, f), getattr(other, f)
+            if a != b:
+                raise UserError(f"{what}: field '{f}' is {b!r} but {a!r} is needed ({self.env_id})")
+
+
+@dataclass
+class TeamStep:
+    """One joint step of a team."""
+
+    obs: np.ndarray
+    """[N, D] float32 or [N, H, W, C] uint8."""
+    global_state: np.ndarray
+    """[S] float32: what a centralised critic sees."""
+    labels: dict[str, np.ndarray]
+    reward: float
+    """Team reward (sum of the individual rewards where those exist)."""
+    terminated: bool
+    truncated: bool
+    info: dict = field(default_factory=dict)
+
+
+class TeamEnv:
+    """Base class: a team environment behind the contract. Subclasses set ``self.spec``."""
+
+    spec: TeamSpec
+
+    def reset(self, seed: int | None = None) -> TeamStep:
+        raise NotImplementedError
+
+    def step(self, actions: np.ndarray) -> TeamStep:
+        raise NotImplementedError
+
+    def render(self) -> np.ndarray:
+        """An RGB frame [H, W, 3] uint8 of the current state, for videos."""
+        raise NotImplementedError(f"{self.spec.env_id} cannot render frames")
+
+    def close(self) -> None:
+        pass
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    # helpers for subclasses -----------------------------------------------------------------
+    def check_actions(self, actions: Any) -> np.ndarray:
+        """Validate shape and finiteness; return float32 [N, A] clipped to [-1, 1] (or int64 [N])."""
+        spec = self.spec
+        a = np.asarray(actions)
+        if spec.act_kind == "discrete":
+            if a.shape != (spec.n_agents,):
+                raise UserError(f"{spec.env_id}: actions have shape {a.shape}, expected ({spec.n_agents},)")
+            a = a.astype(np.int64)
+            if (a < 0).any() or (a >= spec.act_size).any():
+                raise UserError(f"{spec.env_id}: discrete actions must be in [0, {spec.act_size})")
+            return a
+        if a.shape != (spec.n_agents, spec.act_size):
+            raise UserError(f"{spec.env_id}: actions have shape {a.shape}, "
+                            f"expected ({spec.n_agents}, {spec.act_size})")
+        a = a.astype(np.float32)
+        if not np.isfinite(a).all():
+            bad = np.argwhere(~np.isfinite(a))[0]
+            raise UserError(f"{spec.env_id}: action of agent {bad[0]} entry {bad[1]} is {a[tuple(bad)]}; "
+                            f"actions must be finite numbers in [-1, 1]")
+        return np.clip(a, -1.0, 1.0)

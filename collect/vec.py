@@ -1,0 +1,194 @@
+"""K environments in worker processes, stepped together.
+
+Arrays carry a leading K axis. When an episode ends, the worker resets its environment at once
+(with the next seed from ``seed_fn``) and returns the first step of the new episode; the finished
+episode's last observation and global state are kept in ``final_obs`` / ``final_global_state``
+(used to bootstrap values on truncation). Workers exit when the parent dies or closes them.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import os
+import signal
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+
+from ma2cl.collect.env import TeamSpec, TeamStep
+from ma2cl.collect.registry import EnvConfig, make_env
+
+
+@dataclass
+class TeamBatch:
+    """K joint steps. obs [K, N, ...]; global_state [K, S]; reward/terminated/truncated [K]."""
+
+    obs: np.ndarray
+    global_state: np.ndarray
+    labels: dict[str, np.ndarray]
+    reward: np.ndarray
+    terminated: np.ndarray
+    truncated: np.ndarray
+    final_obs: np.ndarray
+    """Where done: the finished episode's last observation (obs holds the new episode's first)."""
+    final_global_state: np.ndarray
+    episode_return: np.ndarray
+    """Where done: the return of the finished episode (else NaN)."""
+    episode_length: np.ndarray
+    """Where done: the length of the finished episode (else 0)."""
+
+    @property
+    def done(self) -> np.ndarray:
+        return self.terminated | self.truncated
+
+
+def default_seed_fn(base_seed: int) -> Callable[[int, int], int]:
+    """Seed of environment k's j-th episode: distinct for every (k, j), derived from ``base_seed``."""
+    def seed(k: int, j: int) -> int:
+        return int(np.random.SeedSequence([base_seed, k, j]).generate_state(1)[0] & 0x7FFFFFFF)
+    return seed
+
+
+class _AutoReset:
+    """One env plus its episode bookkeeping; used in workers and in-process alike."""
+
+    def __init__(self, cfg: EnvConfig, k: int, seed_fn: Callable[[int, int], int]):
+        self.env = make_env(cfg)
+        self.k, self.seed_fn, self.episode = k, seed_fn, 0
+        self.ret, self.length = 0.0, 0
+
+    def reset(self) -> tuple:
+        step = self.env.reset(self.seed_fn(self.k, self.episode))
+        self.ret, self.length = 0.0, 0
+        return _pack(step, step.obs, step.global_state, np.nan, 0)
+
+    def step(self, actions: np.ndarray) -> tuple:
+        step = self.env.step(actions)
+        self.ret += step.reward
+        self.length += 1
+        if not (step.terminated or step.truncated):
+            return _pack(step, step.obs, step.global_state, np.nan, 0)
+        final_obs, final_gs, ret, length = step.obs, step.global_state, self.ret, self.length
+        self.episode += 1
+        first = self.env.reset(self.seed_fn(self.k, self.episode))
+        self.ret, self.length = 0.0, 0
+        out = _pack(first, final_obs, final_gs, ret, length)
+        return (*out[:3], step.reward, step.terminated, step.truncated, *out[6:])
+
+
+def _pack(step: TeamStep, final_obs, final_gs, ret, length) -> tuple:
+    return (step.obs, step.global_state, step.labels, step.reward, step.terminated, step.truncated,
+            final_obs, final_gs, ret, length)
+
+
+def _worker(conn, cfg: EnvConfig, k: int, seed_fn, parent_pid: int) -> None:
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent handles Ctrl-C and closes us
+    env = None
+    try:
+        env = _AutoReset(cfg, k, seed_fn)
+        conn.send(("ok", env.env.spec))
+        while True:
+            if not conn.poll(1.0):
+                if os.getppid() != parent_pid:
+                    return
+                continue
+            cmd, arg = conn.recv()
+            if cmd == "reset":
+                conn.send(("ok", env.reset()))
+            elif cmd == "step":
+                conn.send(("ok", env.step(arg)))
+            elif cmd == "close":
+                return
+    except (EOFError, BrokenPipeError, KeyboardInterrupt):
+        return
+    except BaseException as e:  # report to the parent, which raises it
+        try:
+            conn.send(("error", e))
+        except Exception:
+            pass
+    finally:
+        if env is not None:
+            env.env.close()
+
+
+class VecTeamEnv:
+    """K copies of one environment; ``workers=False`` steps them in this process (for tests/debug)."""
+
+    def __init__(self, cfg: EnvConfig, n_envs: int, seed: int = 0, workers: bool = True,
+                 seed_fn: Callable[[int, int], int] | None = None):
+        self.n_envs = n_envs
+        self.seed_fn = seed_fn or default_seed_fn(seed)
+        self._procs, self._conns, self._local = [], [], []
+        if workers:
+            ctx = mp.get_context("forkserver")
+            for k in range(n_envs):
+                parent, child = ctx.Pipe()
+                p = ctx.Process(target=_worker, args=(child, cfg, k, self.seed_fn, os.getpid()), daemon=True)
+                p.start()
+                child.close()
+                self._procs.append(p)
+                self._conns.append(parent)
+            specs = [self._recv(c) for c in self._conns]
+            self.spec: TeamSpec = specs[0]
+        else:
+            self._local = [_AutoReset(cfg, k, self.seed_fn) for k in range(n_envs)]
+            self.spec = self._local[0].env.spec
+
+    def _recv(self, conn):
+        status, payload = conn.recv()
+        if status == "error":
+            self.close()
+            raise payload
+        return payload
+
+    def _all(self, cmd: str, args: list) -> list:
+        if self._local:
+            return [getattr(e, cmd)(*([] if a is None else [a])) for e, a in zip(self._local, args)]
+        for c, a in zip(self._conns, args):
+            c.send((cmd, a))
+        return [self._recv(c) for c in self._conns]
+
+    def reset(self) -> TeamBatch:
+        return _stack(self._all("reset", [None] * self.n_envs))
+
+    def step(self, actions: np.ndarray) -> TeamBatch:
+        """actions: [K, N, A] (continuous) or [K, N] (discrete)."""
+        return _stack(self._all("step", list(actions)))
+
+    def close(self) -> None:
+        for c in self._conns:
+            try:
+                c.send(("close", None))
+            except (BrokenPipeError, OSError):
+                pass
+        for p in self._procs:
+            p.join(timeout=5)
+            if p.is_alive():
+                p.kill()
+        for e in self._local:
+            e.env.close()
+        self._procs, self._conns, self._local = [], [], []
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    def __del__(self):
+        try:
+            self.close()
+        except Exception:
+            pass
+
+
+def _stack(rows: list[tuple]) -> TeamBatch:
+    obs, gs, labels, rew, term, trunc, fobs, fgs, ret, length = zip(*rows)
+    return TeamBatch(
+        obs=np.stack(obs), global_state=np.stack(gs),
+        labels={k: np.stack([lab[k] for lab in labels]) for k in labels[0]},
+        reward=np.asarray(rew, np.float32), terminated=np.asarray(term, bool), truncated=np.asarray(trunc, bool),
+        final_obs=np.stack(fobs), final_global_state=np.stack(fgs),
+        episode_return=np.asarray(ret, np.float64), episode_length=np.asarray(length, np.int64),
+    )

@@ -1,0 +1,262 @@
+"""Run directories, shared by every job.
+
+Layout::
+
+    RUN/config.json                 fully resolved job config (loadable with --config)
+    RUN/metrics.jsonl               one JSON object per logged step
+    RUN/tb/                         TensorBoard event files (same scalars)
+    RUN/checkpoints/<step>/         one checkpoint, written atomically
+        <module>.safetensors        weights of each named module (e.g. encoder, objective, policy)
+        <module>.json               the module's own description (architecture, observation spec)
+        training_state/optimizer_<name>.safetensors + .json, scheduler_<name>.json,
+                       rng.safetensors + rng.json, state.json (step and job-specific state)
+    RUN/checkpoints/last            symlink to the newest complete checkpoint
+
+Nothing is ever unpickled: tensors are safetensors, everything else JSON.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import shutil
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from safetensors.torch import load_file, save_file
+
+from ma2cl.core.config import save_json, to_dict
+from ma2cl.core.errors import UserError
+from ma2cl.core.seeding import rng_state, set_rng_state
+
+CHECKPOINTS = "checkpoints"
+LAST = "last"
+
+
+def _json_default(v: Any) -> Any:
+    if isinstance(v, (np.integer,)):
+        return int(v)
+    if isinstance(v, (np.floating,)):
+        return float(v)
+    if isinstance(v, np.ndarray):
+        return v.tolist()
+    if torch.is_tensor(v):
+        return v.tolist()
+    if isinstance(v, Path):
+        return str(v)
+    raise TypeError(f"not JSON serialisable: {type(v).__name__}")
+
+
+def write_json(path: Path, data: Any) -> None:
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(data, indent=2, default=_json_default) + "\n")
+    tmp.replace(path)
+
+
+def read_json(path: Path) -> Any:
+    path = Path(path)
+    if not path.is_file():
+        raise UserError(f"{path}: file not found")
+    try:
+        return json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise UserError(f"{path}: not valid JSON ({e})") from None
+
+
+# ----------------------------------------------------------------------------- optimiser state
+
+def optimizer_state_to_files(state: dict) -> tuple[dict[str, torch.Tensor], dict]:
+    """Split ``optimizer.state_dict()`` into tensors (safetensors) and JSON metadata."""
+    tensors: dict[str, torch.Tensor] = {}
+    meta_state: dict[str, dict] = {}
+    for pid, entries in state["state"].items():
+        meta_entries = {}
+        for name, value in entries.items():
+            if torch.is_tensor(value):
+                tensors[f"{pid}.{name}"] = value.detach().clone().contiguous().cpu()
+                meta_entries[name] = {"tensor": f"{pid}.{name}"}
+            else:
+                meta_entries[name] = {"value": value}
+        meta_state[str(pid)] = meta_entries
+    return tensors, {"param_groups": state["param_groups"], "state": meta_state}
+
+
+def optimizer_state_from_files(tensors: dict[str, torch.Tensor], meta: dict) -> dict:
+    state = {}
+    for pid, entries in meta["state"].items():
+        state[int(pid)] = {
+            name: tensors[e["tensor"]] if "tensor" in e else e["value"] for name, e in entries.items()
+        }
+    return {"state": state, "param_groups": meta["param_groups"]}
+
+
+# ----------------------------------------------------------------------------- checkpoints
+
+@dataclass
+class Checkpoint:
+    """What a job saves: named modules, optimisers, schedulers and job state (JSON)."""
+
+    step: int
+    modules: dict[str, torch.nn.Module]
+    optimizers: dict[str, torch.optim.Optimizer]
+    schedulers: dict[str, Any]
+    state: dict
+    module_meta: dict[str, dict] | None = None
+
+
+def save_checkpoint(run: Path, ckpt: Checkpoint, np_rng: np.random.Generator | None = None,
+                    keep: int | None = None) -> Path:
+    """Write ``RUN/checkpoints/<step>`` atomically and point ``last`` at it."""
+    root = Path(run) / CHECKPOINTS
+    root.mkdir(parents=True, exist_ok=True)
+    final = root / f"{ckpt.step:09d}"
+    tmp = root / f".tmp-{ckpt.step:09d}"
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    (tmp / "training_state").mkdir(parents=True)
+    for name, module in ckpt.modules.items():
+        sd = {k: v.detach().contiguous().cpu() for k, v in module.state_dict().items()}
+        save_file(sd, str(tmp / f"{name}.safetensors"))
+        if ckpt.module_meta and name in ckpt.module_meta:
+            write_json(tmp / f"{name}.json", ckpt.module_meta[name])
+    ts = tmp / "training_state"
+    for name, opt in ckpt.optimizers.items():
+        tensors, meta = optimizer_state_to_files(opt.state_dict())
+        save_file(tensors, str(ts / f"optimizer_{name}.safetensors"))
+        write_json(ts / f"optimizer_{name}.json", meta)
+    for name, sched in ckpt.schedulers.items():
+        write_json(ts / f"scheduler_{name}.json", sched.state_dict())
+    rng_meta, rng_tensors = rng_state(np_rng)
+    save_file(rng_tensors, str(ts / "rng.safetensors"))
+    write_json(ts / "rng.json", rng_meta)
+    write_json(ts / "state.json", {"step": ckpt.step, **ckpt.state})
+    if final.exists():
+        shutil.rmtree(final)
+    os.replace(tmp, final)
+    link_tmp = root / f".{LAST}.tmp"
+    if link_tmp.is_symlink() or link_tmp.exists():
+        link_tmp.unlink()
+    link_tmp.symlink_to(final.name)
+    os.replace(link_tmp, root / LAST)
+    if keep is not None:
+        done = sorted(p for p in root.iterdir() if p.is_dir() and p.name.isdigit())
+        for old in done[:-keep]:
+            shutil.rmtree(old)
+    return final
+
+
+def last_checkpoint(run: Path) -> Path | None:
+    link = Path(run) / CHECKPOINTS / LAST
+    if not link.exists():
+        return None
+    return link.resolve()
+
+
+def resolve_checkpoint(path: Path) -> Path:
+    """Accept a run directory, its checkpoints folder, or one checkpoint directory."""
+    path = Path(path)
+    if (path / CHECKPOINTS / LAST).exists():
+        return (path / CHECKPOINTS / LAST).resolve()
+    if (path / LAST).exists():
+        return (path / LAST).resolve()
+    if (path / "training_state").is_dir():
+        return path
+    raise UserError(f"{path}: no checkpoint found (expected a run directory with {CHECKPOINTS}/{LAST})")
+
+
+def load_module(ckpt_dir: Path, name: str, module: torch.nn.Module, strict: bool = True) -> None:
+    f = Path(ckpt_dir) / f"{name}.safetensors"
+    if not f.is_file():
+        raise UserError(f"{f}: weights file not found (checkpoint has no module '{name}')")
+    sd = load_file(str(f))
+    try:
+        module.load_state_dict(sd, strict=strict)
+    except RuntimeError as e:
+        raise UserError(f"{f}: weights do not fit the model: {str(e).splitlines()[0]} "
+                        f"(expected the same architecture and sizes)") from None
+
+
+def load_checkpoint(ckpt_dir: Path, ckpt: Checkpoint, np_rng: np.random.Generator | None = None) -> dict:
+    """Load into the modules/optimisers/schedulers of ``ckpt``; restore RNGs; return job state."""
+    ckpt_dir = Path(ckpt_dir)
+    for name, module in ckpt.modules.items():
+        load_module(ckpt_dir, name, module)
+    ts = ckpt_dir / "training_state"
+    for name, opt in ckpt.optimizers.items():
+        tensors = load_file(str(ts / f"optimizer_{name}.safetensors"))
+        opt.load_state_dict(optimizer_state_from_files(tensors, read_json(ts / f"optimizer_{name}.json")))
+    for name, sched in ckpt.schedulers.items():
+        sched.load_state_dict(read_json(ts / f"scheduler_{name}.json"))
+    set_rng_state(read_json(ts / "rng.json"), load_file(str(ts / "rng.safetensors")), np_rng)
+    return read_json(ts / "state.json")
+
+
+# ----------------------------------------------------------------------------- run directory
+
+class RunDir:
+    """A job's output directory: config, metrics (JSONL + TensorBoard), checkpoints."""
+
+    def __init__(self, path: Path, config: Any, resume: bool = False, tensorboard: bool = True,
+                 ignore_on_resume: tuple[str, ...] = ("resume", "steps", "out")):
+        self.path = Path(path)
+        self.resume = resume
+        cfg_file = self.path / "config.json"
+        if resume:
+            if not cfg_file.is_file():
+                raise UserError(f"--resume: {cfg_file} not found (nothing to resume; drop --resume to start)")
+            saved = read_json(cfg_file)
+            now = to_dict(config)
+            diff = [k for k in now if k not in ignore_on_resume and saved.get(k) != now[k]]
+            if diff:
+                raise UserError(f"--resume: {cfg_file} differs from this command in {diff}; "
+                                f"resume with the same options (or --config {cfg_file})")
+        elif self.path.exists() and any(self.path.iterdir()):
+            if (self.path / CHECKPOINTS).exists() or cfg_file.exists():
+                raise UserError(f"--out {self.path}: already holds a run; pass --resume to continue it "
+                                f"or choose another directory")
+        self.path.mkdir(parents=True, exist_ok=True)
+        save_json(config, cfg_file)
+        self._metrics = open(self.path / "metrics.jsonl", "a")
+        self._tb = None
+        if tensorboard:
+            from torch.utils.tensorboard import SummaryWriter
+
+            self._tb = SummaryWriter(str(self.path / "tb"))
+
+    def log(self, step: int, **metrics: float) -> None:
+        row = {"step": int(step)}
+        for k, v in metrics.items():
+            v = float(v) if not isinstance(v, str) else v
+            row[k] = v
+            if self._tb is not None and isinstance(v, float) and math.isfinite(v):
+                self._tb.add_scalar(k, v, step)
+        self._metrics.write(json.dumps(row) + "\n")
+        self._metrics.flush()
+
+    def last_checkpoint(self) -> Path | None:
+        return last_checkpoint(self.path)
+
+    def truncate_metrics(self, step: int) -> None:
+        """On resume: drop metric rows logged after the checkpoint being resumed."""
+        self._metrics.close()
+        f = self.path / "metrics.jsonl"
+        rows = [ln for ln in f.read_text().splitlines() if ln.strip() and json.loads(ln)["step"] <= step]
+        f.write_text("".join(r + "\n" for r in rows))
+        self._metrics = open(f, "a")
+
+    def close(self) -> None:
+        self._metrics.close()
+        if self._tb is not None:
+            self._tb.close()
+
+
+def read_metrics(run: Path) -> list[dict]:
+    f = Path(run) / "metrics.jsonl"
+    if not f.is_file():
+        raise UserError(f"{f}: not found (expected a run directory)")
+    return [json.loads(ln) for ln in f.read_text().splitlines() if ln.strip()]
