@@ -10,6 +10,8 @@ import importlib
 from dataclasses import dataclass
 from typing import Callable, Literal
 
+import tyro
+
 from ma2cl.collect.env import TeamEnv
 from ma2cl.core.errors import UserError
 
@@ -18,7 +20,7 @@ from ma2cl.core.errors import UserError
 class EnvConfig:
     """Which environment to build, and its options (each names the family it applies to)."""
 
-    env: str = "drones/flock"
+    env: tyro.conf.Positional[str] = "drones/flock"
     """Environment id: drones/flock, drones/leader_follower or mamujoco/<Scenario>-<layout>."""
     obs: Literal["kin", "rgb"] = "kin"
     """(drones) Observations: kin = 12-d kinematic state, rgb = 64x48x4 onboard camera."""
