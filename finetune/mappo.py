@@ -1,0 +1,71 @@
+"""MAPPO: a shared actor over each agent's own observation and a centralised critic.
+
+The actor is ``encoder`` (a pretrain ``Encoder``: MLP or CNN, shared by all agents) followed by a
+linear action head; the critic is an MLP on the global state. They are trained by separate
+optimisers (``actor_parameters`` / ``critic_parameters``).
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor, nn
+
+from ma2cl.collect.env import TeamSpec
+from ma2cl.finetune.distributions import Categorical, Gaussian, action_mask, init_linear
+
+
+def mlp(in_size: int, hidden: int, layers: int, out_size: int, out_gain: float) -> nn.Sequential:
+    """LayerNorm on the input, ``layers`` hidden Linear + ReLU layers, a linear output."""
+    mods: list[nn.Module] = [nn.LayerNorm(in_size)]
+    size = in_size
+    for _ in range(layers):
+        mods += [init_linear(nn.Linear(size, hidden), gain=2**0.5), nn.ReLU(), nn.LayerNorm(hidden)]
+        size = hidden
+    mods.append(init_linear(nn.Linear(size, out_size), gain=out_gain))
+    return nn.Sequential(*mods)
+
+
+class MAPPOPolicy(nn.Module):
+    """Actor: obs [B, N, ...] -> encoder [B, N, E] -> action head; critic: global_state [B, S] -> V."""
+
+    algo = "mappo"
+
+    def __init__(self, spec: TeamSpec, encoder: nn.Module, critic_hidden: int = 64, critic_layers: int = 2,
+                 gain: float = 0.01, init_std: float = 0.5):
+        super().__init__()
+        self.spec = spec
+        self.encoder = encoder
+        e = encoder.embed_dim
+        self.action_head = init_linear(nn.Linear(e, spec.act_size), gain=gain)
+        if spec.act_kind == "continuous":
+            self.log_std = nn.Parameter(torch.full((spec.act_size,), float(torch.tensor(init_std).log())))
+        self.critic = mlp(spec.global_state_size, critic_hidden, critic_layers, 1, out_gain=1.0)
+        self.register_buffer("act_mask", action_mask(spec), persistent=False)
+
+    def distribution(self, obs: Tensor):
+        features = self.encoder(obs)                       # [B, N, E]
+        out = self.action_head(features)                   # [B, N, A]
+        if self.spec.act_kind == "discrete":
+            return Categorical(out)
+        return Gaussian(out, self.log_std, self.act_mask)
+
+    def values(self, obs: Tensor, global_state: Tensor) -> Tensor:
+        """-> [B, N] (the centralised value, the same for every agent)."""
+        return self.critic(global_state).expand(-1, self.spec.n_agents)
+
+    def act(self, obs: Tensor, global_state: Tensor, deterministic: bool = False) -> tuple[Tensor, Tensor, Tensor]:
+        """-> actions [B, N, A] (or [B, N] discrete), log_prob [B, N], values [B, N]."""
+        dist = self.distribution(obs)
+        actions = dist.mode() if deterministic else dist.sample()
+        return actions, dist.log_prob(actions), self.values(obs, global_state)
+
+    def evaluate_actions(self, obs: Tensor, global_state: Tensor, actions: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """Training pass -> log_prob [B, N], entropy [B, N], values [B, N]."""
+        dist = self.distribution(obs)
+        return dist.log_prob(actions), dist.entropy(), self.values(obs, global_state)
+
+    def actor_parameters(self) -> list[nn.Parameter]:
+        return [p for n, p in self.named_parameters() if not n.startswith("critic.")]
+
+    def critic_parameters(self) -> list[nn.Parameter]:
+        return list(self.critic.parameters())

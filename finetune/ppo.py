@@ -1,0 +1,138 @@
+"""The PPO core shared by MAPPO and MAT: GAE, value normalisation and the three loss terms.
+
+Shapes: T rollout steps, K environments, N agents. Every loss takes an ``active`` mask (1 where an
+agent is alive and its entry counts) and averages over active entries only.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from torch import Tensor
+
+
+def gae(rewards: np.ndarray, values: np.ndarray, final_values: np.ndarray, terminated: np.ndarray,
+        truncated: np.ndarray, gamma: float, lam: float) -> tuple[np.ndarray, np.ndarray]:
+    """Generalised advantage estimation over a rollout with auto-resetting environments.
+
+    rewards:      [T, K, N] reward after action t (the team reward, repeated per agent)
+    values:       [T+1, K, N] V(s_t) for t = 0..T (values[T] = value of the state after the rollout)
+    final_values: [T, K, N] V(final state of the finished episode) where an episode ended at t
+    terminated:   [T, K] bool, the episode ended for good after action t (no bootstrap)
+    truncated:    [T, K] bool, the episode was cut by a time limit after action t (bootstrap
+                  from ``final_values``; ``values[t + 1]`` already belongs to the next episode)
+    Returns (advantages [T, K, N], returns [T, K, N] = advantages + values[:T]), float32.
+    """
+    rewards = np.asarray(rewards, np.float64)
+    values = np.asarray(values, np.float64)
+    T = rewards.shape[0]
+    term = np.asarray(terminated, bool)[..., None]
+    trunc = np.asarray(truncated, bool)[..., None] & ~term
+    done = term | trunc
+    adv = np.zeros_like(rewards)
+    last = np.zeros_like(rewards[0])
+    for t in range(T - 1, -1, -1):
+        next_value = np.where(done[t], np.where(trunc[t], final_values[t], 0.0), values[t + 1])
+        delta = rewards[t] + gamma * next_value - values[t]
+        last = delta + gamma * lam * np.where(done[t], 0.0, last)
+        adv[t] = last
+    returns = adv + values[:T]
+    return adv.astype(np.float32), returns.astype(np.float32)
+
+
+class ValueNorm(torch.nn.Module):
+    """Running mean / variance of value targets (MAPPO's ValueNorm: debiased EMA, beta 0.99999).
+
+    The critic predicts normalised values; ``denormalize`` maps them back to returns. The
+    statistics are buffers, so they live in the checkpoint next to the weights (exact resume).
+    """
+
+    def __init__(self, beta: float = 0.99999, epsilon: float = 1e-5):
+        super().__init__()
+        self.beta, self.epsilon = beta, epsilon
+        self.register_buffer("running_mean", torch.zeros((), dtype=torch.float64))
+        self.register_buffer("running_mean_sq", torch.zeros((), dtype=torch.float64))
+        self.register_buffer("debiasing_term", torch.zeros((), dtype=torch.float64))
+
+    def mean_var(self) -> tuple[Tensor, Tensor]:
+        debias = self.debiasing_term.clamp(min=self.epsilon)
+        mean = self.running_mean / debias
+        mean_sq = self.running_mean_sq / debias
+        var = (mean_sq - mean**2).clamp(min=1e-2)
+        return mean, var
+
+    @torch.no_grad()
+    def update(self, x: Tensor, mask: Tensor | None = None) -> None:
+        """x: any shape; mask: same shape (1 = include). Batch mean and mean square enter the EMA."""
+        x = x.detach().to(torch.float64)
+        if mask is None:
+            mask = torch.ones_like(x)
+        mask = mask.to(torch.float64)
+        count = mask.sum().clamp(min=1.0)
+        batch_mean = (x * mask).sum() / count
+        batch_sq = (x**2 * mask).sum() / count
+        b = self.beta
+        self.running_mean.mul_(b).add_(batch_mean * (1 - b))
+        self.running_mean_sq.mul_(b).add_(batch_sq * (1 - b))
+        self.debiasing_term.mul_(b).add_(1 - b)
+
+    def normalize(self, x: Tensor) -> Tensor:
+        mean, var = self.mean_var()
+        return ((x.to(torch.float64) - mean) / var.sqrt()).to(x.dtype)
+
+    def denormalize(self, x: Tensor) -> Tensor:
+        mean, var = self.mean_var()
+        return (x.to(torch.float64) * var.sqrt() + mean).to(x.dtype)
+
+
+def masked_mean(x: Tensor, mask: Tensor) -> Tensor:
+    """Mean of ``x`` over entries where ``mask`` is 1 (same shape)."""
+    return (x * mask).sum() / mask.sum().clamp(min=1.0)
+
+
+def normalize_advantages(adv: Tensor, mask: Tensor, eps: float = 1e-5) -> Tensor:
+    """Zero mean, unit std over active entries (inactive entries are left at 0)."""
+    mean = masked_mean(adv, mask)
+    var = masked_mean((adv - mean) ** 2, mask)
+    return (adv - mean) / (var.sqrt() + eps) * mask
+
+
+def policy_loss(log_prob: Tensor, old_log_prob: Tensor, advantages: Tensor, active: Tensor,
+                clip: float) -> tuple[Tensor, dict[str, float]]:
+    """Clipped surrogate: -mean(min(r A, clip(r, 1-eps, 1+eps) A)), r = exp(logp - old logp).
+
+    All inputs [B, N] (log-probs summed over action dimensions).
+    """
+    ratio = torch.exp(log_prob - old_log_prob)
+    surr1 = ratio * advantages
+    surr2 = torch.clamp(ratio, 1.0 - clip, 1.0 + clip) * advantages
+    loss = -masked_mean(torch.min(surr1, surr2), active)
+    with torch.no_grad():
+        clip_frac = masked_mean(((ratio - 1.0).abs() > clip).float(), active).item()
+        approx_kl = masked_mean((ratio - 1.0) - (log_prob - old_log_prob), active).item()
+    return loss, {"clip_frac": clip_frac, "approx_kl": approx_kl}
+
+
+def huber(x: Tensor, delta: float) -> Tensor:
+    a = x.abs()
+    return torch.where(a <= delta, 0.5 * x**2, delta * (a - 0.5 * delta))
+
+
+def value_loss(values: Tensor, old_values: Tensor, returns: Tensor, active: Tensor, clip: float,
+               huber_delta: float, value_norm: ValueNorm | None) -> Tensor:
+    """Clipped Huber value loss: mean(max(H(R - V), H(R - V_clipped))), V_clipped within old +- clip.
+
+    values, old_values: [B, N] critic outputs (normalised when ``value_norm`` is given);
+    returns: [B, N] raw returns (normalised here). Values and returns compared in the same space.
+    """
+    target = value_norm.normalize(returns) if value_norm is not None else returns
+    clipped = old_values + (values - old_values).clamp(-clip, clip)
+    loss = torch.max(huber(target - values, huber_delta), huber(target - clipped, huber_delta))
+    return masked_mean(loss, active)
+
+
+def grad_norm_clip(params, max_norm: float) -> float:
+    params = [p for p in params if p.grad is not None]
+    if not params:
+        return 0.0
+    return float(torch.nn.utils.clip_grad_norm_(params, max_norm))
