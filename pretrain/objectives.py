@@ -1,0 +1,439 @@
+"""Pretraining objectives: MA2CL (masked attentive contrast), MAJOR (joint transition), CURL.
+
+All three take window batches from the dataset sampler::
+
+    batch["obs"]     [B, k+1, N, D] float32  or  [B, k+1, N, H, W, C] uint8   (steps t-k .. t)
+    batch["actions"] [B, k+1, N, A] float32  or  [B, k+1, N] int64 (discrete: one-hot inside)
+
+and return ``(loss, metrics)``; metric values are 0-d tensors (no device sync inside the step;
+``float()`` them to log). ``window_k`` says how many previous steps an objective needs; the
+sampler never builds a window across an episode boundary, so every (t-k, t) pair is one episode.
+
+MA2CL, with each choice a field of :class:`ObjectiveConfig` (paper values by default):
+
+1. choose ``masked_agents`` agents per sample (uniformly, vectorised: one ``argsort`` of noise);
+2. replace their observation and action at t by ``mask_strategy``: ``previous`` = (o_{t-k}, a_{t-k}),
+   ``previous_noise`` = (o_{t-k} + N(0, s^2), a_{t-k}), ``noise`` = (N(0, s^2), N(0, s^2)),
+   ``zero`` = (0, 0); s = ``mask_noise_std`` on the encoder's input scale (images: x/255);
+3. online encoder + projector (``Linear(E, 512)``, ``GELU``, ``Linear(512, E)``) on the masked team;
+   target encoder + target projector (EMA copies, no gradient) on the unmasked team at t;
+4. tokens ``[z_hat_i : a_i] + p_i`` (``action_tokens``; ``agent_embedding`` p: sinusoidal, learned,
+   none), ``recon_blocks`` pre-LN attention blocks across agents; the action part is dropped;
+5. bilinear logits ``q^T W k`` (W init uniform [0, 1), as CURL and the authors' code), row max
+   subtracted, cross-entropy on the masked slots only (averaged over them). Keys (``negatives``):
+   ``team`` = the N targets of the same step (the paper's formula), ``batch`` = all B*N targets
+   (the authors' code).
+
+EMA (every ``ema_update()``): ``target <- (1 - tau) * target + tau * online`` with tau = 0.01,
+i.e. tau is the rate at which the target follows (the paper writes the weights the other way round,
+tau * target + (1 - tau) * online, which with tau = 0.01 would make the target a near copy; the
+authors' code moves the target by tau, as here). One ``torch._foreach_lerp_`` over all tensors.
+
+MAJOR: latents z_t of all agents and the joint action go through a transformer over interleaved
+tokens [z_1, a_1, z_2, a_2, ...]; the obs-token outputs are the predicted latents of t+1 (rolled out
+``major_steps`` times); loss = 2 - 2 cos(predictor(projector(z_pred)), target_projector(target_encoder(o))),
+BYOL/SPR style, averaged over agents and steps.
+
+CURL: per-agent instance contrast: online encoder on one augmentation of o_t, EMA target encoder on
+another (random shift by up to ``curl_shift`` pixels for images, Gaussian noise ``curl_noise_std``
+for state vectors), bilinear InfoNCE over all B*N agent-steps of the batch.
+
+Every objective reports ``acc``: for MA2CL the masked agent's retrieval accuracy among its keys; for
+MAJOR and CURL the same question asked of their predictions (which agent of the step is this),
+so chance is 1/N for ``team`` keys. ``online_std`` / ``target_std``: the per-dimension standard
+deviation of L2-normalised features (collapse drives it to 0; healthy ~ 1/sqrt(E)).
+"""
+
+from __future__ import annotations
+
+import copy
+from dataclasses import dataclass
+from typing import Literal
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from ma2cl.collect.env import TeamSpec
+from ma2cl.core.errors import UserError
+from ma2cl.pretrain.encoders import AttentionBlock, Encoder, sinusoidal_embedding
+
+ObjectiveName = Literal["ma2cl", "major", "curl"]
+OBJECTIVES: tuple[str, ...] = ("ma2cl", "major", "curl")
+
+
+@dataclass
+class ObjectiveConfig:
+    """Options of the pretraining objectives (each names the objective it applies to)."""
+
+    masked_agents: int = 1
+    """(ma2cl) Agents masked per sample, N_m."""
+    mask_strategy: Literal["previous", "previous_noise", "noise", "zero"] = "previous"
+    """(ma2cl) What replaces a masked agent: previous = (o_{t-k}, a_{t-k}); previous_noise = that + noise; noise; zero."""
+    k: int = 1
+    """(ma2cl) How many steps back the 'previous' observation is (o_{t-k})."""
+    mask_noise_std: float = 1.0
+    """(ma2cl) Std of the noise of previous_noise / noise, on the encoder's input scale (images: x/255)."""
+    action_tokens: bool = True
+    """(ma2cl) Append each agent's (masked) action to its token in the reconstruction model."""
+    agent_embedding: Literal["sinusoidal", "learned", "none"] = "sinusoidal"
+    """(ma2cl, major) Agent-identity embedding added to the tokens."""
+    projector_hidden: int = 512
+    """(ma2cl, major) Hidden width of the projector MLP (Linear, GELU, Linear)."""
+    recon_blocks: int = 1
+    """(ma2cl) Pre-LN attention blocks of the reconstruction model."""
+    recon_heads: int = 1
+    """(ma2cl) Attention heads of the reconstruction model (must divide E, or E + A with action tokens)."""
+    tau: float = 0.01
+    """(all) EMA rate of the target encoder and projector: target <- (1 - tau) target + tau online."""
+    negatives: Literal["team", "batch"] = "team"
+    """(ma2cl) Keys of the contrast: team = the agents of the same step (paper); batch = all B*N targets (authors' code)."""
+    target_projector_init: Literal["copy", "independent"] = "copy"
+    """(ma2cl, major) Target projector starts as a copy of the online one, or independently initialised (authors' code)."""
+    major_steps: int = 1
+    """(major) Prediction horizon: latents of t+1 .. t+major_steps are predicted."""
+    major_blocks: int = 1
+    """(major) Attention blocks of the joint transition model."""
+    major_heads: int = 1
+    """(major) Attention heads of the joint transition model."""
+    curl_shift: int = 4
+    """(curl) Random shift augmentation for images, in pixels (replicate padding)."""
+    curl_noise_std: float = 0.1
+    """(curl) Gaussian noise augmentation for state vectors."""
+
+
+# ----------------------------------------------------------------------------- shared parts
+
+def projector(e: int, hidden: int) -> nn.Sequential:
+    """Projection MLP: [..., E] -> [..., E] (Linear, GELU, Linear)."""
+    return nn.Sequential(nn.Linear(e, hidden), nn.GELU(), nn.Linear(hidden, e))
+
+
+class Bilinear(nn.Module):
+    """Bilinear similarity w(q, k) = q^T W k; W initialised uniform [0, 1)."""
+
+    def __init__(self, e: int):
+        super().__init__()
+        self.W = nn.Parameter(torch.rand(e, e))
+
+    def forward(self, q: Tensor) -> Tensor:
+        """q [..., E] -> q W [..., E] (dot it with keys to get logits)."""
+        return q @ self.W
+
+
+class AgentEmbedding(nn.Module):
+    """Agent-identity embedding p [N, width]: sinusoidal (fixed), learned, or none (zeros)."""
+
+    def __init__(self, kind: str, n_agents: int, width: int):
+        super().__init__()
+        self.kind = kind
+        if kind == "learned":
+            self.table = nn.Parameter(torch.randn(n_agents, width) * 0.02)
+        elif kind == "sinusoidal":
+            self.register_buffer("table", sinusoidal_embedding(n_agents, width), persistent=False)
+        else:
+            self.table = None
+
+    def forward(self, x: Tensor) -> Tensor:
+        """x [B, N, width] -> x + p."""
+        if self.table is None:
+            return x
+        return x + self.table[: x.shape[1]].to(x.dtype)
+
+
+def feature_std(x: Tensor) -> Tensor:
+    """Mean over dimensions of the std (over all rows) of L2-normalised features x [..., E] (0-d tensor)."""
+    x = F.normalize(x.detach().reshape(-1, x.shape[-1]).float(), dim=-1)
+    return x.std(dim=0).mean()
+
+
+def contrast(logits: Tensor, labels: Tensor) -> tuple[Tensor, Tensor]:
+    """InfoNCE from bilinear logits [M, K] and the positive's column labels [M]: (mean loss, accuracy)."""
+    logits = logits - logits.max(dim=1, keepdim=True).values.detach()
+    loss = F.cross_entropy(logits, labels)
+    acc = (logits.argmax(dim=1) == labels).float().mean()
+    return loss, acc
+
+
+def _actions_as_float(actions: Tensor, spec: TeamSpec) -> Tensor:
+    """actions [..., N, A] float or [..., N] int64 (discrete) -> [..., N, A] float (one-hot for discrete)."""
+    if spec.act_kind == "discrete":
+        return F.one_hot(actions.long(), spec.act_size).float()
+    return actions.float()
+
+
+class Objective(nn.Module):
+    """Base class: holds the online encoder (``.encoder``) and its EMA targets.
+
+    Subclasses keep every parameter in child modules; :meth:`state_module` gives all of them except
+    the online encoder (saved separately as module ``encoder``).
+    """
+
+    window_k: int = 1
+    name: str = ""
+
+    def __init__(self, cfg: ObjectiveConfig, encoder: Encoder, spec: TeamSpec):
+        super().__init__()
+        if not 0.0 < cfg.tau <= 1.0:
+            raise UserError(f"objective.tau={cfg.tau}: expected 0 < tau <= 1")
+        self.cfg = cfg
+        self.spec = spec
+        self.encoder = encoder
+        self.target_encoder = copy.deepcopy(encoder).requires_grad_(False)
+        self._ema_pairs: list[tuple[nn.Module, nn.Module]] = [(self.target_encoder, self.encoder)]
+
+    def forward(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict[str, float]]:
+        return self.loss(batch)
+
+    def loss(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict[str, float]]:
+        raise NotImplementedError
+
+    def _check_batch(self, batch: dict[str, Tensor]) -> tuple[Tensor, Tensor]:
+        obs, actions = batch["obs"], batch["actions"]
+        need = self.window_k + 1
+        n, shape = self.spec.n_agents, tuple(self.spec.obs_shape)
+        if obs.dim() != 3 + len(shape) or obs.shape[1] < need or obs.shape[2] != n or tuple(obs.shape[3:]) != shape:
+            raise ValueError(f"{self.name}: batch['obs'] must be [B, >={need}, {n}, {', '.join(map(str, shape))}], "
+                             f"got {list(obs.shape)}")
+        if actions.shape[:3] != obs.shape[:3]:
+            raise ValueError(f"{self.name}: batch['actions'] {list(actions.shape)} does not match obs "
+                             f"{list(obs.shape[:3])} in [B, k+1, N]")
+        return obs, _actions_as_float(actions, self.spec)
+
+    @torch.no_grad()
+    def ema_update(self) -> None:
+        """target <- (1 - tau) * target + tau * online, for every target/online pair (one foreach op)."""
+        tgt, src = [], []
+        for target, online in self._ema_pairs:
+            tgt += list(target.parameters()) + list(target.buffers())
+            src += list(online.parameters()) + list(online.buffers())
+        tgt_f = [t for t in tgt if t.is_floating_point()]
+        src_f = [s.detach() for s, t in zip(src, tgt) if t.is_floating_point()]
+        torch._foreach_lerp_(tgt_f, src_f, self.cfg.tau)
+
+    def state_module(self) -> nn.Module:
+        """Every child module except the online encoder (for checkpoints as module ``objective``)."""
+        if any(True for _ in self.named_parameters(recurse=False)) or any(True for _ in self.named_buffers(recurse=False)):
+            raise RuntimeError(f"{type(self).__name__} keeps tensors outside child modules")
+        return nn.ModuleDict({name: m for name, m in self.named_children() if name != "encoder"})
+
+
+def _target_projector(online: nn.Module, how: str) -> nn.Module:
+    if how == "copy":
+        t = copy.deepcopy(online)
+    else:
+        t = copy.deepcopy(online)
+        for m in t.modules():
+            if isinstance(m, nn.Linear):
+                m.reset_parameters()
+    return t.requires_grad_(False)
+
+
+# ----------------------------------------------------------------------------- MA2CL
+
+class MA2CL(Objective):
+    """Masked attentive contrastive learning (Song et al., IJCAI 2023)."""
+
+    name = "ma2cl"
+
+    def __init__(self, cfg: ObjectiveConfig, encoder: Encoder, spec: TeamSpec):
+        super().__init__(cfg, encoder, spec)
+        n, e = spec.n_agents, encoder.embed_dim
+        if not 1 <= cfg.masked_agents <= n:
+            raise UserError(f"objective.masked_agents={cfg.masked_agents}: expected 1..{n} (the team has {n} agents)")
+        if cfg.k < 1:
+            raise UserError(f"objective.k={cfg.k}: expected >= 1 (mask with o_(t-k))")
+        if cfg.recon_blocks < 1:
+            raise UserError(f"objective.recon_blocks={cfg.recon_blocks}: expected >= 1")
+        self.window_k = cfg.k
+        self.act_width = spec.act_size if cfg.action_tokens else 0
+        width = e + self.act_width
+        if width % cfg.recon_heads:
+            raise UserError(f"objective.recon_heads={cfg.recon_heads} must divide the token width {width} "
+                            f"(embed {e}" + (f" + action {self.act_width})" if self.act_width else ")"))
+        self.projector = projector(e, cfg.projector_hidden)
+        self.target_projector = _target_projector(self.projector, cfg.target_projector_init)
+        self.agent_embedding = AgentEmbedding(cfg.agent_embedding, n, width)
+        self.recon = nn.Sequential(*[AttentionBlock(width, cfg.recon_heads, pre_ln=True)
+                                     for _ in range(cfg.recon_blocks)])
+        self.similarity = Bilinear(e)
+        self._ema_pairs.append((self.target_projector, self.projector))
+
+    def sample_mask(self, batch: int, device: torch.device) -> Tensor:
+        """Indices of the masked agents: [B, N_m] int64, distinct within a row, uniform."""
+        noise = torch.rand(batch, self.spec.n_agents, device=device)
+        return noise.argsort(dim=1)[:, : self.cfg.masked_agents]
+
+    def masked_inputs(self, obs_t: Tensor, obs_prev: Tensor, act_t: Tensor, act_prev: Tensor,
+                      mask: Tensor) -> tuple[Tensor, Tensor]:
+        """Replace the masked agents (mask [B, N] bool) of obs_t [B, N, ...] and act_t [B, N, A]."""
+        strategy, std = self.cfg.mask_strategy, self.cfg.mask_noise_std
+        image = self.spec.obs_kind == "image"
+        scale = 255.0 * std if image else std
+        if strategy == "previous":
+            o_rep, a_rep = obs_prev, act_prev
+        elif strategy == "previous_noise":
+            o_rep = obs_prev.float() + scale * torch.randn(obs_prev.shape, device=obs_prev.device)
+            a_rep = act_prev
+        elif strategy == "noise":
+            o_rep = scale * torch.randn(obs_t.shape, device=obs_t.device)
+            a_rep = std * torch.randn(act_t.shape, device=act_t.device)
+        else:  # zero
+            o_rep, a_rep = torch.zeros_like(obs_t), torch.zeros_like(act_t)
+        if o_rep.dtype != obs_t.dtype:
+            obs_t = obs_t.float()
+        m_obs = mask.view(*mask.shape, *([1] * (obs_t.dim() - 2)))
+        o_in = torch.where(m_obs, o_rep, obs_t)
+        a_in = torch.where(mask[..., None], a_rep, act_t)
+        return o_in, a_in
+
+    def loss(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict[str, float]]:
+        """batch["obs"] [B, k+1, N, ...], batch["actions"] [B, k+1, N, A]; optional batch["mask_index"]
+        [B, N_m] int64 fixes which agents are masked (otherwise sampled)."""
+        obs, actions = self._check_batch(batch)
+        b, _, n = obs.shape[:3]
+        k = self.cfg.k
+        obs_t, obs_prev = obs[:, -1], obs[:, -1 - k]
+        act_t, act_prev = actions[:, -1], actions[:, -1 - k]
+        idx = batch.get("mask_index")
+        if idx is None:
+            idx = self.sample_mask(b, obs.device)
+        mask = torch.zeros(b, n, dtype=torch.bool, device=obs.device).scatter_(1, idx, True)
+        o_in, a_in = self.masked_inputs(obs_t, obs_prev, act_t, act_prev, mask)
+
+        z_hat = self.projector(self.encoder(o_in))                        # [B, N, E]
+        tokens = torch.cat([z_hat, a_in.to(z_hat.dtype)], dim=-1) if self.act_width else z_hat
+        y_hat = self.recon(self.agent_embedding(tokens))[..., : z_hat.shape[-1]]   # [B, N, E]
+        with torch.no_grad():
+            y = self.target_projector(self.target_encoder(obs_t))         # [B, N, E]
+
+        loss, acc = self.contrastive_loss(y_hat, y, idx)
+        return loss, {"loss": loss.detach(), "acc": acc, "online_std": feature_std(y_hat),
+                      "target_std": feature_std(y)}
+
+    def contrastive_loss(self, y_hat: Tensor, y: Tensor, idx: Tensor) -> tuple[Tensor, Tensor]:
+        """Bilinear InfoNCE of the masked predictions: y_hat, y [B, N, E], idx [B, N_m] -> (loss, accuracy)."""
+        b, n, e = y.shape
+        q = y_hat.gather(1, idx[..., None].expand(-1, -1, e))             # [B, N_m, E] masked predictions only
+        qw = self.similarity(q)
+        if self.cfg.negatives == "team":
+            logits = torch.einsum("bme,bne->bmn", qw, y.to(qw.dtype)).reshape(-1, n)      # [B*N_m, N]
+            labels = idx.reshape(-1)
+        else:
+            logits = qw.reshape(-1, e) @ y.reshape(-1, e).to(qw.dtype).T                 # [B*N_m, B*N]
+            labels = (torch.arange(b, device=y.device)[:, None] * n + idx).reshape(-1)
+        loss, acc = contrast(logits.float(), labels)
+        return loss, acc.detach()
+
+
+# ----------------------------------------------------------------------------- MAJOR
+
+class MAJOR(Objective):
+    """Joint transition model over all agents' latents and actions, BYOL-style loss (Feng et al.)."""
+
+    name = "major"
+
+    def __init__(self, cfg: ObjectiveConfig, encoder: Encoder, spec: TeamSpec):
+        super().__init__(cfg, encoder, spec)
+        e = encoder.embed_dim
+        if cfg.major_steps < 1:
+            raise UserError(f"objective.major_steps={cfg.major_steps}: expected >= 1")
+        if e % cfg.major_heads:
+            raise UserError(f"objective.major_heads={cfg.major_heads} must divide the embedding size {e}")
+        self.window_k = cfg.major_steps
+        self.action_embed = nn.Linear(spec.act_size, e)
+        self.agent_embedding = AgentEmbedding(cfg.agent_embedding, spec.n_agents, e)
+        self.token_type = nn.Embedding(2, e)
+        self.transition = nn.Sequential(*[AttentionBlock(e, cfg.major_heads, pre_ln=True)
+                                          for _ in range(cfg.major_blocks)])
+        self.transition_ln = nn.LayerNorm(e)
+        self.projector = projector(e, cfg.projector_hidden)
+        self.predictor = nn.Linear(e, e)
+        self.target_projector = _target_projector(self.projector, cfg.target_projector_init)
+        self._ema_pairs.append((self.target_projector, self.projector))
+
+    def step(self, z: Tensor, action: Tensor) -> Tensor:
+        """One transition: latents z [B, N, E], joint action [B, N, A] -> predicted next latents [B, N, E]."""
+        b, n, e = z.shape
+        zo = self.agent_embedding(z) + self.token_type.weight[0]
+        za = self.agent_embedding(self.action_embed(action.to(z.dtype))) + self.token_type.weight[1]
+        tokens = torch.stack([zo, za], dim=2).reshape(b, 2 * n, e)        # [z_1, a_1, z_2, a_2, ...]
+        h = self.transition_ln(self.transition(tokens))
+        return h[:, 0::2]
+
+    def loss(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict[str, float]]:
+        """batch["obs"] [B, S+1, N, ...] (S = major_steps; steps t .. t+S), batch["actions"] [B, S+1, N, A]."""
+        obs, actions = self._check_batch(batch)
+        steps = self.cfg.major_steps
+        obs, actions = obs[:, -1 - steps:], actions[:, -1 - steps:]
+        z = self.encoder(obs[:, 0])
+        total, accs = 0.0, []
+        preds, targets = [], []
+        for s in range(steps):
+            z = self.step(z, actions[:, s])
+            p = F.normalize(self.predictor(self.projector(z)), dim=-1)    # [B, N, E]
+            with torch.no_grad():
+                y = F.normalize(self.target_projector(self.target_encoder(obs[:, s + 1])), dim=-1)
+            total = total + (2 - 2 * (p * y.to(p.dtype)).sum(-1)).mean()
+            sim = torch.einsum("bme,bne->bmn", p.detach(), y.to(p.dtype))
+            accs.append((sim.argmax(-1) == torch.arange(sim.shape[1], device=sim.device)).float().mean())
+            preds.append(p)
+            targets.append(y)
+        loss = total / steps
+        return loss, {"loss": loss.detach(), "acc": torch.stack(accs).mean(),
+                      "online_std": feature_std(torch.cat(preds)), "target_std": feature_std(torch.cat(targets))}
+
+
+# ----------------------------------------------------------------------------- CURL
+
+def random_shift(images: Tensor, pad: int) -> Tensor:
+    """Shift each image by up to ``pad`` pixels (replicate padding): [M, H, W, C] -> [M, H, W, C] same dtype."""
+    m, h, w = images.shape[:3]
+    dev = images.device
+    dy = torch.randint(-pad, pad + 1, (m, 1), device=dev)
+    dx = torch.randint(-pad, pad + 1, (m, 1), device=dev)
+    rows = (torch.arange(h, device=dev)[None] + dy).clamp_(0, h - 1)     # [M, H]
+    cols = (torch.arange(w, device=dev)[None] + dx).clamp_(0, w - 1)     # [M, W]
+    return images[torch.arange(m, device=dev)[:, None, None], rows[:, :, None], cols[:, None, :]]
+
+
+class CURL(Objective):
+    """Per-agent instance contrast between two augmentations, bilinear InfoNCE (Laskin et al. 2020)."""
+
+    name = "curl"
+    window_k = 0
+
+    def __init__(self, cfg: ObjectiveConfig, encoder: Encoder, spec: TeamSpec):
+        super().__init__(cfg, encoder, spec)
+        self.window_k = 0
+        self.similarity = Bilinear(encoder.embed_dim)
+
+    def augment(self, obs: Tensor) -> Tensor:
+        """obs [B, N, ...] -> an augmented copy (images: random shift; states: Gaussian noise)."""
+        if self.spec.obs_kind == "image":
+            b, n = obs.shape[:2]
+            return random_shift(obs.reshape(b * n, *obs.shape[2:]), self.cfg.curl_shift).view(obs.shape)
+        return obs + self.cfg.curl_noise_std * torch.randn_like(obs)
+
+    def loss(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict[str, float]]:
+        """batch["obs"] [B, >=1, N, ...]: the last step is used."""
+        obs, _ = self._check_batch(batch)
+        o = obs[:, -1]
+        b, n = o.shape[:2]
+        q = self.encoder(self.augment(o))                                 # [B, N, E]
+        with torch.no_grad():
+            k = self.target_encoder(self.augment(o))
+        e = q.shape[-1]
+        logits = self.similarity(q).reshape(-1, e) @ k.reshape(-1, e).to(q.dtype).T   # [B*N, B*N]
+        loss, _ = contrast(logits.float(), torch.arange(b * n, device=o.device))
+        team = torch.einsum("bme,bne->bmn", self.similarity(q.detach()), k.to(q.dtype))
+        acc = (team.argmax(-1) == torch.arange(n, device=o.device)).float().mean()
+        return loss, {"loss": loss.detach(), "acc": acc, "online_std": feature_std(q), "target_std": feature_std(k)}
+
+
+def build_objective(name: ObjectiveName, cfg: ObjectiveConfig, encoder: Encoder, spec: TeamSpec) -> Objective:
+    """The objective ``name`` around the online ``encoder`` for teams of ``spec``."""
+    classes = {"ma2cl": MA2CL, "major": MAJOR, "curl": CURL}
+    if name not in classes:
+        raise UserError(f"--objective {name}: expected one of {', '.join(classes)}")
+    return classes[name](cfg, encoder, spec)
