@@ -1,0 +1,397 @@
+"""Gymnasium-Robotics Multi-Agent MuJoCo (``mamujoco_v1``) behind the TeamEnv contract.
+
+Ids are ``mamujoco/<Scenario>-<layout>`` (see :mod:`ma2cl.collect.mamujoco.layouts`). The adapter
+builds Gymnasium-Robotics' ``parallel_env`` once, for its joint graph, partition and observation
+categories, then steps the underlying single-agent MuJoCo env itself and gathers every agent's
+observation with one precomputed index array. The index array is traced from Gymnasium-Robotics'
+own ``build_obs``, so observations are exactly ``parallel_env``'s (checked once at construction and
+by the tests); only the per-step Python dict building is gone.
+
+Per step (N agents, A = largest action size, D = common observation size):
+
+    obs          [N, D] float32   [agent's own observation | zeros | one-hot id (N, if agent_id)]
+    global_state [S] float32      the single-agent v5 observation (``parallel_env.state()``)
+    actions      [N, A] float32   in [-1, 1], mapped linearly onto each joint's control range
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+import time
+import warnings
+
+import numpy as np
+
+from ma2cl.collect.env import TeamEnv, TeamSpec, TeamStep
+from ma2cl.collect.mamujoco.layouts import EACH_JOINT, LAYOUTS, Layout, parse_id
+from ma2cl.core.errors import UserError
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+DEFAULT_EPISODE_STEPS = 1000
+RENDER_WIDTH, RENDER_HEIGHT = 320, 240
+OBS_NORM_CLIP = 10.0
+OBS_NORM_EPS = 1e-8
+
+# the MuJoCo data arrays observations are built from, in the order of the flat source vector
+_DATA_FIELDS = ("qpos", "qvel", "cinert", "cvel", "qfrc_actuator", "cfrc_ext")
+_TRACE_SCALE = 2.0 ** -20  # source index i is traced as (i + 1) * 2**-20: exact, and far inside every clip range
+_PROBE_BIG = 1e9
+
+
+def ids() -> list[str]:
+    """All environment ids of this family."""
+    return list(LAYOUTS)
+
+
+def _import_mamujoco():
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        from gymnasium_robotics import mamujoco_v1
+        from gymnasium_robotics.envs.multiagent_mujoco import obsk
+    return mamujoco_v1, obsk
+
+
+def _partition(layout: Layout):
+    """Gymnasium-Robotics ``agent_factorization`` dict for a custom layout, else None."""
+    if not layout.custom:
+        return None
+    _, obsk = _import_mamujoco()
+    (all_joints,), edges, globals_ = obsk.get_parts_and_edges(layout.scenario, None)
+    if layout.groups == EACH_JOINT:
+        parts = [(j,) for j in sorted(all_joints, key=lambda j: j.act_ids)]
+    else:
+        by_label = {j.label: j for j in all_joints}
+        parts = [tuple(by_label[label] for label in group) for group in layout.groups]
+    return {"partition": parts, "edges": edges, "globals": globals_}
+
+
+def _base_env(layout: Layout, render_mode: str | None):
+    """The single-agent Gymnasium MuJoCo env (wrapped by gymnasium.make) that the layout factorises.
+
+    MuJoCo's compiler warns that the stock HalfCheetah model uses a deprecated attribute (and writes
+    MUJOCO_LOG.TXT into the working directory); that one warning is dropped, others are re-raised
+    as Python warnings.
+    """
+    import mujoco
+
+    previous = mujoco.get_mju_user_warning()
+    messages: list[str] = []
+    mujoco.set_mju_user_warning(messages.append)
+    try:
+        return _make_base_env(layout, render_mode)
+    finally:
+        mujoco.set_mju_user_warning(previous)
+        for message in messages:
+            if "settotalmass" not in message:
+                warnings.warn(f"MuJoCo: {message}", stacklevel=2)
+
+
+def _make_base_env(layout: Layout, render_mode: str | None):
+    import gymnasium
+
+    size = {"width": RENDER_WIDTH, "height": RENDER_HEIGHT}
+    if layout.scenario == "ManySegmentSwimmer":
+        # build the generated model in a private temporary file: Gymnasium-Robotics writes it into
+        # its package folder under a fixed name, which races between worker processes
+        from gymnasium_robotics.envs.multiagent_mujoco import many_segment_swimmer
+
+        n_agents, per_agent = (int(v) for v in layout.name.split("x"))
+        with tempfile.TemporaryDirectory() as tmp:
+            path = os.path.join(tmp, f"many_segment_swimmer_{n_agents * per_agent}.xml")
+            many_segment_swimmer.gen_asset(n_segs=n_agents * per_agent, asset_path=path)
+            return gymnasium.make("Swimmer-v5", xml_file=path, render_mode=render_mode, **size)
+    return gymnasium.make(f"{layout.scenario}-v5", render_mode=render_mode, **size)
+
+
+def make_parallel_env(layout: Layout | str, agent_obsk: int = 1, render_mode: str | None = None):
+    """Gymnasium-Robotics' own ``parallel_env`` for a layout (the reference the adapter reproduces)."""
+    mamujoco_v1, _ = _import_mamujoco()
+    layout = parse_id(layout) if isinstance(layout, str) else layout
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return mamujoco_v1.parallel_env(
+            layout.scenario, layout.name, agent_obsk=agent_obsk,
+            agent_factorization=_partition(layout), gym_env=_base_env(layout, render_mode))
+
+
+class _Trace:
+    """Stand-in for ``mujoco.MjData`` whose arrays hold one constant or traced source indices."""
+
+    def __init__(self, data, fields: tuple[str, ...], fill: float | None):
+        offset = 0
+        for name in _DATA_FIELDS:
+            shape = getattr(data, name).shape
+            if name in fields:
+                size = int(np.prod(shape))
+                values = ((np.arange(size) + offset + 1) * _TRACE_SCALE if fill is None
+                          else np.full(size, fill))
+                offset += size
+            else:
+                values = np.full(int(np.prod(shape)), np.nan)
+            setattr(self, name, values.reshape(shape))
+
+
+class MaMuJoCoEnv(TeamEnv):
+    """One MaMuJoCo layout as a TeamEnv (see the module docstring for shapes)."""
+
+    def __init__(self, layout: Layout, agent_obsk: int = 1, agent_id: bool = True, obs_norm: bool = False,
+                 episode_steps: int = DEFAULT_EPISODE_STEPS):
+        self.layout = layout
+        self.ma_env = make_parallel_env(layout, agent_obsk, render_mode="rgb_array")
+        self._inner = self.ma_env.single_agent_env.unwrapped  # stepped directly: no wrapper overhead
+        self._data = self._inner.data
+        self.agents = list(self.ma_env.possible_agents)
+        n = len(self.agents)
+        parts = self.ma_env.agent_action_partitions
+        self.joint_groups: list[tuple[str, ...]] = [tuple(j.label for j in part) for part in parts]
+        """Per agent, the Gymnasium-Robotics labels of the joints it drives (= its action entries)."""
+
+        # actions: [N, A] in [-1, 1] -> the global control vector [U] in each actuator's range
+        act_sizes = [len(p) for p in parts]
+        a_max = max(act_sizes)
+        space = self.ma_env.single_agent_env.action_space
+        n_ctrl = space.shape[0]
+        self._act_agent = np.zeros(n_ctrl, dtype=np.intp)
+        self._act_slot = np.zeros(n_ctrl, dtype=np.intp)
+        for i, part in enumerate(parts):
+            for j, joint in enumerate(part):
+                self._act_agent[joint.act_ids], self._act_slot[joint.act_ids] = i, j
+        self._act_low = space.low.astype(np.float64)
+        self._act_half = (space.high.astype(np.float64) - self._act_low) / 2.0
+        self._act_valid = np.arange(a_max)[None, :] < np.asarray(act_sizes)[:, None]  # [N, A] bool
+
+        # observations: traced index of every entry into the flat source vector
+        self._obs_fields = self._used_fields()
+        probe = _Trace(self._data, self._obs_fields, None)
+        traced = [self._build_obs(i, probe) for i in range(n)]
+        upper = [self._build_obs(i, _Trace(self._data, self._obs_fields, _PROBE_BIG)) for i in range(n)]
+        lower = [self._build_obs(i, _Trace(self._data, self._obs_fields, -_PROBE_BIG)) for i in range(n)]
+        obs_sizes = [len(t) for t in traced]
+        source_size = sum(getattr(self._data, f).size for f in self._obs_fields)
+        zero_slot, one_slot = source_size, source_size + 1  # two constants appended to the source vector
+        d_obs = max(obs_sizes) + (n if agent_id else 0)
+        index = np.full((n, d_obs), zero_slot, dtype=np.intp)
+        low = np.full((n, d_obs), -np.inf)
+        high = np.full((n, d_obs), np.inf)
+        for i, (t, up, lo) in enumerate(zip(traced, upper, lower)):
+            src = np.rint(t / _TRACE_SCALE) - 1
+            if not (np.all(np.abs(src - (t / _TRACE_SCALE - 1)) == 0) and np.all((src >= 0) & (src < source_size))):
+                raise RuntimeError(f"{layout.env_id}: cannot trace the observation of agent {i}")
+            index[i, : len(t)] = src.astype(np.intp)
+            high[i, : len(t)] = np.where(up >= _PROBE_BIG, np.inf, up)
+            low[i, : len(t)] = np.where(lo <= -_PROBE_BIG, -np.inf, lo)
+            if agent_id:
+                index[i, d_obs - n + i] = one_slot
+        self._obs_index = index
+        self._clip = (low, high) if np.isfinite(low).any() or np.isfinite(high).any() else None
+        self._tail = np.array([0.0, 1.0])
+
+        # labels: each agent's own joints (qpos / qvel), padded with 0 to the largest agent
+        qpos_ids = np.full((n, a_max), self._data.qpos.size, dtype=np.intp)
+        qvel_ids = np.full((n, a_max), self._data.qvel.size, dtype=np.intp)
+        for i, part in enumerate(parts):
+            for j, joint in enumerate(part):
+                qpos_ids[i, j] = joint.qpos_ids % self._data.qpos.size
+                qvel_ids[i, j] = joint.qvel_ids % self._data.qvel.size
+        self._qpos_ids, self._qvel_ids = qpos_ids, qvel_ids
+        self._teammates = np.array([[k for k in range(n) if k != i] for i in range(n)], dtype=np.intp)
+
+        self.obs_norm = obs_norm
+        self.obs_norm_update = True
+        """Update the running statistics with every observation (set False to freeze them)."""
+        self._norm_mask = np.zeros((n, d_obs), dtype=bool)
+        for i, size in enumerate(obs_sizes):
+            self._norm_mask[i, :size] = True
+        self._norm_count = 0
+        self._norm_mean = np.zeros((n, d_obs))
+        self._norm_m2 = np.zeros((n, d_obs))
+
+        state_size = int(self.ma_env.single_agent_env.observation_space.shape[0])
+        self.spec = TeamSpec(
+            env_id=layout.env_id, n_agents=n, obs_kind="state", obs_shape=(d_obs,), obs_dtype="float32",
+            obs_valid_size=tuple(obs_sizes), act_kind="continuous", act_size=a_max,
+            act_valid_size=tuple(act_sizes), global_state_size=state_size,
+            labels={"joint_pos": (n, a_max), "joint_vel": (n, a_max), "root_pos": (3,), "root_vel": (3,),
+                    "teammates_joint_state": (n, n - 1, 2 * a_max)},
+            control_hz=1.0 / float(self._inner.dt), max_steps=int(episode_steps),
+            options={"env": layout.env_id, "agent_obsk": int(agent_obsk), "agent_id": bool(agent_id),
+                     "obs_norm": bool(obs_norm), "episode_steps": int(episode_steps)})
+        self._t = 0
+        self._done = True
+        self._started = False
+        self._self_check()
+
+    # construction helpers ----------------------------------------------------------------------
+    def _used_fields(self) -> tuple[str, ...]:
+        cats = {c for depth in self.ma_env.local_categories for c in depth} | set(self.ma_env.global_categories)
+        unknown = cats - set(_DATA_FIELDS)
+        if unknown:
+            raise UserError(f"{self.layout.env_id}: observation categories {sorted(unknown)} are not supported")
+        return tuple(f for f in _DATA_FIELDS if f in cats)
+
+    def _build_obs(self, agent: int, data) -> np.ndarray:
+        _, obsk = _import_mamujoco()
+        e = self.ma_env
+        return obsk.build_obs(data, e.k_dicts[agent], e.local_categories, e.mujoco_globals, e.global_categories)
+
+    def _self_check(self) -> None:
+        """The traced observations must equal Gymnasium-Robotics' own at a non-trivial state."""
+        import mujoco
+
+        # a state off the initial pose, with velocities beyond the clip ranges (the env's seeded
+        # random generator is left untouched; reset() must come before the first step anyway)
+        qpos = self._inner.init_qpos + np.linspace(-0.1, 0.1, self._data.qpos.size)
+        self._inner.set_state(qpos, np.linspace(-30.0, 30.0, self._data.qvel.size))
+        mujoco.mj_rnePostConstraint(self._inner.model, self._data)
+        fast = self._raw_obs()
+        for i, agent in enumerate(self.agents):
+            ref = self.ma_env._get_obs_agent(i)
+            if not np.array_equal(fast[i, : ref.size], ref):
+                raise RuntimeError(f"{self.layout.env_id}: traced observation of {agent} differs from "
+                                   f"Gymnasium-Robotics' build_obs")
+
+    # per-step work -------------------------------------------------------------------------------
+    def _raw_obs(self) -> np.ndarray:
+        """[N, D] float64: every agent's observation, padding and one-hot id, gathered in one index."""
+        d = self._data
+        source = np.concatenate([getattr(d, f).ravel() for f in self._obs_fields] + [self._tail])
+        obs = source[self._obs_index]
+        if self._clip is not None:
+            np.clip(obs, self._clip[0], self._clip[1], out=obs)
+        return obs
+
+    def _labels(self) -> dict[str, np.ndarray]:
+        d = self._data
+        qpos = np.append(d.qpos, 0.0)
+        qvel = np.append(d.qvel, 0.0)
+        joint_pos = qpos[self._qpos_ids].astype(np.float32)
+        joint_vel = qvel[self._qvel_ids].astype(np.float32)
+        joint_state = np.concatenate([joint_pos, joint_vel], axis=1)  # [N, 2J]
+        return {"joint_pos": joint_pos, "joint_vel": joint_vel,
+                "root_pos": d.qpos[:3].astype(np.float32), "root_vel": d.qvel[:3].astype(np.float32),
+                "teammates_joint_state": joint_state[self._teammates]}
+
+    def _obs(self) -> np.ndarray:
+        obs = self._raw_obs()
+        if self.obs_norm:
+            if self.obs_norm_update:
+                self._norm_count += 1
+                delta = obs - self._norm_mean
+                self._norm_mean += delta / self._norm_count
+                self._norm_m2 += delta * (obs - self._norm_mean)
+            var = self._norm_m2 / max(self._norm_count, 1)
+            normed = np.clip((obs - self._norm_mean) / np.sqrt(var + OBS_NORM_EPS), -OBS_NORM_CLIP, OBS_NORM_CLIP)
+            obs = np.where(self._norm_mask, normed, obs)
+        return obs.astype(np.float32)
+
+    # the contract ----------------------------------------------------------------------------------
+    def reset(self, seed: int | None = None) -> TeamStep:
+        state, info = self._inner.reset(seed=seed)
+        self._t, self._done, self._started = 0, False, True
+        return TeamStep(obs=self._obs(), global_state=state.astype(np.float32), labels=self._labels(),
+                        reward=0.0, terminated=False, truncated=False, info=info)
+
+    def step(self, actions: np.ndarray) -> TeamStep:
+        """actions: [N, A] in [-1, 1]; entries past ``spec.act_valid_size[i]`` are ignored."""
+        if self._done:
+            raise UserError(f"{self.spec.env_id}: step() called "
+                            + ("after the episode ended; call reset() first" if self._started
+                               else "before reset()"))
+        a = np.asarray(actions)
+        if a.shape == self._act_valid.shape:
+            a = np.where(self._act_valid, a, 0.0)
+        a = self.check_actions(a)
+        control = self._act_low + (a.astype(np.float64)[self._act_agent, self._act_slot] + 1.0) * self._act_half
+        state, reward, terminated, _, info = self._inner.step(control)
+        self._t += 1
+        truncated = self._t >= self.spec.max_steps
+        self._done = bool(terminated) or truncated
+        return TeamStep(obs=self._obs(), global_state=state.astype(np.float32), labels=self._labels(),
+                        reward=float(reward), terminated=bool(terminated), truncated=truncated, info=info)
+
+    def render(self) -> np.ndarray:
+        """RGB frame [240, 320, 3] uint8 of the current state (headless with MUJOCO_GL=egl)."""
+        return np.ascontiguousarray(self._inner.render())
+
+    def close(self) -> None:
+        self.ma_env.close()
+
+    # action mapping (public so callers and tests can check it) ----------------------------------
+    def to_control(self, actions: np.ndarray) -> np.ndarray:
+        """[N, A] normalised actions in [-1, 1] -> [U] float64 control vector of the MuJoCo model."""
+        a = np.asarray(actions, dtype=np.float64)
+        return self._act_low + (a[self._act_agent, self._act_slot] + 1.0) * self._act_half
+
+    def from_control(self, control: np.ndarray) -> np.ndarray:
+        """[U] control vector -> [N, A] float32 normalised actions (padded entries 0)."""
+        out = np.zeros(self._act_valid.shape, dtype=np.float64)
+        out[self._act_agent, self._act_slot] = (np.asarray(control, dtype=np.float64) - self._act_low) \
+            / self._act_half - 1.0
+        return out.astype(np.float32)
+
+    # observation normalisation state -----------------------------------------------------------
+    def get_obs_norm_state(self) -> dict:
+        """JSON-able running statistics: {enabled, count, mean [N][D], var [N][D], clip, eps}."""
+        if not self.obs_norm:
+            return {"enabled": False}
+        var = self._norm_m2 / max(self._norm_count, 1)
+        return {"enabled": True, "count": int(self._norm_count), "mean": self._norm_mean.tolist(),
+                "var": var.tolist(), "clip": OBS_NORM_CLIP, "eps": OBS_NORM_EPS}
+
+    def set_obs_norm_state(self, state: dict) -> None:
+        """Restore what :meth:`get_obs_norm_state` returned (e.g. from a dataset or a policy)."""
+        what = f"{self.spec.env_id}: observation normalisation state"
+        if not isinstance(state, dict) or "enabled" not in state:
+            raise UserError(f"{what}: expected a dict with key 'enabled' (from get_obs_norm_state)")
+        if bool(state["enabled"]) != self.obs_norm:
+            raise UserError(f"{what}: 'enabled' is {state['enabled']} but this env has obs_norm={self.obs_norm}")
+        if not self.obs_norm:
+            return
+        shape = self._norm_mean.shape
+        try:
+            mean = np.asarray(state["mean"], dtype=np.float64)
+            var = np.asarray(state["var"], dtype=np.float64)
+            count = int(state["count"])
+        except (KeyError, TypeError, ValueError) as e:
+            raise UserError(f"{what}: expected fields count, mean, var ({e})") from None
+        for name, value in (("mean", mean), ("var", var)):
+            if value.shape != shape or not np.isfinite(value).all():
+                raise UserError(f"{what}: field '{name}' has shape {value.shape}, expected finite {list(shape)}")
+        if count < 0 or (var < 0).any():
+            raise UserError(f"{what}: 'count' and 'var' must be >= 0")
+        self._norm_count, self._norm_mean, self._norm_m2 = count, mean.copy(), var * max(count, 1)
+
+
+def make(cfg) -> MaMuJoCoEnv:
+    """Build ``cfg.env`` (an EnvConfig) as a MaMuJoCoEnv."""
+    layout = parse_id(cfg.env)
+    if cfg.obs != "kin":
+        raise UserError(f"--obs {cfg.obs}: image observations exist only for drones; "
+                        f"{cfg.env} has state observations (use --obs kin)")
+    if cfg.agent_obsk < 0:
+        raise UserError(f"--agent-obsk {cfg.agent_obsk}: expected an integer >= 0 (joint hops observed)")
+    if cfg.episode_steps < 0:
+        raise UserError(f"--episode-steps {cfg.episode_steps}: expected >= 1, or 0 for the default "
+                        f"({DEFAULT_EPISODE_STEPS})")
+    return MaMuJoCoEnv(layout, agent_obsk=cfg.agent_obsk, agent_id=cfg.agent_id, obs_norm=cfg.obs_norm,
+                       episode_steps=cfg.episode_steps or DEFAULT_EPISODE_STEPS)
+
+
+def bare_steps_per_s(cfg, steps: int, seed: int) -> float:
+    """Steps/s of a raw Gymnasium-Robotics ``parallel_env`` loop with random actions (resets included)."""
+    layout = parse_id(cfg.env)
+    env = make_parallel_env(layout, cfg.agent_obsk)
+    rng = np.random.default_rng(seed)
+    actions = {a: rng.uniform(env.action_space(a).low, env.action_space(a).high,
+                              size=(steps,) + env.action_space(a).shape) for a in env.possible_agents}
+    env.reset(seed=seed)
+    start = time.perf_counter()
+    for t in range(steps):
+        _, _, terminations, truncations, _ = env.step({a: actions[a][t] for a in env.possible_agents})
+        if any(terminations.values()) or any(truncations.values()):
+            env.reset()
+    elapsed = time.perf_counter() - start
+    env.close()
+    return steps / elapsed
