@@ -8,7 +8,7 @@ import warnings
 import numpy as np
 import pytest
 
-from ma2cl.collect.mamujoco.env import DEFAULT_EPISODE_STEPS, _partition, ids, make
+from ma2cl.collect.mamujoco.env import DEFAULT_EPISODE_STEPS, _partition, ids, make, quiet_model_compiler
 from ma2cl.collect.mamujoco.layouts import LAYOUTS
 from ma2cl.collect.registry import EnvConfig, make_env
 from ma2cl.core.errors import UserError
@@ -29,8 +29,9 @@ def reference_env(env_id: str, agent_obsk: int = 1):
         warnings.simplefilter("ignore")
         from gymnasium_robotics import mamujoco_v1
     layout = LAYOUTS[env_id]
-    return mamujoco_v1.parallel_env(layout.scenario, layout.name, agent_obsk=agent_obsk,
-                                    agent_factorization=_partition(layout))
+    with quiet_model_compiler():
+        return mamujoco_v1.parallel_env(layout.scenario, layout.name, agent_obsk=agent_obsk,
+                                        agent_factorization=_partition(layout))
 
 
 def raw_actions(ref, actions: np.ndarray) -> dict[str, np.ndarray]:

@@ -16,6 +16,7 @@ Per step (N agents, A = largest action size, D = common observation size):
 
 from __future__ import annotations
 
+import contextlib
 import os
 import tempfile
 import time
@@ -67,12 +68,12 @@ def _partition(layout: Layout):
     return {"partition": parts, "edges": edges, "globals": globals_}
 
 
-def _base_env(layout: Layout, render_mode: str | None):
-    """The single-agent Gymnasium MuJoCo env (wrapped by gymnasium.make) that the layout factorises.
+@contextlib.contextmanager
+def quiet_model_compiler():
+    """Drop MuJoCo's compiler warning about the stock HalfCheetah model's deprecated attribute.
 
-    MuJoCo's compiler warns that the stock HalfCheetah model uses a deprecated attribute (and writes
-    MUJOCO_LOG.TXT into the working directory); that one warning is dropped, others are re-raised
-    as Python warnings.
+    MuJoCo would print it and write MUJOCO_LOG.TXT into the working directory for every env built;
+    other MuJoCo warnings raised inside the block are re-raised as Python warnings.
     """
     import mujoco
 
@@ -80,15 +81,16 @@ def _base_env(layout: Layout, render_mode: str | None):
     messages: list[str] = []
     mujoco.set_mju_user_warning(messages.append)
     try:
-        return _make_base_env(layout, render_mode)
+        yield
     finally:
         mujoco.set_mju_user_warning(previous)
         for message in messages:
             if "settotalmass" not in message:
-                warnings.warn(f"MuJoCo: {message}", stacklevel=2)
+                warnings.warn(f"MuJoCo: {message}", stacklevel=3)
 
 
-def _make_base_env(layout: Layout, render_mode: str | None):
+def _base_env(layout: Layout, render_mode: str | None):
+    """The single-agent Gymnasium MuJoCo env (wrapped by gymnasium.make) that the layout factorises."""
     import gymnasium
 
     size = {"width": RENDER_WIDTH, "height": RENDER_HEIGHT}
@@ -101,8 +103,10 @@ def _make_base_env(layout: Layout, render_mode: str | None):
         with tempfile.TemporaryDirectory() as tmp:
             path = os.path.join(tmp, f"many_segment_swimmer_{n_agents * per_agent}.xml")
             many_segment_swimmer.gen_asset(n_segs=n_agents * per_agent, asset_path=path)
-            return gymnasium.make("Swimmer-v5", xml_file=path, render_mode=render_mode, **size)
-    return gymnasium.make(f"{layout.scenario}-v5", render_mode=render_mode, **size)
+            with quiet_model_compiler():
+                return gymnasium.make("Swimmer-v5", xml_file=path, render_mode=render_mode, **size)
+    with quiet_model_compiler():
+        return gymnasium.make(f"{layout.scenario}-v5", render_mode=render_mode, **size)
 
 
 def make_parallel_env(layout: Layout | str, agent_obsk: int = 1, render_mode: str | None = None):
