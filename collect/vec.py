@@ -43,11 +43,29 @@ class TeamBatch:
         return self.terminated | self.truncated
 
 
+class _DefaultSeeds:
+    """Picklable (worker processes receive it): seed of env k's j-th episode from ``base_seed``."""
+
+    def __init__(self, base_seed: int):
+        self.base_seed = base_seed
+
+    def __call__(self, k: int, j: int) -> int:
+        return int(np.random.SeedSequence([self.base_seed, k, j]).generate_state(1)[0] & 0x7FFFFFFF)
+
+
 def default_seed_fn(base_seed: int) -> Callable[[int, int], int]:
     """Seed of environment k's j-th episode: distinct for every (k, j), derived from ``base_seed``."""
-    def seed(k: int, j: int) -> int:
-        return int(np.random.SeedSequence([base_seed, k, j]).generate_state(1)[0] & 0x7FFFFFFF)
-    return seed
+    return _DefaultSeeds(base_seed)
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
 
 
 class _AutoReset:
@@ -90,7 +108,7 @@ def _worker(conn, cfg: EnvConfig, k: int, seed_fn, parent_pid: int) -> None:
         conn.send(("ok", env.env.spec))
         while True:
             if not conn.poll(1.0):
-                if os.getppid() != parent_pid:
+                if not _alive(parent_pid):  # (a forkserver child's getppid() is the server, not the parent)
                     return
                 continue
             cmd, arg = conn.recv()
