@@ -1,6 +1,7 @@
 # ma2cl: `make setup`, `make test`, `make demo`. Every target sets up first if needed.
 SHELL := /bin/bash
-PYTHON312 ?= $(shell command -v python3.12 2>/dev/null || ls -d $$HOME/.pyenv/versions/3.12*/bin/python 2>/dev/null | tail -n 1)
+# pyenv's 3.12 first (its `python3.12` shim fails when 3.12 is not the selected version), then PATH.
+PYTHON312 ?= $(shell ls -d $$HOME/.pyenv/versions/3.12*/bin/python 2>/dev/null | tail -n 1 || true)$(if $(wildcard $(HOME)/.pyenv/versions/3.12*),,$(shell command -v python3.12 2>/dev/null))
 VENV := .venv
 PY := $(VENV)/bin/python
 WHEELS ?= $(HOME)/.cache/ma2cl/wheels
