@@ -207,10 +207,10 @@ class Learner:
             groups.append({"params": encoder_params, "lr": cfg.lr * cfg.encoder_lr_scale})
         if aux_params:
             groups.append({"params": aux_params, "lr": cfg.lr})
-        self.optimizers = {"actor": torch.optim.Adam(groups, eps=cfg.adam_eps)}
+        self.optimizers = {"actor": torch.optim.Adam(groups, eps=cfg.adam_eps, foreach=True)}
         critic = self.policy.critic_parameters()
         if critic:
-            self.optimizers["critic"] = torch.optim.Adam([{"params": critic, "lr": cfg.critic_lr}], eps=cfg.adam_eps)
+            self.optimizers["critic"] = torch.optim.Adam([{"params": critic, "lr": cfg.critic_lr}], eps=cfg.adam_eps, foreach=True)
         self.actor_params = [p for g in groups for p in g["params"]]
         self.base_lrs = {name: [g["lr"] for g in opt.param_groups] for name, opt in self.optimizers.items()}
 
