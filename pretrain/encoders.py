@@ -209,16 +209,16 @@ def _check_config(cfg: EncoderConfig, spec: TeamSpec) -> None:
     if cfg.embed_dim < 1:
         raise UserError(f"encoder.embed_dim={cfg.embed_dim}: expected a positive size")
     if cfg.kind == "mlp" and image:
-        raise UserError(f"--encoder.kind mlp needs state observations but {spec.env_id} has images "
+        raise UserError(f"encoder kind 'mlp' needs state observations but {spec.env_id} has images "
                         f"{spec.obs_shape}; use cnn or mat")
     if cfg.kind == "cnn" and not image:
-        raise UserError(f"--encoder.kind cnn needs image observations but {spec.env_id} has state vectors "
+        raise UserError(f"encoder kind 'cnn' needs image observations but {spec.env_id} has state vectors "
                         f"{spec.obs_shape}; use mlp or mat")
     if cfg.kind == "mat":
         if cfg.base == "cnn" and not image:
-            raise UserError(f"--encoder.base cnn needs image observations ({spec.env_id} has state vectors)")
+            raise UserError(f"encoder base 'cnn' needs image observations ({spec.env_id} has state vectors)")
         if cfg.base == "mlp" and image:
-            raise UserError(f"--encoder.base mlp needs state observations ({spec.env_id} has images)")
+            raise UserError(f"encoder base 'mlp' needs state observations ({spec.env_id} has images)")
         if cfg.blocks < 1:
             raise UserError(f"encoder.blocks={cfg.blocks}: expected at least 1")
         if cfg.heads < 1 or cfg.embed_dim % cfg.heads:

@@ -61,3 +61,55 @@ def identifiable_batch(spec: TeamSpec, batch: int, k: int = 1, rng: np.random.Ge
     obs = sig[None, None] + team + drift + noise * rng.normal(size=(batch, k + 1, n, d)).astype(np.float32)
     actions = rng.uniform(-1, 1, size=(batch, k + 1, n, spec.act_size)).astype(np.float32)
     return {"obs": torch.from_numpy(obs), "actions": torch.from_numpy(actions)}
+
+
+def linear_team_episodes(spec: TeamSpec, n_episodes: int, length: int, noise: float = 0.1, seed: int = 0,
+                         signature: float = 1.0):
+    """Episodes (``ma2cl.datasets.format.Episode``) whose observations are a known linear map of labels.
+
+    ``spec`` must be a state spec with labels ``position`` and ``velocity`` [N, 3] (``drone_like_spec``).
+    Per agent: labels = a random walk (position) and its increments (velocity), each of unit variance;
+    obs_i = [position_i + noise*e, velocity_i + noise*e'] @ M + signature * s_i, with a fixed random
+    invertible M [6, 6] and a fixed agent signature s_i (so agents are identifiable when signature > 0).
+    ``teammates_rel_position`` [N, N-1, 3] = position_j - position_i of the others, in index order.
+    """
+    from ma2cl.datasets.format import Episode
+
+    n, d = spec.n_agents, spec.obs_shape[0]
+    if d != 6:
+        raise ValueError("linear_team_episodes needs obs_size 6 (position and velocity, mixed)")
+    fixed = np.random.default_rng(4321)
+    mix = fixed.normal(size=(6, 6)).astype(np.float32) / np.sqrt(6)
+    sig = fixed.normal(size=(n, 6)).astype(np.float32)
+    others = np.array([[j for j in range(n) if j != i] for i in range(n)])
+    out = []
+    for e in range(n_episodes):
+        ep_seed = seed * 100003 + e
+        rng = np.random.default_rng(ep_seed)
+        vel = rng.normal(size=(length + 1, n, 3)).astype(np.float32)
+        pos = np.cumsum(vel, axis=0) / np.sqrt(np.arange(1, length + 2))[:, None, None]
+        pos = pos.astype(np.float32)
+        clean = np.concatenate([pos, vel], axis=-1)                                     # [T+1, N, 6]
+        obs = (clean + noise * rng.normal(size=clean.shape).astype(np.float32)) @ mix + signature * sig
+        labels = {"position": pos[:length], "velocity": vel[:length]}
+        if "teammates_rel_position" in spec.labels:
+            labels["teammates_rel_position"] = (pos[:length, others] - pos[:length, :, None]).astype(np.float32)
+        if "constant" in spec.labels:
+            labels["constant"] = np.ones((length, *spec.labels["constant"]), np.float32)
+        actions = rng.uniform(-1, 1, size=(length, n, spec.act_size)).astype(np.float32)
+        trunc = np.zeros(length, bool)
+        trunc[-1] = True
+        out.append(Episode(obs=obs[:length].astype(np.float32), actions=actions,
+                           reward=rng.normal(size=length).astype(np.float32), terminated=np.zeros(length, bool),
+                           truncated=trunc, global_state=pos[:length].reshape(length, -1)[:, : spec.global_state_size],
+                           labels=labels, final_obs=obs[length].astype(np.float32), seed=ep_seed))
+    return out
+
+
+def drone_like_spec(n_agents: int = 4, act_size: int = 3, constant_label: bool = False) -> TeamSpec:
+    """A state spec (obs 6) with drone-style labels: position, velocity [N, 3], teammates_rel_position [N, N-1, 3]."""
+    labels = {"position": (n_agents, 3), "velocity": (n_agents, 3), "teammates_rel_position": (n_agents, n_agents - 1, 3)}
+    if constant_label:
+        labels["constant"] = (n_agents,)
+    return state_spec(n_agents=n_agents, obs_size=6, act_size=act_size, labels=labels, env_id="synthetic/drone_like",
+                      global_state_size=3 * n_agents)

@@ -66,9 +66,9 @@ def test_cnn_takes_uint8_on_the_0_255_scale():
 
 def test_bad_configs_and_inputs_are_named():
     state, image = state_spec(), image_spec()
-    with pytest.raises(UserError, match="cnn needs image"):
+    with pytest.raises(UserError, match="'cnn' needs image"):
         build_encoder(EncoderConfig(kind="cnn"), state)
-    with pytest.raises(UserError, match="mlp needs state"):
+    with pytest.raises(UserError, match="'mlp' needs state"):
         build_encoder(EncoderConfig(kind="mlp"), image)
     with pytest.raises(UserError, match="heads"):
         build_encoder(EncoderConfig(kind="mat", embed_dim=30, heads=4), state)

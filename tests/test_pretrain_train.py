@@ -1,0 +1,171 @@
+"""The pretraining job: CLI, checkpoints, retrieval on identifiable data, exact resume, DDP equivalence."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from ma2cl.core.cli import main
+from ma2cl.core.runs import read_metrics
+from ma2cl.datasets.synthetic import synthetic_episodes, synthetic_spec
+from ma2cl.datasets.writer import write_dataset
+from ma2cl.pretrain.encoders import load_encoder
+from ma2cl.pretrain.objectives import ObjectiveConfig
+from ma2cl.pretrain.synthetic import drone_like_spec, linear_team_episodes
+from ma2cl.pretrain.train import PretrainConfig, StepBatches, lr_factor, pretrain
+
+torch.set_num_threads(1)
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def team_data(tmp_path_factory):
+    """Agents identifiable by a fixed signature; 30 episodes x 40 steps, 4 agents, obs 6."""
+    path = tmp_path_factory.mktemp("data") / "team"
+    spec = drone_like_spec(n_agents=4)
+    write_dataset(path, spec, linear_team_episodes(spec, 30, 40, noise=0.1, seed=0))
+    return path
+
+
+def _cfg(data, out, **kw):
+    base = dict(data=data, out=out, steps=20, batch=32, log_every=5, val_every=10, val_batches=2,
+                checkpoint_every=10, keep_checkpoints=0, progress=False, tensorboard=False)
+    base.update(kw)
+    return PretrainConfig(**base)
+
+
+def test_cli_run_writes_metrics_and_a_loadable_encoder(team_data, tmp_path):
+    out = tmp_path / "run"
+    with pytest.raises(SystemExit) as e:
+        main(["pretrain", str(team_data), "--objective", "ma2cl", "--encoder", "mat", "--steps", "10",
+              "--batch", "16", "--out", str(out), "--log-every", "5", "--no-progress", "--no-tensorboard"])
+    assert e.value.code == 0
+    rows = read_metrics(out)
+    train = [r for r in rows if "loss" in r]
+    assert [r["step"] for r in train] == [5, 10]
+    for key in ("loss", "acc", "online_std", "target_std", "grad_norm", "samples_per_s", "lr"):
+        assert np.isfinite(train[-1][key]), key
+    assert any("val_loss" in r for r in rows)
+    cfg = json.loads((out / "config.json").read_text())
+    assert cfg["encoder"] == "mat" and cfg["loss"]["tau"] == 0.01
+    enc = load_encoder(out)
+    saved = load_file(str(out / "checkpoints" / "last" / "encoder.safetensors"))
+    assert set(saved) == set(enc.state_dict())
+    obj = load_file(str(out / "checkpoints" / "last" / "objective.safetensors"))
+    assert "similarity.W" in obj and not any(k.startswith("encoder.") for k in obj)
+
+
+def test_user_errors_exit_2(team_data, tmp_path, capsys):
+    with pytest.raises(SystemExit) as e:
+        main(["pretrain", str(team_data), "--encoder", "cnn", "--out", str(tmp_path / "r"), "--steps", "2"])
+    assert e.value.code == 2
+    assert "'cnn' needs image" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as e:
+        main(["pretrain", str(tmp_path / "missing"), "--out", str(tmp_path / "r2")])
+    assert e.value.code == 2
+
+
+def test_retrieval_accuracy_rises_from_chance_to_above_09(team_data, tmp_path):
+    torch.manual_seed(0)
+    summary = pretrain(_cfg(team_data, tmp_path / "run", steps=200, batch=64, log_every=10, lr=1e-3,
+                            val_every=0, checkpoint_every=0, embed_dim=32))
+    rows = [r for r in read_metrics(tmp_path / "run") if "acc" in r]
+    assert rows[0]["acc"] < 0.5                           # chance is 1/4
+    assert rows[-1]["acc"] > 0.9 and summary["val_acc"] > 0.9
+
+
+def test_step_batches_are_fixed_by_seed_and_step_and_sliced_per_process(team_data):
+    from ma2cl.datasets.reader import open_dataset
+
+    w = open_dataset(team_data).windows(k=1, split="train")
+    full = StepBatches(w, 8, seed=3, masked_agents=1, n_agents=4)
+    halves = [StepBatches(w, 8, seed=3, rank=r, world=2, masked_agents=1, n_agents=4) for r in (0, 1)]
+    a = full[5]
+    torch.testing.assert_close(a["obs"], full[5]["obs"])
+    assert not torch.equal(a["obs"], full[6]["obs"])
+    joined = {k: torch.cat([halves[0][5][k], halves[1][5][k]]) for k in a}
+    for k in a:
+        torch.testing.assert_close(joined[k], a[k])
+    assert (a["t"] >= 1).all()
+
+
+def test_lr_schedule_warms_up_then_decays_to_the_floor():
+    f = [lr_factor(s, 10, 100, 0.1) for s in range(100)]
+    assert f[0] == pytest.approx(0.1) and f[9] == pytest.approx(1.0)
+    assert all(b <= a + 1e-12 for a, b in zip(f[10:], f[11:]))
+    assert lr_factor(100, 10, 100, 0.1) == pytest.approx(0.1)
+
+
+@pytest.mark.parametrize("objective", ["ma2cl", "curl"])
+def test_resume_reproduces_an_uninterrupted_run(team_data, tmp_path, objective):
+    full = tmp_path / "full"
+    pretrain(_cfg(team_data, full, objective=objective, workers=0))
+    # Interrupt after step 10: a copy of the run whose newest checkpoint is step 10.
+    part = tmp_path / "part"
+    shutil.copytree(full, part, symlinks=True)
+    shutil.rmtree(part / "checkpoints" / "000000020")
+    (part / "checkpoints" / "last").unlink()
+    (part / "checkpoints" / "last").symlink_to("000000010")
+    pretrain(_cfg(team_data, part, objective=objective, resume=True, workers=1))      # workers do not matter
+    for name in ("encoder", "objective"):
+        a = load_file(str(full / "checkpoints" / "000000020" / f"{name}.safetensors"))
+        b = load_file(str(part / "checkpoints" / "000000020" / f"{name}.safetensors"))
+        for key in a:
+            assert torch.equal(a[key], b[key]), (name, key)
+    strip = lambda rows: [{k: v for k, v in r.items() if k != "samples_per_s"} for r in rows]
+    assert strip(read_metrics(full)) == strip(read_metrics(part))
+
+
+def test_resume_refuses_changed_options(team_data, tmp_path):
+    pretrain(_cfg(team_data, tmp_path / "r", steps=5, checkpoint_every=5))
+    from ma2cl.core.errors import UserError
+
+    with pytest.raises(UserError, match="lr"):
+        pretrain(_cfg(team_data, tmp_path / "r", steps=10, lr=1e-2, resume=True))
+    with pytest.raises(UserError, match="already holds a run"):
+        pretrain(_cfg(team_data, tmp_path / "r", steps=10))
+
+
+def _losses(run: Path) -> np.ndarray:
+    return np.array([r["loss"] for r in read_metrics(run) if "loss" in r])
+
+
+def test_two_process_ddp_matches_one_process(team_data, tmp_path):
+    """Same global batch: the per-step loss of 2 gloo processes equals 1 process within 1e-4 (relative)."""
+    args = ["pretrain", str(team_data), "--objective", "ma2cl", "--encoder", "mat", "--steps", "12",
+            "--batch", "32", "--log-every", "1", "--val-every", "0", "--checkpoint-every", "12",
+            "--no-progress", "--no-tensorboard"]
+    env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONPATH=str(ROOT.parent))
+    one = subprocess.run([sys.executable, "-m", "ma2cl.core.cli", *args, "--out", str(tmp_path / "one")],
+                         env=env, capture_output=True, text=True, timeout=300)
+    assert one.returncode == 0, one.stderr[-2000:]
+    torchrun = Path(sys.executable).parent / "torchrun"
+    two = subprocess.run([str(torchrun), "--standalone", "--nproc-per-node", "2", "-m", "ma2cl.core.cli", *args,
+                          "--out", str(tmp_path / "two")], env=env, capture_output=True, text=True, timeout=300)
+    assert two.returncode == 0, two.stderr[-2000:]
+    a, b = _losses(tmp_path / "one"), _losses(tmp_path / "two")
+    assert len(a) == len(b) == 12
+    np.testing.assert_allclose(b, a, rtol=1e-4, atol=1e-5)
+    assert a[0] != a[-1]                                   # it did train
+    ea = load_file(str(tmp_path / "one" / "checkpoints" / "last" / "encoder.safetensors"))
+    eb = load_file(str(tmp_path / "two" / "checkpoints" / "last" / "encoder.safetensors"))
+    for key in ea:
+        torch.testing.assert_close(eb[key], ea[key], rtol=1e-3, atol=1e-5)
+
+
+def test_datasets_synthetic_images_train_with_cnn(tmp_path):
+    spec = synthetic_spec(obs_kind="image", n_agents=2, hw=(48, 64), channels=4)
+    write_dataset(tmp_path / "img", spec, synthetic_episodes(spec, [12] * 10))
+    s = pretrain(_cfg(tmp_path / "img", tmp_path / "run", encoder="cnn", steps=3, batch=8, log_every=1,
+                      val_every=0, checkpoint_every=0, embed_dim=16, loss=ObjectiveConfig(projector_hidden=32)))
+    assert np.isfinite(s["loss"])
+    assert load_encoder(tmp_path / "run").cfg.kind == "cnn"
