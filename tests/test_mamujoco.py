@@ -41,7 +41,7 @@ def raw_actions(ref, actions: np.ndarray) -> dict[str, np.ndarray]:
         space = ref.action_space(agent)
         low, high = space.low.astype(np.float64), space.high.astype(np.float64)
         a = actions[i, : space.shape[0]].astype(np.float64)
-        out[agent] = low + (a + 1.0) * ((high - low) / 2.0)
+        out[agent] = (high + low) / 2.0 + a * ((high - low) / 2.0)
     return out
 
 

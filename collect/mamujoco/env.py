@@ -11,12 +11,14 @@ Per step (N agents, A = largest action size, D = common observation size):
 
     obs          [N, D] float32   [agent's own observation | zeros | one-hot id (N, if agent_id)]
     global_state [S] float32      the single-agent v5 observation (``parallel_env.state()``)
-    actions      [N, A] float32   in [-1, 1], mapped linearly onto each joint's control range
+    actions      [N, A] float32   in [-1, 1], mapped linearly onto each joint's control range:
+                                  control = (high + low) / 2 + a * (high - low) / 2
 """
 
 from __future__ import annotations
 
 import contextlib
+import math
 import os
 import tempfile
 import time
@@ -162,8 +164,9 @@ class MaMuJoCoEnv(TeamEnv):
         for i, part in enumerate(parts):
             for j, joint in enumerate(part):
                 self._act_agent[joint.act_ids], self._act_slot[joint.act_ids] = i, j
-        self._act_low = space.low.astype(np.float64)
-        self._act_half = (space.high.astype(np.float64) - self._act_low) / 2.0
+        self._act_flat = self._act_agent * a_max + self._act_slot  # index into the flattened [N, A]
+        low, high = space.low.astype(np.float64), space.high.astype(np.float64)
+        self._act_center, self._act_half = (high + low) / 2.0, (high - low) / 2.0  # control = center + a * half
         self._act_valid = np.arange(a_max)[None, :] < np.asarray(act_sizes)[:, None]  # [N, A] bool
 
         # observations: traced index of every entry into the flat source vector
@@ -192,14 +195,15 @@ class MaMuJoCoEnv(TeamEnv):
         self._clip = (low, high) if np.isfinite(low).any() or np.isfinite(high).any() else None
         self._tail = np.array([0.0, 1.0])
 
-        # labels: each agent's own joints (qpos / qvel), padded with 0 to the largest agent
-        qpos_ids = np.full((n, a_max), self._data.qpos.size, dtype=np.intp)
-        qvel_ids = np.full((n, a_max), self._data.qvel.size, dtype=np.intp)
+        # labels: one index into [qpos | qvel | 0] giving each agent's own joint positions then
+        # velocities [N, 2J], padded with 0 to the largest agent
+        nq, nv = self._data.qpos.size, self._data.qvel.size
+        self._joint_state_index = np.full((n, 2 * a_max), nq + nv, dtype=np.intp)
         for i, part in enumerate(parts):
             for j, joint in enumerate(part):
-                qpos_ids[i, j] = joint.qpos_ids % self._data.qpos.size
-                qvel_ids[i, j] = joint.qvel_ids % self._data.qvel.size
-        self._qpos_ids, self._qvel_ids = qpos_ids, qvel_ids
+                self._joint_state_index[i, j] = joint.qpos_ids % nq
+                self._joint_state_index[i, a_max + j] = nq + joint.qvel_ids % nv
+        self._root_index = np.array([0, 1, 2, nq, nq + 1, nq + 2], dtype=np.intp)
         self._teammates = np.array([[k for k in range(n) if k != i] for i in range(n)], dtype=np.intp)
 
         self.obs_norm = obs_norm
@@ -268,14 +272,30 @@ class MaMuJoCoEnv(TeamEnv):
 
     def _labels(self) -> dict[str, np.ndarray]:
         d = self._data
-        qpos = np.append(d.qpos, 0.0)
-        qvel = np.append(d.qvel, 0.0)
-        joint_pos = qpos[self._qpos_ids].astype(np.float32)
-        joint_vel = qvel[self._qvel_ids].astype(np.float32)
-        joint_state = np.concatenate([joint_pos, joint_vel], axis=1)  # [N, 2J]
-        return {"joint_pos": joint_pos, "joint_vel": joint_vel,
-                "root_pos": d.qpos[:3].astype(np.float32), "root_vel": d.qvel[:3].astype(np.float32),
+        source = np.concatenate([d.qpos, d.qvel, self._tail[:1]])
+        joint_state = source[self._joint_state_index].astype(np.float32)  # [N, 2J]: qpos | qvel
+        root = source[self._root_index].astype(np.float32)
+        j = self._act_valid.shape[1]
+        return {"joint_pos": joint_state[:, :j], "joint_vel": joint_state[:, j:],
+                "root_pos": root[:3], "root_vel": root[3:],
                 "teammates_joint_state": joint_state[self._teammates]}
+
+    def _control_from_checked(self, actions) -> np.ndarray:
+        """[N, A] normalised actions -> [U] control vector; padded entries are never read.
+
+        The same checks as ``TeamEnv.check_actions`` (shape, finite; then clipped to [-1, 1]) on
+        the entries that are used, without its per-step copies.
+        """
+        a = np.asarray(actions, dtype=np.float32)
+        if a.shape != self._act_valid.shape:
+            self.check_actions(a)  # raises the contract's shape error
+        used = a.take(self._act_flat).astype(np.float64)  # [U], in control order
+        if not math.isfinite(used.sum()):
+            self.check_actions(np.where(self._act_valid, a, 0.0))  # raises naming the agent and entry
+        np.maximum(used, -1.0, out=used)
+        np.minimum(used, 1.0, out=used)
+        np.multiply(used, self._act_half, out=used)
+        return np.add(used, self._act_center, out=used)
 
     def _obs(self) -> np.ndarray:
         obs = self._raw_obs()
@@ -303,11 +323,7 @@ class MaMuJoCoEnv(TeamEnv):
             raise UserError(f"{self.spec.env_id}: step() called "
                             + ("after the episode ended; call reset() first" if self._started
                                else "before reset()"))
-        a = np.asarray(actions)
-        if a.shape == self._act_valid.shape:
-            a = np.where(self._act_valid, a, 0.0)
-        a = self.check_actions(a)
-        control = self._act_low + (a.astype(np.float64)[self._act_agent, self._act_slot] + 1.0) * self._act_half
+        control = self._control_from_checked(actions)
         state, reward, terminated, _, info = self._inner.step(control)
         self._t += 1
         truncated = self._t >= self.spec.max_steps
@@ -326,13 +342,13 @@ class MaMuJoCoEnv(TeamEnv):
     def to_control(self, actions: np.ndarray) -> np.ndarray:
         """[N, A] normalised actions in [-1, 1] -> [U] float64 control vector of the MuJoCo model."""
         a = np.asarray(actions, dtype=np.float64)
-        return self._act_low + (a[self._act_agent, self._act_slot] + 1.0) * self._act_half
+        return self._act_center + a[self._act_agent, self._act_slot] * self._act_half
 
     def from_control(self, control: np.ndarray) -> np.ndarray:
         """[U] control vector -> [N, A] float32 normalised actions (padded entries 0)."""
         out = np.zeros(self._act_valid.shape, dtype=np.float64)
-        out[self._act_agent, self._act_slot] = (np.asarray(control, dtype=np.float64) - self._act_low) \
-            / self._act_half - 1.0
+        out[self._act_agent, self._act_slot] = (np.asarray(control, dtype=np.float64) - self._act_center) \
+            / self._act_half
         return out.astype(np.float32)
 
     # observation normalisation state -----------------------------------------------------------
