@@ -1,0 +1,227 @@
+"""MAQC: multi-quadcopter flocking and leader-following on PyBullet, behind the TeamEnv contract.
+
+    from ma2cl.collect.registry import EnvConfig, make_env
+    env = make_env(EnvConfig("drones/flock", obs="kin", act="pid", agents=4))
+    step = env.reset(seed=0)                 # step.obs: [4, 12] float32
+    step = env.step(np.zeros((4, 3)))        # pid actions: target offsets of 0.1 m * a
+
+Actions per agent, in [-1, 1] (values outside are clipped; NaN/inf or a wrong shape is an error):
+  rpm (4-d): motor j turns at hover_rpm * (1 + 0.05 a_j).
+  pid (3-d): target position = current position + 0.1 m * a, tracked by the cascaded PID.
+  vel (3-d): target velocity = 0.25 m/s * a (the original's speed limit, 3% of 30 km/h),
+             tracked by the same PID with the position error held at zero.
+Observations per agent:
+  kin: [12] float32 in [-1, 1]: position (x, y / 15 m, z / 5 m, z clipped to [0, 5] so in [0, 1]),
+       roll, pitch, yaw / pi, linear velocity / 3 m/s (all three axes), world-frame angular
+       velocity / 10 rad/s; each clipped to the range first.
+  rgb: [48, 64, 4] uint8 from the onboard camera: RGB plus depth (255 = 5 m or more) or alpha.
+Global state: [12 N] float32, the kin vectors of all drones in order.
+Labels (float32, world frame, SI units): position, velocity, attitude (rpy), angular_velocity
+[N, 3]; teammates_rel_position [N, N-1, 3]: row i holds x_j - x_i for j = 0..N-1 without i.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from ma2cl.collect.drones import tasks
+from ma2cl.collect.drones import vehicle as v
+from ma2cl.collect.drones.control import CascadedPID
+from ma2cl.collect.drones.sim import IMAGE_H, IMAGE_W, DroneWorld
+from ma2cl.collect.env import TeamEnv, TeamSpec, TeamStep
+from ma2cl.collect.registry import EnvConfig
+from ma2cl.core.config import to_dict
+from ma2cl.core.errors import UserError
+
+DEFAULT_EPISODE_SECONDS = 5.0
+RPM_ACTION_SCALE = 0.05
+PID_ACTION_SCALE = 0.1
+"""m per unit of a pid action."""
+SPEED_LIMIT = 0.03 * v.MAX_SPEED_KMH / 3.6
+"""m/s per unit of a vel action (0.25 m/s)."""
+OBS_SCALE = np.array([15.0, 15.0, 5.0, np.pi, np.pi, np.pi, 3.0, 3.0, 3.0, 10.0, 10.0, 10.0])
+OBS_LOW = -OBS_SCALE.copy()
+OBS_LOW[2] = 0.0
+OBS_SIZE = 12
+RANDOM_INIT_MIN_SEPARATION = 0.25
+"""m between any two drones' random start positions."""
+
+
+def ids() -> list[str]:
+    return [f"drones/{t}" for t in tasks.TASKS]
+
+
+def _choice(name: str, value, allowed) -> None:
+    if value not in allowed:
+        raise UserError(f"--{name.replace('_', '-')} {value!r}: expected one of {', '.join(map(str, allowed))}")
+
+
+def check_config(cfg: EnvConfig) -> str:
+    """Validate the drone options; return the task name."""
+    task = cfg.env.split("/", 1)[1] if cfg.env.startswith("drones/") else ""
+    if task not in tasks.TASKS:
+        raise UserError(f"unknown environment id '{cfg.env}': expected one of {', '.join(ids())}")
+    _choice("obs", cfg.obs, ("kin", "rgb"))
+    _choice("act", cfg.act, ("rpm", "pid", "vel"))
+    _choice("reward", cfg.reward, tasks.REWARDS)
+    _choice("rgb_fourth", cfg.rgb_fourth, ("depth", "alpha"))
+    if not isinstance(cfg.agents, int) or cfg.agents < 2:
+        raise UserError(f"--agents {cfg.agents}: expected an integer >= 2 (the tasks need a leader and a follower)")
+    if cfg.episode_steps < 0:
+        raise UserError(f"--episode-steps {cfg.episode_steps}: expected >= 0 (0 = 5 s at the control rate)")
+    if cfg.control_hz <= 0 or cfg.physics_hz <= 0 or cfg.physics_hz % cfg.control_hz:
+        raise UserError(f"--physics-hz {cfg.physics_hz} / --control-hz {cfg.control_hz}: expected positive "
+                        f"rates with physics_hz a multiple of control_hz (e.g. 240 / 48)")
+    if cfg.frame_every < 1:
+        raise UserError(f"--frame-every {cfg.frame_every}: expected >= 1")
+    return task
+
+
+OBS_INV_SCALE = 1.0 / OBS_SCALE
+
+
+def _kin(world: DroneWorld) -> np.ndarray:
+    """[N, 12] float32 normalised kinematic vectors (pos, rpy, vel, ang_vel) of all drones."""
+    raw = world.state[:, :OBS_SIZE]
+    return (np.minimum(np.maximum(raw, OBS_LOW), OBS_SCALE) * OBS_INV_SCALE).astype(np.float32)
+
+
+def _random_positions(rng: np.random.Generator, n: int) -> np.ndarray:
+    """[N, 3] start positions: xy uniform in a square around the origin, z in [0.1125, 1] m, any two
+    drones at least 0.25 m apart (rejection sampling, drone by drone)."""
+    half = max(1.0, 0.25 * np.sqrt(n))
+    out = np.empty((n, 3))
+    for i in range(n):
+        for _ in range(1000):
+            cand = np.array([rng.uniform(-half, half), rng.uniform(-half, half), rng.uniform(v.START_Z, 1.0)])
+            if i == 0 or np.min(np.linalg.norm(out[:i] - cand, axis=1)) >= RANDOM_INIT_MIN_SEPARATION:
+                break
+        out[i] = cand
+    return out
+
+
+class DroneTeamEnv(TeamEnv):
+    """N drones, one task, one PyBullet client. See the module docstring for spaces and labels."""
+
+    def __init__(self, cfg: EnvConfig):
+        self.task = check_config(cfg)
+        self.cfg = cfg
+        n = cfg.agents
+        self.n = n
+        self.max_steps = cfg.episode_steps or int(round(DEFAULT_EPISODE_SECONDS * cfg.control_hz))
+        self.world = DroneWorld(n, cfg.physics_hz, cfg.control_hz, cfg.ground_effect, cfg.drag, cfg.downwash)
+        self.pid = CascadedPID(n, 1.0 / cfg.control_hz)
+        act_size = 4 if cfg.act == "rpm" else 3
+        obs_shape = (OBS_SIZE,) if cfg.obs == "kin" else (IMAGE_H, IMAGE_W, 4)
+        options = to_dict(cfg)
+        options["episode_steps"] = self.max_steps
+        self.spec = TeamSpec(
+            env_id=cfg.env, n_agents=n, obs_kind="state" if cfg.obs == "kin" else "image",
+            obs_shape=obs_shape, obs_dtype="float32" if cfg.obs == "kin" else "uint8",
+            obs_valid_size=(int(np.prod(obs_shape)),) * n, act_kind="continuous", act_size=act_size,
+            act_valid_size=(act_size,) * n, global_state_size=OBS_SIZE * n,
+            labels={"position": (n, 3), "velocity": (n, 3), "attitude": (n, 3), "angular_velocity": (n, 3),
+                    "teammates_rel_position": (n, n - 1, 3)},
+            control_hz=float(cfg.control_hz), max_steps=self.max_steps, options=options)
+        self.teammates = np.array([[j for j in range(n) if j != i] for i in range(n)], dtype=np.int64)
+        self.images = np.zeros((n, IMAGE_H, IMAGE_W, 4), dtype=np.uint8) if cfg.obs == "rgb" else None
+        self.rng = np.random.default_rng(0)
+        self.t = 0
+
+    # contract ----------------------------------------------------------------------------------
+    def reset(self, seed: int | None = None) -> TeamStep:
+        """Start an episode. ``seed`` reseeds the start-position generator (used with random_init);
+        ``None`` continues it (it starts from seed 0, so runs are reproducible)."""
+        if seed is not None:
+            self.rng = np.random.default_rng(seed)
+        start = _random_positions(self.rng, self.n) if self.cfg.random_init else v.start_positions(self.n)
+        self.world.place(start)
+        self.pid.reset()
+        self.t = 0
+        return self._observe(0.0, np.zeros(self.n), truncated=False)
+
+    def step(self, actions: np.ndarray) -> TeamStep:
+        """actions: [N, 4] (rpm) or [N, 3] (pid, vel) in [-1, 1]."""
+        a = self.check_actions(actions).astype(np.float64)
+        self.world.step(self.action_to_rpm(a))
+        self.t += 1
+        r = tasks.individual_rewards(self.task, self.cfg.reward, self.world.pos)
+        return self._observe(float(r.sum()), r, truncated=self.t >= self.max_steps)
+
+    def render(self) -> np.ndarray:
+        """The chase view: [240, 320, 3] uint8."""
+        return self.world.chase_image()
+
+    def close(self) -> None:
+        self.world.close()
+
+    # internals -------------------------------------------------------------------------------
+    def action_to_rpm(self, a: np.ndarray) -> np.ndarray:
+        """Clipped actions [N, A] -> motor speeds [N, 4] (runs the PID for pid/vel)."""
+        w = self.world
+        if self.cfg.act == "rpm":
+            return v.HOVER_RPM * (1.0 + RPM_ACTION_SCALE * a)
+        if self.cfg.act == "pid":
+            return self.pid.rpm(w.pos, w.rot, w.rpy, w.vel, w.pos + PID_ACTION_SCALE * a)
+        return self.pid.rpm(w.pos, w.rot, w.rpy, w.vel, w.pos, target_vel=SPEED_LIMIT * a, target_yaw=w.rpy[:, 2])
+
+    def _observe(self, reward: float, agent_rewards: np.ndarray, truncated: bool) -> TeamStep:
+        w = self.world
+        kin = _kin(w)
+        if self.images is None:
+            obs = kin
+        else:
+            if self.t % self.cfg.frame_every == 0:
+                w.onboard_images(self.images, self.cfg.rgb_fourth)
+            obs = self.images.copy()
+        raw = w.state[:, :OBS_SIZE].astype(np.float32)  # one copy; the labels are views of it
+        labels = {
+            "position": raw[:, 0:3],
+            "velocity": raw[:, 6:9],
+            "attitude": raw[:, 3:6],
+            "angular_velocity": raw[:, 9:12],
+            "teammates_rel_position": (w.pos[self.teammates] - w.pos[:, None, :]).astype(np.float32),
+        }
+        return TeamStep(obs=obs, global_state=kin.reshape(-1), labels=labels, reward=reward,
+                        terminated=False, truncated=truncated, info={"agent_rewards": agent_rewards, "t": self.t})
+
+
+def make(cfg: EnvConfig) -> DroneTeamEnv:
+    return DroneTeamEnv(cfg)
+
+
+def bare_steps_per_s(cfg: EnvConfig, steps: int, seed: int = 0) -> float:
+    """Control steps per second of a bare PyBullet loop over the same world: per physics step the
+    same two force calls per drone (the hover wrench) and ``stepSimulation``; per control step the
+    drones' states read as PyBullet returns them; for rgb the same camera images at the same rate.
+    No controller, NumPy state, observations, labels or rewards. The loop is deterministic; ``seed``
+    is accepted for the common benchmark interface."""
+    import pybullet as p
+
+    from ma2cl.collect.drones.sim import BODY_TORQUE_FLAG
+
+    check_config(cfg)
+    world = DroneWorld(cfg.agents, cfg.physics_hz, cfg.control_hz, cfg.ground_effect, cfg.drag, cfg.downwash)
+    try:
+        world.place(v.start_positions(cfg.agents))
+        wrench = world.wrench(np.full((cfg.agents, 4), v.HOVER_RPM)).tolist()
+        images = np.zeros((cfg.agents, IMAGE_H, IMAGE_W, 4), dtype=np.uint8)
+        rgb, c, zero, bodies = cfg.obs == "rgb", world.cid, [0.0, 0.0, 0.0], world.ids
+        start = time.perf_counter()
+        for t in range(steps):
+            for _ in range(world.substeps):
+                for body, w in zip(bodies, wrench):
+                    p.applyExternalForce(body, -1, w[:3], zero, p.LINK_FRAME, physicsClientId=c)
+                    p.applyExternalTorque(body, -1, w[3:], BODY_TORQUE_FLAG, physicsClientId=c)
+                p.stepSimulation(physicsClientId=c)
+            for body in bodies:
+                p.getBasePositionAndOrientation(body, physicsClientId=c)
+                p.getBaseVelocity(body, physicsClientId=c)
+            if rgb and t % cfg.frame_every == 0:
+                world.read_state()
+                world.onboard_images(images, cfg.rgb_fourth)
+        return steps / (time.perf_counter() - start)
+    finally:
+        world.close()

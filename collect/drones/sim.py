@@ -1,0 +1,201 @@
+"""The PyBullet world of N quadcopters: bodies, propeller forces, optional aerodynamic effects,
+stepping, state read-out and cameras. No task logic lives here (see ``env.py``).
+
+Forces: every physics step each drone gets its total propeller thrust along body z at its centre
+of mass and the resulting body torque (per-propeller thrusts at the propeller positions plus the
+motors' yaw reaction torque), i.e. exactly the net wrench of four per-propeller forces, in two
+PyBullet calls instead of five. External forces are cleared by Bullet after every step.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pybullet as p
+import pybullet_data
+
+from ma2cl.collect.drones import vehicle as v
+from ma2cl.collect.drones.control import matrix_to_rpy, quat_to_matrix
+
+IMAGE_H, IMAGE_W = 48, 64
+CAMERA_FOV = 60.0
+CAMERA_FAR = 1000.0
+DEPTH_MAX = 5.0
+"""Depth channel: 255 * min(depth, DEPTH_MAX) / DEPTH_MAX, depth in metres along the view axis."""
+
+LANDMARKS = (("block.urdf", (1.0, 0.0)), ("cube_small.urdf", (0.0, 1.0)),
+             ("duck_vhacd.urdf", (-1.0, 0.0)), ("teddy_vhacd.urdf", (0.0, -1.0)))
+"""pybullet_data objects placed (fixed, resting on the ground) around the origin."""
+
+DRONE_COLOURS = ((0.9, 0.2, 0.2, 1), (0.2, 0.5, 0.9, 1), (0.2, 0.8, 0.3, 1), (0.95, 0.75, 0.1, 1),
+                 (0.7, 0.3, 0.8, 1), (0.1, 0.8, 0.8, 1), (0.95, 0.5, 0.1, 1), (0.5, 0.5, 0.5, 1))
+
+# The flag under which applyExternalTorque on a base takes the torque in the body frame (some
+# Bullet versions swapped the two frames); tests/test_drones_physics.py checks it.
+BODY_TORQUE_FLAG = p.LINK_FRAME
+
+# [4, 6]: body wrench (force x, y, z; torque x, y, z) of one newton of thrust along body z at each
+# propeller: force (0, 0, 1), torque (y_j, -x_j, 0).
+WRENCH_FROM_THRUST = np.zeros((4, 6))
+WRENCH_FROM_THRUST[:, 2] = 1.0
+WRENCH_FROM_THRUST[:, 3] = v.PROP_XY[:, 1]
+WRENCH_FROM_THRUST[:, 4] = -v.PROP_XY[:, 0]
+# [4, 6]: body wrench = rpm^2 @ this: thrust KF rpm^2 per propeller plus the yaw reaction torque.
+WRENCH_FROM_SQUARED_RPM = v.KF * WRENCH_FROM_THRUST
+WRENCH_FROM_SQUARED_RPM[:, 5] = v.KM * v.YAW_SIGN
+
+
+class DroneWorld:
+    """N cf2x drones over a ground plane with four landmarks, in its own DIRECT client."""
+
+    def __init__(self, n_drones: int, physics_hz: int = 240, control_hz: int = 48,
+                 ground_effect: bool = False, drag: bool = False, downwash: bool = False):
+        self.n = n_drones
+        self.physics_hz, self.control_hz = physics_hz, control_hz
+        self.substeps = physics_hz // control_hz
+        self.ground_effect, self.drag, self.downwash = ground_effect, drag, downwash
+        self.effects = ground_effect or drag or downwash
+        self.cid = p.connect(p.DIRECT)
+        c = self.cid
+        p.setPhysicsEngineParameter(deterministicOverlappingPairs=1, physicsClientId=c)
+        p.setGravity(0, 0, -v.G, physicsClientId=c)
+        p.setTimeStep(1.0 / physics_hz, physicsClientId=c)
+        p.setAdditionalSearchPath(pybullet_data.getDataPath(), physicsClientId=c)
+        self.plane = p.loadURDF("plane.urdf", physicsClientId=c)
+        self.landmarks = [self._load_landmark(f, xy) for f, xy in LANDMARKS]
+        urdf = v.urdf_path()
+        self.ids = []
+        for i, pos in enumerate(v.start_positions(n_drones)):
+            body = p.loadURDF(urdf, pos.tolist(), [0, 0, 0, 1], flags=p.URDF_USE_INERTIA_FROM_FILE,
+                              physicsClientId=c)
+            p.changeVisualShape(body, -1, rgbaColor=DRONE_COLOURS[i % len(DRONE_COLOURS)], physicsClientId=c)
+            self.ids.append(body)
+        self._zero = [0.0, 0.0, 0.0]
+        self._projection = p.computeProjectionMatrixFOV(CAMERA_FOV, IMAGE_W / IMAGE_H, v.ARM, CAMERA_FAR)
+        self.read_state()
+
+    def _load_landmark(self, filename: str, xy: tuple[float, float]) -> int:
+        c = self.cid
+        body = p.loadURDF(filename, [xy[0], xy[1], 0.0], useFixedBase=True, physicsClientId=c)
+        lowest = p.getAABB(body, -1, physicsClientId=c)[0][2]
+        p.resetBasePositionAndOrientation(body, [xy[0], xy[1], -lowest], [0, 0, 0, 1], physicsClientId=c)
+        return body
+
+    # state ---------------------------------------------------------------------------------
+    def place(self, pos: np.ndarray, quat: np.ndarray | None = None) -> None:
+        """Put drones at pos: [N, 3] (orientation quat: [N, 4], default level), at rest."""
+        c = self.cid
+        for i, body in enumerate(self.ids):
+            q = [0.0, 0.0, 0.0, 1.0] if quat is None else quat[i].tolist()
+            p.resetBasePositionAndOrientation(body, pos[i].tolist(), q, physicsClientId=c)
+            p.resetBaseVelocity(body, self._zero, self._zero, physicsClientId=c)
+        self.read_state()
+
+    def read_state(self) -> None:
+        """Refresh ``state`` [N, 25] = pos, rpy, vel, ang_vel (world frame), quat (x, y, z, w), rot
+        (body-to-world, row-major), and the views pos, rpy, vel, ang_vel [N, 3], quat [N, 4], rot [N, 3, 3]."""
+        c = self.cid
+        rows = []
+        for b in self.ids:
+            pos, quat = p.getBasePositionAndOrientation(b, physicsClientId=c)
+            vel, ang = p.getBaseVelocity(b, physicsClientId=c)
+            rows.append(pos + p.getEulerFromQuaternion(quat) + vel + ang + quat + p.getMatrixFromQuaternion(quat))
+        self.state = state = np.array(rows)
+        self.pos, self.rpy, self.vel, self.ang_vel = state[:, 0:3], state[:, 3:6], state[:, 6:9], state[:, 9:12]
+        self.quat = state[:, 12:16]
+        self.rot = state[:, 16:25].reshape(self.n, 3, 3)
+
+    # forces and stepping ----------------------------------------------------------------------
+    def wrench(self, rpm: np.ndarray) -> np.ndarray:
+        """[N, 6] body-frame force (3) and torque (3) on each drone, from rpm [N, 4] and the state."""
+        sq = rpm * rpm
+        out = sq @ WRENCH_FROM_SQUARED_RPM
+        if not self.effects:
+            return out
+        if self.ground_effect:
+            prop_z = self.pos[:, 2:3] + self.rot[:, 2, :2] @ v.PROP_XY.T  # [N, 4] propeller heights
+            h = np.maximum(prop_z, v.GND_EFF_H_CLIP)
+            level = (np.abs(self.rpy[:, 0]) < np.pi / 2) & (np.abs(self.rpy[:, 1]) < np.pi / 2)
+            boost = (v.KF * v.GND_EFF_COEFF) * sq * np.square(v.PROP_RADIUS / (4 * h)) * level[:, None]
+            out += boost @ WRENCH_FROM_THRUST  # extra thrust at each propeller, no extra yaw torque
+        if self.drag:
+            spin = (2 * np.pi / 60) * rpm.sum(axis=1, keepdims=True)
+            body_vel = np.einsum("nji,nj->ni", self.rot, self.vel)
+            out[:, :3] -= v.DRAG_COEFF * spin * body_vel
+        if self.downwash:
+            world = np.zeros((self.n, 3))
+            world[:, 2] = self._downwash()
+            out[:, :3] += np.einsum("nji,nj->ni", self.rot, world)
+        return out
+
+    def _downwash(self) -> np.ndarray:
+        """[N] vertical (world) force on each drone from the drones above it."""
+        dz = self.pos[None, :, 2] - self.pos[:, None, 2]  # [i, j]: height of j above i
+        dxy = np.linalg.norm(self.pos[None, :, :2] - self.pos[:, None, :2], axis=2)
+        above = (dz > 0) & (dxy < v.DOWNWASH_MAX_XY)
+        dz_safe = np.where(above, dz, 1.0)
+        alpha = v.DW_COEFF_1 * np.square(v.PROP_RADIUS / (4 * dz_safe))
+        beta = v.DW_COEFF_2 * dz_safe + v.DW_COEFF_3
+        beta = np.where(np.abs(beta) < 1e-6, 1e-6, beta)
+        return -(above * alpha * np.exp(-0.5 * np.square(dxy / beta))).sum(axis=1)
+
+    def step(self, rpm: np.ndarray) -> None:
+        """One control period: ``substeps`` physics steps at constant rpm [N, 4], then read state."""
+        c = self.cid
+        wrench = None
+        for _ in range(self.substeps):
+            if wrench is None or self.effects:
+                wrench = self.wrench(rpm).tolist()
+            for body, w in zip(self.ids, wrench):
+                p.applyExternalForce(body, -1, w[:3], self._zero, p.LINK_FRAME, physicsClientId=c)
+                p.applyExternalTorque(body, -1, w[3:], BODY_TORQUE_FLAG, physicsClientId=c)
+            p.stepSimulation(physicsClientId=c)
+            if self.effects:
+                self.read_state()
+        if not self.effects:
+            self.read_state()
+
+    # cameras -------------------------------------------------------------------------------------
+    def onboard_images(self, out: np.ndarray, fourth: str = "depth") -> None:
+        """Render each drone's camera into out: [N, 48, 64, 4] uint8 (RGB + depth or alpha).
+
+        Camera at the centre + (0, 0, L), looking along the body x axis, world up, FOV 60 degrees
+        (vertical), aspect 64/48, near L, far 1000 m; TinyRenderer, no shadows.
+        """
+        c = self.cid
+        eyes = self.pos + np.array([0.0, 0.0, v.ARM])
+        targets = self.pos + 1000.0 * self.rot[:, :, 0]
+        for i in range(self.n):
+            view = p.computeViewMatrix(eyes[i].tolist(), targets[i].tolist(), [0, 0, 1], physicsClientId=c)
+            _, _, rgba, depth, _ = p.getCameraImage(
+                IMAGE_W, IMAGE_H, view, self._projection, shadow=0, renderer=p.ER_TINY_RENDERER,
+                flags=p.ER_NO_SEGMENTATION_MASK, physicsClientId=c)
+            rgba = np.asarray(rgba, dtype=np.uint8).reshape(IMAGE_H, IMAGE_W, 4)
+            out[i, :, :, :3] = rgba[:, :, :3]
+            if fourth == "depth":
+                out[i, :, :, 3] = depth_to_uint8(np.asarray(depth, dtype=np.float64).reshape(IMAGE_H, IMAGE_W))
+            else:
+                out[i, :, :, 3] = rgba[:, :, 3]
+
+    def chase_image(self, height: int = 240, width: int = 320) -> np.ndarray:
+        """[H, W, 3] uint8: a view from behind and above the team, framing all drones."""
+        c = self.cid
+        centre = self.pos.mean(axis=0)
+        spread = float(np.linalg.norm(self.pos - centre, axis=1).max())
+        view = p.computeViewMatrixFromYawPitchRoll(centre.tolist(), 0.6 + 2.0 * spread, -60.0, -25.0, 0.0, 2,
+                                                   physicsClientId=c)
+        proj = p.computeProjectionMatrixFOV(60.0, width / height, 0.01, 100.0)
+        _, _, rgba, _, _ = p.getCameraImage(width, height, view, proj, shadow=0, renderer=p.ER_TINY_RENDERER,
+                                            flags=p.ER_NO_SEGMENTATION_MASK, physicsClientId=c)
+        return np.asarray(rgba, dtype=np.uint8).reshape(height, width, 4)[:, :, :3].copy()
+
+    def close(self) -> None:
+        if self.cid is not None and p.isConnected(self.cid):
+            p.disconnect(self.cid)
+        self.cid = None
+
+
+def depth_to_uint8(depth_buffer: np.ndarray) -> np.ndarray:
+    """Bullet's non-linear depth buffer [H, W] in [0, 1] -> metric depth scaled to uint8 (5 m = 255)."""
+    near, far = v.ARM, CAMERA_FAR
+    metric = far * near / (far - (far - near) * depth_buffer)
+    return np.rint(np.minimum(metric, DEPTH_MAX) * (255.0 / DEPTH_MAX)).astype(np.uint8)
