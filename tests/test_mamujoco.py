@@ -263,3 +263,17 @@ def test_spec_round_trips_and_rebuilds_the_env():
     rebuilt = make(EnvConfig(**spec.options))
     assert rebuilt.spec == env.spec
     assert spec.control_hz == pytest.approx(25.0)  # Swimmer: 0.01 s x 4 frames
+
+
+def test_worker_processes_build_and_auto_reset():
+    from ma2cl.collect.vec import VecTeamEnv
+
+    # ManySegmentSwimmer generates its model file: two workers building it at once must not collide
+    cfg = EnvConfig(env="mamujoco/ManySegmentSwimmer-10x2", episode_steps=3)
+    with VecTeamEnv(cfg, n_envs=2, seed=0, workers=True) as vec:
+        batch = vec.reset()
+        assert batch.obs.shape == (2, 10, 16) and batch.global_state.shape == (2, 44)
+        for t in range(3):
+            batch = vec.step(np.zeros((2, 10, 2), np.float32))
+        assert batch.truncated.all() and not batch.terminated.any()
+        assert (batch.episode_length == 3).all()
