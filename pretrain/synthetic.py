@@ -68,7 +68,8 @@ def linear_team_episodes(spec: TeamSpec, n_episodes: int, length: int, noise: fl
     """Episodes (``ma2cl.datasets.format.Episode``) whose observations are a known linear map of labels.
 
     ``spec`` must be a state spec with labels ``position`` and ``velocity`` [N, 3] (``drone_like_spec``).
-    Per agent: labels = a random walk (position) and its increments (velocity), each of unit variance;
+    Per agent: labels = a stationary AR(1) process (position) and independent white noise (velocity),
+    all components independent with unit variance;
     obs_i = [position_i + noise*e, velocity_i + noise*e'] @ M + signature * s_i, with a fixed random
     invertible M [6, 6] and a fixed agent signature s_i (so agents are identifiable when signature > 0).
     ``teammates_rel_position`` [N, N-1, 3] = position_j - position_i of the others, in index order.
@@ -87,8 +88,11 @@ def linear_team_episodes(spec: TeamSpec, n_episodes: int, length: int, noise: fl
         ep_seed = seed * 100003 + e
         rng = np.random.default_rng(ep_seed)
         vel = rng.normal(size=(length + 1, n, 3)).astype(np.float32)
-        pos = np.cumsum(vel, axis=0) / np.sqrt(np.arange(1, length + 2))[:, None, None]
-        pos = pos.astype(np.float32)
+        pos = np.empty((length + 1, n, 3), np.float32)                  # stationary AR(1), variance 1
+        pos[0] = rng.normal(size=(n, 3))
+        innov = rng.normal(size=(length + 1, n, 3)) * np.sqrt(1 - 0.9**2)
+        for t in range(1, length + 1):
+            pos[t] = 0.9 * pos[t - 1] + innov[t]
         clean = np.concatenate([pos, vel], axis=-1)                                     # [T+1, N, 6]
         obs = (clean + noise * rng.normal(size=clean.shape).astype(np.float32)) @ mix + signature * sig
         labels = {"position": pos[:length], "velocity": vel[:length]}

@@ -1,0 +1,342 @@
+"""``ma2cl probe ENCODER... --data DIR``: linear probes of frozen encoders against the dataset's labels.
+
+    ma2cl probe runs/ma2cl runs/major --data data/flock --baseline random --baseline raw --out reports/flock
+
+For every step and agent of the dataset, each encoder's frozen feature of that agent (``[E]``; for
+the MAT encoder it already mixes teammates) is regressed linearly onto targets from the labels:
+
+- category ``own``: labels shaped ``[N, ...]`` (one row per agent), e.g. drones' ``position``,
+  ``velocity``, ``attitude``, ``angular_velocity`` [N, 3], mamujoco's per-agent joint labels;
+  the target of agent i is row i;
+- category ``teammates``: labels named ``teammates*`` or shaped ``[N, N-1, X, ...]``, e.g.
+  ``teammates_rel_position`` [N, N-1, 3] (the others relative to agent i); row i again;
+- category ``global``: labels without a leading agent axis, and the dataset's ``global_state``
+  [S]; the same target for every agent of the step.
+
+Every component is one target (``position/0`` .. ``position/2``). Episodes are split 70/10/20 by the
+dataset's own split; features are standardised with train statistics; one ridge regression per
+target with the regularisation picked on val from a grid (closed form for all targets and all
+values at once, from one eigendecomposition of the train covariance); R^2 and MSE on test. Targets
+whose train standard deviation is below ``--min-std`` are skipped and listed as such.
+Baselines: ``random`` = the same architecture as the (first) encoder at random init; ``raw`` = the
+agent's observation itself (images: 4x4 average-pooled, flattened).
+
+Report (``--out REPORT``): ``REPORT/probe.json`` =
+``{"encoders": {name: {"targets": {t: {"r2", "mse", "alpha"}}, "categories": {cat: r2}, "mean": r2}},
+"skipped": [...], ...}``, ``REPORT/probe.md`` (a Markdown table) and ``REPORT/probe.png``
+(bars per category and encoder). ``mean`` is the mean over categories of the per-category mean R^2.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+import torch
+import tyro
+
+from ma2cl.core.errors import UserError
+
+CATEGORIES = ("own", "teammates", "global")
+DEFAULT_ALPHAS = tuple(float(a) for a in np.logspace(-6, 3, 10))
+
+
+@dataclass
+class ProbeConfig:
+    """Linear-probe frozen encoders against the dataset's labels."""
+
+    encoders: tyro.conf.Positional[tuple[Path, ...]] = ()
+    """Pretraining run directories (or checkpoint directories) whose encoders to probe."""
+    data: Path = Path("data")
+    """Dataset directory with labels (its train/val/test split is used)."""
+    baseline: tyro.conf.UseAppendAction[tuple[Literal["random", "raw"], ...]] = ()
+    """Baselines to add (repeatable): random = same architecture at random init; raw = the observation itself."""
+    out: Path | None = None
+    """Report directory (probe.json, probe.md, probe.png); none = print only."""
+    json: bool = False
+    """Print the JSON report to stdout (otherwise the Markdown table)."""
+    alphas: tuple[float, ...] = DEFAULT_ALPHAS
+    """Ridge regularisation grid (on the standardised-feature covariance scale); chosen per target on val."""
+    min_std: float = 1e-6
+    """Skip targets whose train standard deviation is below this."""
+    max_steps: int = 0
+    """Use at most this many steps per split (evenly spaced episodes are kept whole; 0 = all)."""
+    batch: int = 2048
+    """Steps per feature-extraction batch."""
+    seed: int = 0
+    """Seed of the random-init baseline."""
+    device: Literal["auto", "cpu", "cuda"] = "auto"
+    """Where encoders run: auto = cuda when available."""
+
+
+# ----------------------------------------------------------------------------- targets
+
+@dataclass
+class TargetSet:
+    """Which label components are targets, and in which category."""
+
+    names: list[str]
+    categories: list[str]
+    fields: list[tuple[str, str, int]]
+    """Per label field: (field, category, number of components per agent row)."""
+
+
+def label_category(name: str, shape: tuple[int, ...], n_agents: int) -> str:
+    """teammates: a name starting with 'teammates', or [N, N-1, X, ...] (3+ dims: a 2-D [N, N-1] label is
+    not taken as teammates, since [N, 3] vectors of 4 agents would look the same); own: [N, ...];
+    global: the rest."""
+    if name.startswith("teammates") or (len(shape) >= 3 and shape[0] == n_agents and shape[1] == n_agents - 1):
+        return "teammates"
+    if len(shape) >= 1 and shape[0] == n_agents:
+        return "own"
+    return "global"
+
+
+def target_set(spec) -> TargetSet:
+    names, cats, fields = [], [], []
+    n = spec.n_agents
+    items = [(f"labels/{k}", k, tuple(v)) for k, v in spec.labels.items()]
+    items.append(("global_state", "global_state", (spec.global_state_size,)))
+    for field, name, shape in items:
+        cat = "global" if field == "global_state" else label_category(name, shape, n)
+        per_row = shape[1:] if cat in ("own", "teammates") and len(shape) >= 1 and shape[0] == n else shape
+        size = int(np.prod(per_row)) if len(per_row) else 1
+        if size == 0:
+            continue
+        fields.append((field, cat, size))
+        names += [f"{name}/{j}" for j in range(size)]
+        cats += [cat] * size
+    return TargetSet(names, cats, fields)
+
+
+def rows_of_targets(ds, episodes: np.ndarray, targets: TargetSet) -> np.ndarray:
+    """Targets of those episodes: [T * N, n_targets] float64 (row = step t, agent i, agent fastest)."""
+    n = ds.spec.n_agents
+    parts = []
+    for field, cat, size in targets.fields:
+        a = ds.read(field, episodes).astype(np.float64)
+        t = a.shape[0]
+        if cat == "global" or a.ndim < 2 or a.shape[1] != n:
+            a = np.repeat(a.reshape(t, 1, size), n, axis=1)
+        parts.append(a.reshape(t * n, size))
+    return np.concatenate(parts, axis=1)
+
+
+# ----------------------------------------------------------------------------- features
+
+class RawFeatures:
+    """The observation itself: [B, N, D] -> [B, N, D]; images [B, N, H, W, C] -> 4x4 average-pooled, flattened."""
+
+    def __init__(self, spec):
+        self.image = spec.obs_kind == "image"
+
+    def __call__(self, obs: torch.Tensor) -> torch.Tensor:
+        if not self.image:
+            return obs.float()
+        b, n, h, w, c = obs.shape
+        x = obs.reshape(b * n, h, w, c).permute(0, 3, 1, 2).float() / 255.0
+        x = torch.nn.functional.avg_pool2d(x, 4, ceil_mode=True)
+        return x.reshape(b, n, -1)
+
+
+def extract(featurizers: dict, ds, episodes: np.ndarray, batch: int, device) -> dict[str, np.ndarray]:
+    """Features of every step and agent of ``episodes``: name -> [T * N, F] float32 (agent fastest)."""
+    out: dict[str, list[np.ndarray]] = {name: [] for name in featurizers}
+    lengths = ds.episode_length[episodes]
+    groups, cur, acc = [], [], 0
+    for e, length in zip(episodes, lengths):            # episodes grouped into about `batch` steps
+        cur.append(e)
+        acc += int(length)
+        if acc >= batch:
+            groups.append(cur)
+            cur, acc = [], 0
+    if cur:
+        groups.append(cur)
+    with torch.no_grad():
+        for g in groups:
+            obs = torch.from_numpy(ds.read("obs", np.asarray(g, np.int64)))
+            for name, f in featurizers.items():
+                parts = [f(obs[i:i + batch].to(device)) for i in range(0, len(obs), batch)]
+                z = torch.cat(parts).float().cpu().numpy()
+                out[name].append(z.reshape(-1, z.shape[-1]))
+    return {name: np.concatenate(v) for name, v in out.items()}
+
+
+# ----------------------------------------------------------------------------- ridge
+
+def ridge_probe(x_train: np.ndarray, y_train: np.ndarray, x_val: np.ndarray, y_val: np.ndarray,
+                x_test: np.ndarray, y_test: np.ndarray, alphas=DEFAULT_ALPHAS) -> dict[str, np.ndarray]:
+    """Ridge regression of every target column at once, regularisation chosen per target on val.
+
+    x_*: [M, F] features, y_*: [M, T] targets. Features are standardised and targets centred with
+    train statistics; for each alpha, W = (C + alpha I)^-1 X^T y / M with C = X^T X / M, computed
+    for all alphas and targets from one eigendecomposition of C. Returns r2 [T], mse [T] (test),
+    alpha [T] (chosen), val_mse [T].
+    """
+    x_train, x_val, x_test = (np.asarray(a, np.float64) for a in (x_train, x_val, x_test))
+    y_train, y_val, y_test = (np.asarray(a, np.float64) for a in (y_train, y_val, y_test))
+    mu, sd = x_train.mean(0), x_train.std(0)
+    sd = np.where(sd > 1e-12, sd, 1.0)
+    xs = [(a - mu) / sd for a in (x_train, x_val, x_test)]
+    ymu = y_train.mean(0)
+    m = xs[0].shape[0]
+    cov = xs[0].T @ xs[0] / m                                     # [F, F]
+    evals, evecs = np.linalg.eigh(cov)
+    evals = np.clip(evals, 0.0, None)
+    proj = evecs.T @ (xs[0].T @ (y_train - ymu) / m)              # [F, T]
+    val_v = xs[1] @ evecs                                          # [Mv, F]
+    alphas = np.asarray(alphas, np.float64)
+    best_mse = np.full(y_train.shape[1], np.inf)
+    best_alpha = np.zeros(y_train.shape[1])
+    for a in alphas:
+        coef_v = proj / (evals + a)[:, None]                      # weights in the eigenbasis [F, T]
+        mse = ((val_v @ coef_v + ymu - y_val) ** 2).mean(0)
+        better = mse < best_mse
+        best_mse = np.where(better, mse, best_mse)
+        best_alpha = np.where(better, a, best_alpha)
+    coef = evecs @ (proj / (evals[:, None] + best_alpha[None, :]))  # [F, T], alpha per target
+    pred = xs[2] @ coef + ymu
+    mse = ((pred - y_test) ** 2).mean(0)
+    var = y_test.var(0)
+    r2 = 1.0 - mse / np.where(var > 0, var, np.nan)
+    return {"r2": r2, "mse": mse, "alpha": best_alpha, "val_mse": best_mse}
+
+
+# ----------------------------------------------------------------------------- the job
+
+def _subsample(ds, episodes: np.ndarray, max_steps: int) -> np.ndarray:
+    if max_steps <= 0 or ds.episode_length[episodes].sum() <= max_steps:
+        return episodes
+    mean_len = float(ds.episode_length[episodes].mean())
+    keep = max(1, int(max_steps / mean_len))
+    return episodes[np.linspace(0, len(episodes) - 1, keep).round().astype(int)]
+
+
+def _names(paths: tuple[Path, ...]) -> list[str]:
+    names = []
+    for p in paths:
+        base = Path(p).resolve().name
+        if base.isdigit() or base == "last":
+            base = Path(p).resolve().parent.parent.name
+        name, i = base, 2
+        while name in names or name in ("random", "raw"):
+            name, i = f"{base}-{i}", i + 1
+        names.append(name)
+    return names
+
+
+def probe(cfg: ProbeConfig) -> dict:
+    """Run the probes of ``cfg``; write the report if ``--out``; return the report dict."""
+    from ma2cl.datasets.reader import open_dataset
+    from ma2cl.pretrain.encoders import check_encoder_fits, encoder_from_description, load_encoder
+
+    if not cfg.encoders and not cfg.baseline:
+        raise UserError("probe: give at least one encoder run directory or a --baseline (random, raw)")
+    if "random" in cfg.baseline and not cfg.encoders:
+        raise UserError("--baseline random needs an encoder run: it is that architecture at random init")
+    if not cfg.alphas or min(cfg.alphas) <= 0:
+        raise UserError(f"--alphas {cfg.alphas}: expected positive values")
+    if cfg.device == "cuda" and not torch.cuda.is_available():
+        raise UserError("--device cuda: no CUDA device is available")
+    device = torch.device("cuda" if cfg.device == "cuda" or (cfg.device == "auto" and torch.cuda.is_available())
+                          else "cpu")
+    ds = open_dataset(cfg.data)
+    spec = ds.spec
+
+    featurizers: dict = {}
+    for name, path in zip(_names(cfg.encoders), cfg.encoders):
+        enc = load_encoder(path)
+        check_encoder_fits(enc.describe(), spec, str(path))
+        featurizers[name] = enc.to(device).eval()
+    if "random" in cfg.baseline:
+        torch.manual_seed(cfg.seed)
+        first = next(iter(featurizers.values()))
+        featurizers["random"] = encoder_from_description(first.describe()).to(device).eval()
+    if "raw" in cfg.baseline:
+        featurizers["raw"] = RawFeatures(spec)
+
+    splits = {s: _subsample(ds, ds.split(s), cfg.max_steps) for s in ("train", "val", "test")}
+    for a, b in (("train", "val"), ("train", "test"), ("val", "test")):
+        shared = np.intersect1d(splits[a], splits[b])
+        if len(shared):
+            raise RuntimeError(f"splits {a} and {b} share episodes {shared[:5].tolist()}")
+    for s, eps in splits.items():
+        if len(eps) == 0:
+            raise UserError(f"{cfg.data}: the {s} split has no episodes (collect more episodes; the split "
+                            f"is 70/10/20 by episode)")
+    targets = target_set(spec)
+    ys = {s: rows_of_targets(ds, eps, targets) for s, eps in splits.items()}
+    train_sd = ys["train"].std(0)
+    keep = train_sd >= cfg.min_std
+    skipped = [n for n, k in zip(targets.names, keep) if not k]
+    if not keep.any():
+        raise UserError(f"{cfg.data}: every label target is (near) constant on the train split; nothing to probe")
+    kept_names = [n for n, k in zip(targets.names, keep) if k]
+    kept_cats = [c for c, k in zip(targets.categories, keep) if k]
+    feats = {s: extract(featurizers, ds, eps, cfg.batch, device) for s, eps in splits.items()}
+
+    report: dict = {"data": str(cfg.data), "env_id": spec.env_id, "encoders": {}, "skipped": skipped,
+                    "rows": {s: int(len(y)) for s, y in ys.items()},
+                    "episodes": {s: int(len(e)) for s, e in splits.items()}}
+    for name in featurizers:
+        res = ridge_probe(feats["train"][name], ys["train"][:, keep], feats["val"][name], ys["val"][:, keep],
+                          feats["test"][name], ys["test"][:, keep], cfg.alphas)
+        tgt = {n: {"r2": float(r), "mse": float(m), "alpha": float(a)}
+               for n, r, m, a in zip(kept_names, res["r2"], res["mse"], res["alpha"])}
+        cats = {}
+        for c in CATEGORIES:
+            vals = [tgt[n]["r2"] for n, cc in zip(kept_names, kept_cats) if cc == c and np.isfinite(tgt[n]["r2"])]
+            if vals:
+                cats[c] = float(np.mean(vals))
+        report["encoders"][name] = {"features": int(feats["train"][name].shape[1]), "targets": tgt,
+                                    "categories": cats, "mean": float(np.mean(list(cats.values())))}
+    if cfg.out is not None:
+        write_report(report, Path(cfg.out))
+    print(json.dumps(report, indent=2) if cfg.json else markdown_table(report))
+    return report
+
+
+def markdown_table(report: dict) -> str:
+    cats = [c for c in CATEGORIES if any(c in e["categories"] for e in report["encoders"].values())]
+    lines = ["| encoder | " + " | ".join(f"{c} R^2" for c in cats) + " | mean |",
+             "| --- |" + " --- |" * (len(cats) + 1)]
+    for name, e in report["encoders"].items():
+        cells = [f"{e['categories'][c]:.3f}" if c in e["categories"] else "-" for c in cats]
+        lines.append(f"| {name} | " + " | ".join(cells) + f" | {e['mean']:.3f} |")
+    if report["skipped"]:
+        lines.append("")
+        lines.append(f"Skipped (near-constant on train): {', '.join(report['skipped'])}")
+    return "\n".join(lines)
+
+
+def write_report(report: dict, out: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "probe.json").write_text(json.dumps(report, indent=2) + "\n")
+    (out / "probe.md").write_text(f"Linear probes on {report['data']} ({report['env_id']}), test R^2\n\n"
+                                  + markdown_table(report) + "\n")
+    names = list(report["encoders"])
+    cats = [c for c in CATEGORIES if any(c in e["categories"] for e in report["encoders"].values())] + ["mean"]
+    fig, ax = plt.subplots(figsize=(1.5 + 1.2 * len(cats) * max(1, len(names)) / 3, 3.5))
+    width = 0.8 / max(1, len(names))
+    for i, name in enumerate(names):
+        e = report["encoders"][name]
+        vals = [e["mean"] if c == "mean" else e["categories"].get(c, np.nan) for c in cats]
+        ax.bar(np.arange(len(cats)) + (i - (len(names) - 1) / 2) * width, vals, width, label=name)
+    ax.set_xticks(np.arange(len(cats)), cats)
+    ax.set_ylabel("test R^2")
+    ax.set_ylim(min(0.0, ax.get_ylim()[0]), 1.0)
+    ax.axhline(0, color="black", linewidth=0.5)
+    ax.legend(fontsize=8)
+    ax.set_title(f"Linear probes: {report['env_id']}")
+    fig.tight_layout()
+    fig.savefig(out / "probe.png", dpi=120)
+    plt.close(fig)
+
