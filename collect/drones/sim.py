@@ -68,6 +68,8 @@ class DroneWorld:
             body = p.loadURDF(urdf, pos.tolist(), [0, 0, 0, 1], flags=p.URDF_USE_INERTIA_FROM_FILE,
                               physicsClientId=c)
             p.changeVisualShape(body, -1, rgbaColor=DRONE_COLOURS[i % len(DRONE_COLOURS)], physicsClientId=c)
+            # no numerical damping (Bullet's default 0.04): air drag is the optional `drag` effect
+            p.changeDynamics(body, -1, linearDamping=0.0, angularDamping=0.0, physicsClientId=c)
             self.ids.append(body)
         self._zero = [0.0, 0.0, 0.0]
         self._projection = p.computeProjectionMatrixFOV(CAMERA_FOV, IMAGE_W / IMAGE_H, v.ARM, CAMERA_FAR)
@@ -81,13 +83,17 @@ class DroneWorld:
         return body
 
     # state ---------------------------------------------------------------------------------
-    def place(self, pos: np.ndarray, quat: np.ndarray | None = None) -> None:
-        """Put drones at pos: [N, 3] (orientation quat: [N, 4], default level), at rest."""
+    def place(self, pos: np.ndarray, quat: np.ndarray | None = None, vel: np.ndarray | None = None,
+              ang_vel: np.ndarray | None = None) -> None:
+        """Set the drones' state: pos [N, 3]; quat [N, 4] (x, y, z, w; default level); vel and
+        ang_vel [N, 3] in the world frame (default at rest)."""
         c = self.cid
         for i, body in enumerate(self.ids):
             q = [0.0, 0.0, 0.0, 1.0] if quat is None else quat[i].tolist()
+            lin = self._zero if vel is None else vel[i].tolist()
+            ang = self._zero if ang_vel is None else ang_vel[i].tolist()
             p.resetBasePositionAndOrientation(body, pos[i].tolist(), q, physicsClientId=c)
-            p.resetBaseVelocity(body, self._zero, self._zero, physicsClientId=c)
+            p.resetBaseVelocity(body, lin, ang, physicsClientId=c)
         self.read_state()
 
     def read_state(self) -> None:
