@@ -4,13 +4,15 @@
 
 Both loops step random actions (drawn before timing) on one core and reset when an episode ends;
 the adapter loop includes everything a TeamStep carries (padded obs with ids, global state, labels).
-Each number is the best of ``--repeats`` runs (the machine is shared). Prints a Markdown table.
+The machine is shared, so the loops are timed by this process's CPU time (``--wall`` for wall
+time), alternately, and each number is the best of ``--repeats`` runs. Prints a Markdown table.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import time
 
@@ -20,17 +22,18 @@ from ma2cl.collect.mamujoco.env import bare_steps_per_s, ids, make
 from ma2cl.collect.registry import EnvConfig
 
 
-def adapter_steps_per_s(cfg: EnvConfig, steps: int, seed: int) -> float:
+def adapter_steps_per_s(cfg: EnvConfig, steps: int, seed: int, cpu_time: bool = False) -> float:
+    clock = time.process_time if cpu_time else time.perf_counter
     env = make(cfg)
     spec = env.spec
     actions = np.random.default_rng(seed).uniform(-1, 1, size=(steps, spec.n_agents, spec.act_size)).astype(np.float32)
     env.reset(seed=seed)
-    start = time.perf_counter()
+    start = clock()
     for t in range(steps):
         step = env.step(actions[t])
         if step.terminated or step.truncated:
             env.reset()
-    elapsed = time.perf_counter() - start
+    elapsed = clock() - start
     env.close()
     return steps / elapsed
 
@@ -40,16 +43,20 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=3000, help="steps per timed run")
     parser.add_argument("--repeats", type=int, default=3, help="timed runs per loop; the best is reported")
     parser.add_argument("--ids", nargs="*", default=None, help="environment ids (default: all)")
+    parser.add_argument("--wall", action="store_true", help="time by wall clock instead of CPU time")
     parser.add_argument("--json", action="store_true", help="also print the rows as one JSON line")
     args = parser.parse_args()
     rows = []
     for env_id in args.ids or ids():
         cfg = EnvConfig(env=env_id)
-        raw = max(bare_steps_per_s(cfg, args.steps, seed=r) for r in range(args.repeats))
-        ours = max(adapter_steps_per_s(cfg, args.steps, seed=r) for r in range(args.repeats))
+        raw, ours = 0.0, 0.0
+        for r in range(args.repeats):  # alternate, so both loops see the same machine load
+            raw = max(raw, bare_steps_per_s(cfg, args.steps, seed=r, cpu_time=not args.wall))
+            ours = max(ours, adapter_steps_per_s(cfg, args.steps, seed=r, cpu_time=not args.wall))
         rows.append({"env": env_id, "raw_steps_per_s": raw, "adapter_steps_per_s": ours, "ratio": ours / raw})
-    print(f"machine: {platform.processor() or platform.machine()}, 1 core per loop, "
-          f"{args.steps} steps x best of {args.repeats}, agent_obsk=1, agent_id on, obs_norm off\n")
+    print(f"machine: {platform.machine()}, {os.cpu_count()} cores, 1 core per loop, "
+          f"{'wall' if args.wall else 'CPU'} time, {args.steps} steps x best of {args.repeats}, "
+          f"agent_obsk=1, agent_id on, obs_norm off\n")
     print("| env | raw parallel_env steps/s | adapter steps/s | adapter / raw |")
     print("| --- | ---: | ---: | ---: |")
     for r in rows:

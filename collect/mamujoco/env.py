@@ -399,19 +399,23 @@ def make(cfg) -> MaMuJoCoEnv:
                        episode_steps=cfg.episode_steps or DEFAULT_EPISODE_STEPS)
 
 
-def bare_steps_per_s(cfg, steps: int, seed: int) -> float:
-    """Steps/s of a raw Gymnasium-Robotics ``parallel_env`` loop with random actions (resets included)."""
+def bare_steps_per_s(cfg, steps: int, seed: int, cpu_time: bool = False) -> float:
+    """Steps/s of a raw Gymnasium-Robotics ``parallel_env`` loop with random actions (resets included).
+
+    ``cpu_time`` measures this process's CPU time instead of wall time (steadier on a shared machine).
+    """
+    clock = time.process_time if cpu_time else time.perf_counter
     layout = parse_id(cfg.env)
     env = make_parallel_env(layout, cfg.agent_obsk)
     rng = np.random.default_rng(seed)
     actions = {a: rng.uniform(env.action_space(a).low, env.action_space(a).high,
                               size=(steps,) + env.action_space(a).shape) for a in env.possible_agents}
     env.reset(seed=seed)
-    start = time.perf_counter()
+    start = clock()
     for t in range(steps):
         _, _, terminations, truncations, _ = env.step({a: actions[a][t] for a in env.possible_agents})
         if any(terminations.values()) or any(truncations.values()):
             env.reset()
-    elapsed = time.perf_counter() - start
+    elapsed = clock() - start
     env.close()
     return steps / elapsed
