@@ -1,0 +1,203 @@
+"""The drones TeamEnv: spaces, labels, rewards, determinism, bad input, and the PettingZoo wrapper."""
+
+import numpy as np
+import pybullet as p
+import pytest
+
+from ma2cl.collect.drones import tasks
+from ma2cl.collect.drones.env import ids
+from ma2cl.collect.registry import EnvConfig, make_env
+from ma2cl.core.errors import UserError
+
+
+def _env(**kw):
+    kw.setdefault("agents", 3)
+    kw.setdefault("episode_steps", 20)
+    return make_env(EnvConfig(kw.pop("env", "drones/flock"), **kw))
+
+
+def test_ids_and_spec():
+    assert ids() == ["drones/flock", "drones/leader_follower"]
+    env = _env(act="rpm", agents=4)
+    s = env.spec
+    assert (s.n_agents, s.obs_shape, s.obs_dtype, s.act_size, s.global_state_size) == (4, (12,), "float32", 4, 48)
+    assert s.labels["teammates_rel_position"] == (4, 3, 3) and s.labels["position"] == (4, 3)
+    assert s.max_steps == 20 and s.control_hz == 48.0 and s.options["act"] == "rpm"
+    assert _env(episode_steps=0).spec.max_steps == 240 and _env(act="pid").spec.act_size == 3
+    env.close()
+
+
+def test_kin_observation_is_normalised_and_clipped():
+    env = _env(agents=2)
+    env.reset(0)
+    quat = np.array([p.getQuaternionFromEuler([0.1, -0.2, 0.3]), [0, 0, 0, 1]])
+    env.world.place(np.array([[3.0, -1.5, 2.5], [20.0, -20.0, 9.0]]), quat=quat,
+                    vel=np.array([[1.5, -0.3, 0.6], [5.0, -5.0, -5.0]]), ang_vel=np.array([[2.0, 0, -1.0], [30, 0, 0]]))
+    step = env._observe(0.0, np.zeros(2), False)
+    np.testing.assert_allclose(step.obs[0], [0.2, -0.1, 0.5, 0.1 / np.pi, -0.2 / np.pi, 0.3 / np.pi,
+                                             0.5, -0.1, 0.2, 0.2, 0.0, -0.1], atol=1e-5)
+    np.testing.assert_allclose(step.obs[1], [1, -1, 1, 0, 0, 0, 1, -1, -1, 1, 0, 0], atol=1e-6)
+    assert step.obs.dtype == np.float32 and step.global_state.dtype == np.float32
+    np.testing.assert_array_equal(step.global_state, step.obs.reshape(-1))
+    np.testing.assert_allclose(step.labels["velocity"][0], [1.5, -0.3, 0.6], atol=1e-6)
+    np.testing.assert_allclose(step.labels["attitude"][0], [0.1, -0.2, 0.3], atol=1e-6)
+    np.testing.assert_allclose(step.labels["angular_velocity"][1], [30, 0, 0], atol=1e-5)
+    env.close()
+
+
+def test_observations_stay_in_bounds_under_random_actions():
+    env = _env(act="rpm", agents=2, episode_steps=60)
+    env.reset(1)
+    rng = np.random.default_rng(0)
+    for _ in range(60):
+        step = env.step(rng.uniform(-1, 1, (2, 4)))
+        assert step.obs.shape == (2, 12) and np.isfinite(step.obs).all()
+        assert step.obs.min() >= -1 and step.obs.max() <= 1 and (step.obs[:, 2] >= 0).all()
+    assert step.truncated and not step.terminated
+    env.close()
+
+
+def test_teammates_relative_positions_in_index_order():
+    env = _env(agents=3)
+    env.reset(0)
+    pos = np.array([[0.0, 0.0, 1.0], [1.0, 2.0, 1.5], [-1.0, 0.5, 0.5]])
+    env.world.place(pos)
+    rel = env._observe(0.0, np.zeros(3), False).labels["teammates_rel_position"]
+    expected = np.array([[pos[1] - pos[0], pos[2] - pos[0]],
+                         [pos[0] - pos[1], pos[2] - pos[1]],
+                         [pos[0] - pos[2], pos[1] - pos[2]]])
+    np.testing.assert_allclose(rel, expected, atol=1e-6)
+    env.close()
+
+
+POS = np.array([[0.5, -0.2, 0.7], [1.0, 0.3, 1.1], [0.2, -0.4, 0.2]])
+
+
+@pytest.mark.parametrize("task,variant,expected", [
+    # r_0 = -||p - x_0||^2 with p = (0, 0, 1): 0.25 + 0.04 + 0.09 = 0.38
+    ("flock", "paper", [-0.38, -(0.3 + 0.2) ** 2, -(-0.4 - 0.3) ** 2]),
+    ("flock", "original", [-0.38, -(1.1 - 0.7) ** 2, -(0.2 - 1.1) ** 2]),
+    # p = (0, 0, 0.5): 0.25 + 0.04 + 0.04 = 0.33; followers -(1/3) ||x_i - x_0||^2
+    ("leader_follower", "paper", [-0.33, -(0.25 + 0.25 + 0.16) / 3, -(0.09 + 0.04 + 0.25) / 3]),
+    ("leader_follower", "original", [-0.33, -(0.4 ** 2) / 3, -(0.5 ** 2) / 3]),
+])
+def test_reward_formulas(task, variant, expected):
+    np.testing.assert_allclose(tasks.individual_rewards(task, variant, POS), expected, rtol=1e-12)
+
+
+def test_team_reward_is_the_sum_of_individual_rewards_from_the_stepped_state():
+    env = _env(env="drones/leader_follower", reward="original", random_init=True)
+    env.reset(3)
+    step = env.step(np.zeros((3, 3)))
+    r = tasks.individual_rewards("leader_follower", "original", env.world.pos)
+    np.testing.assert_allclose(step.info["agent_rewards"], r)
+    assert step.reward == pytest.approx(r.sum())
+    env.close()
+
+
+def test_random_init_is_seeded_and_separated():
+    env = _env(agents=6, random_init=True)
+    a, b, c = env.reset(7).labels["position"], env.reset(7).labels["position"], env.reset(8).labels["position"]
+    np.testing.assert_array_equal(a, b)
+    assert not np.array_equal(a, c)
+    d = np.linalg.norm(a[:, None] - a[None], axis=2) + np.eye(6)
+    assert d.min() >= 0.25 and (a[:, 2] >= 0.1).all()
+    published = _env(agents=6).reset(7).labels["position"]
+    np.testing.assert_allclose(published[:, 2], 0.1125)
+    env.close()
+
+
+@pytest.mark.parametrize("act", ["rpm", "pid", "vel"])
+def test_same_seed_and_actions_give_bit_identical_observations(act):
+    cfg = dict(act=act, agents=3, random_init=True, episode_steps=30)
+    envs = [_env(**cfg), _env(**cfg)]
+    actions = np.random.default_rng(1).uniform(-1, 1, (30, 3, envs[0].spec.act_size))
+
+    def rollout(env, seed):
+        out = [env.reset(seed).obs]
+        out += [env.step(a).obs for a in actions]
+        return np.stack(out)
+
+    first = rollout(envs[0], 5)
+    assert np.array_equal(first, rollout(envs[1], 5))
+    assert np.array_equal(first, rollout(envs[0], 5))  # after a reset of a used env, too
+    assert not np.array_equal(first, rollout(envs[1], 6))
+    for e in envs:
+        e.close()
+
+
+def test_rgb_observations_shape_depth_and_yaw_sensitivity():
+    env = _env(obs="rgb", agents=2, episode_steps=3, frame_every=2)
+    step = env.reset(0)
+    assert env.spec.obs_shape == (48, 64, 4) and env.spec.obs_dtype == "uint8"
+    assert step.obs.shape == (2, 48, 64, 4) and step.obs.dtype == np.uint8
+    depth = step.obs[0, :, :, 3]
+    assert depth.min() < 100 and depth.max() == 255  # the ground is near, the horizon far
+    assert depth[-1].mean() < depth[0].mean()  # bottom rows see the ground close by
+    first = step.obs.copy()
+    start = env.world.pos.copy()
+    quat = np.array([p.getQuaternionFromEuler([0, 0, np.pi / 2])] * 2)
+    env.world.place(start, quat=quat)
+    step = env.step(np.zeros((2, 3)))  # t = 1: frame_every=2 keeps the old frame
+    np.testing.assert_array_equal(step.obs, first)
+    step = env.step(np.zeros((2, 3)))  # t = 2: refreshed, now looking along +y
+    assert np.abs(step.obs[0, :, :, :3].astype(int) - first[0, :, :, :3]).mean() > 5
+    alpha = _env(obs="rgb", agents=2, rgb_fourth="alpha").reset(0).obs
+    assert (alpha[..., 3] == 255).all()
+    env.close()
+
+
+def test_render_returns_the_chase_view():
+    env = _env(agents=2)
+    env.reset(0)
+    frame = env.render()
+    assert frame.shape == (240, 320, 3) and frame.dtype == np.uint8 and frame.std() > 5
+    env.close()
+
+
+@pytest.mark.parametrize("kw,match", [
+    (dict(agents=1), "--agents 1"),
+    (dict(obs="depth"), "--obs 'depth'"),
+    (dict(act="torque"), "--act 'torque'"),
+    (dict(reward="dense"), "--reward 'dense'"),
+    (dict(episode_steps=-1), "--episode-steps -1"),
+    (dict(physics_hz=240, control_hz=50), "--physics-hz 240"),
+    (dict(frame_every=0), "--frame-every 0"),
+    (dict(env="drones/hover"), "drones/hover"),
+])
+def test_bad_options_raise_user_errors(kw, match):
+    with pytest.raises(UserError, match=match):
+        _env(**kw)
+
+
+def test_bad_actions_raise_user_errors_and_out_of_range_actions_are_clipped():
+    env = _env(act="pid", agents=2)
+    env.reset(0)
+    with pytest.raises(UserError, match=r"shape \(2, 4\)"):
+        env.step(np.zeros((2, 4)))
+    bad = np.zeros((2, 3))
+    bad[1, 2] = np.nan
+    with pytest.raises(UserError, match="agent 1 entry 2"):
+        env.step(bad)
+    with pytest.raises(UserError, match="inf"):
+        env.step(np.full((2, 3), np.inf))
+    big, one = _env(act="rpm", agents=2), _env(act="rpm", agents=2)
+    big.reset(0), one.reset(0)
+    np.testing.assert_array_equal(big.step(np.full((2, 4), 7.0)).obs, one.step(np.ones((2, 4))).obs)
+    for e in (env, big, one):
+        e.close()
+
+
+def test_pettingzoo_parallel_api():
+    from pettingzoo.test import parallel_api_test
+
+    from ma2cl.collect.drones.pettingzoo_env import DronesParallelEnv
+
+    env = DronesParallelEnv(EnvConfig("drones/leader_follower", agents=3, episode_steps=15))
+    parallel_api_test(env, num_cycles=40)
+    obs, _ = env.reset(seed=0)
+    assert set(obs) == {"drone_0", "drone_1", "drone_2"} and env.state().shape == (36,)
+    _, rewards, _, trunc, _ = env.step({a: np.zeros(3, np.float32) for a in env.agents})
+    team = tasks.individual_rewards("leader_follower", "paper", env.team.world.pos)
+    np.testing.assert_allclose([rewards[f"drone_{i}"] for i in range(3)], team)
+    env.close()
