@@ -277,3 +277,12 @@ def test_worker_processes_build_and_auto_reset():
             batch = vec.step(np.zeros((2, 10, 2), np.float32))
         assert batch.truncated.all() and not batch.terminated.any()
         assert (batch.episode_length == 3).all()
+
+
+def test_bare_steps_per_s_runs_the_raw_loop_through_resets():
+    from ma2cl.collect.mamujoco.env import bare_steps_per_s
+
+    rate = bare_steps_per_s(EnvConfig(env="mamujoco/Hopper-3x1"), steps=200, seed=0)  # Hopper falls: resets
+    assert rate > 0 and np.isfinite(rate)
+    with pytest.raises(UserError, match="layout"):
+        bare_steps_per_s(EnvConfig(env="mamujoco/Hopper-2x1"), steps=10, seed=0)
