@@ -5,14 +5,18 @@ Formation (the task's intended behaviour; drone 0 leads):
                     along +x from drone i-1 (same y and z: good for both reward variants).
   leader_follower:  the leader flies to p; the followers keep slots on a horizontal ring of radius
                     ``spacing`` around the leader, at its height.
+Every goal is pushed away from teammates closer than 0.3 m (collision avoidance).
 Exploration, all scaled by ``noise`` (0 = the clean formation controller, deterministic):
   per episode  the leader's goal is p + noise * U(-1, 1) * (0.5, 0.5, 0.3) m and the spacing is
                drawn from [0.2, 0.4] m;
   per step     each drone's goal wanders by a random walk (AR(1), stationary std 0.15 m * noise)
-               and Gaussian noise of std ``noise`` is added to the action before clipping.
+               and Gaussian noise of std ``noise`` is added to the action before clipping
+               (rpm mode: to the PID target in units of 0.1 m, plus 0.2 * noise on each motor).
 Action modes: pid -> a = (goal - position) / 0.1 m; vel -> a = (goal - position) / (1 s * 0.25 m/s);
-rpm -> the policy runs its own cascaded PID toward (position + the clipped 0.1 m step) and
-expresses the motor speeds as rpm actions a = (rpm / hover_rpm - 1) / 0.05.
+rpm -> the policy runs its own cascaded PID toward (position + a step clipped to 5 cm in x and y,
+       10 cm in z) and
+expresses the motor speeds as rpm actions a = (rpm / hover_rpm - 1) / 0.05, desaturated so that
+the narrow +-5% range keeps the attitude torques and gives up collective thrust first.
 """
 
 from __future__ import annotations
@@ -26,9 +30,32 @@ from ma2cl.collect.drones.env import PID_ACTION_SCALE, RPM_ACTION_SCALE, SPEED_L
 from ma2cl.collect.env import TeamSpec, TeamStep
 from ma2cl.core.errors import UserError
 
+AVOID_RADIUS = 0.18
+"""m: goals are pushed away from teammates closer than this (below the smallest formation spacing,
+0.2 m; the drones' collision cylinders have radius 0.06 m)."""
+RPM_MOTOR_NOISE = 0.2
+"""In rpm mode the action noise acts on the PID target (in units of 0.1 m); the motors get this
+fraction of it on top (independent motor noise of the full size tips the drones over)."""
 WANDER_DECAY = 0.95
 WANDER_STD = 0.15
 """Stationary std (m) of the goal random walk at noise = 1."""
+
+
+def desaturate(a: np.ndarray) -> np.ndarray:
+    """a: [N, 4] rpm actions, possibly outside [-1, 1] -> inside, keeping the differences between
+    motors (the attitude torques) and giving up collective thrust first, as flight controllers do:
+    the differences are scaled down only if their span alone exceeds the range."""
+    mean = a.mean(axis=1, keepdims=True)
+    diff = a - mean
+    half_span = np.abs(diff).max(axis=1, keepdims=True)
+    diff *= np.minimum(1.0, 1.0 / np.maximum(half_span, 1e-12))
+    half_span = np.minimum(half_span, 1.0)
+    return np.clip(mean, -1.0 + half_span, 1.0 - half_span) + diff
+
+
+RPM_TARGET_STEP = np.array([0.05, 0.05, 0.1])
+"""In rpm mode the PID target is at most this far from the drone (m, x y z): the +-5% rpm range
+leaves little torque, and gentler tilt commands keep the attitude loop out of saturation."""
 
 
 class ScriptedPolicy:
@@ -68,7 +95,16 @@ class ScriptedPolicy:
             angle = 2 * np.pi * np.arange(self.n - 1) / (self.n - 1)
             ring = self.spacing * np.stack([np.cos(angle), np.sin(angle), np.zeros(self.n - 1)], axis=1)
             goal[1:] = pos[0] + ring
-        return goal
+        return goal + self.avoidance(pos)
+
+    @staticmethod
+    def avoidance(pos: np.ndarray) -> np.ndarray:
+        """[N, 3] goal offsets pushing each drone away from teammates within AVOID_RADIUS:
+        sum over them of the unit vector away times (AVOID_RADIUS - distance)."""
+        diff = pos[:, None, :] - pos[None, :, :]  # [i, j]: x_i - x_j
+        dist = np.sqrt((diff * diff).sum(axis=2)) + np.eye(pos.shape[0]) * 1e9
+        push = np.maximum(AVOID_RADIUS - dist, 0.0) / np.maximum(dist, 1e-6)
+        return (diff * push[:, :, None]).sum(axis=1)
 
     def act(self, step: TeamStep) -> np.ndarray:
         """Actions [N, A] float32 in [-1, 1] for the current step (reads step.labels)."""
@@ -77,16 +113,16 @@ class ScriptedPolicy:
         self.wander = WANDER_DECAY * self.wander + self.noise * shock
         error = self.goals(pos) + self.wander - pos
         if self.act_mode == "pid":
-            a = error / PID_ACTION_SCALE
+            a = error / PID_ACTION_SCALE + self.noise * self.rng.standard_normal((self.n, 3))
         elif self.act_mode == "vel":
-            a = error / SPEED_LIMIT
+            a = error / SPEED_LIMIT + self.noise * self.rng.standard_normal((self.n, 3))
         elif self.act_mode == "rpm":
             rpy = step.labels["attitude"].astype(np.float64)
-            target = pos + np.clip(error, -PID_ACTION_SCALE, PID_ACTION_SCALE)
-            rpm = self.pid.rpm(pos, rpy_to_matrix(rpy), rpy, step.labels["velocity"].astype(np.float64), target)
-            a = (rpm / v.HOVER_RPM - 1.0) / RPM_ACTION_SCALE
+            offset = np.clip(error / PID_ACTION_SCALE + self.noise * self.rng.standard_normal((self.n, 3)), -1, 1)
+            rpm = self.pid.rpm(pos, rpy_to_matrix(rpy), rpy, step.labels["velocity"].astype(np.float64),
+                               pos + RPM_TARGET_STEP * offset)
+            a = desaturate((rpm / v.HOVER_RPM - 1.0) / RPM_ACTION_SCALE)
+            a += (RPM_MOTOR_NOISE * self.noise) * self.rng.standard_normal((self.n, 4))
         else:
             raise UserError(f"ScriptedPolicy: act mode {self.act_mode!r}: expected pid, vel or rpm")
-        if self.noise > 0:
-            a = a + self.noise * self.rng.standard_normal(a.shape)
         return np.clip(a, -1.0, 1.0).astype(np.float32)
