@@ -147,8 +147,11 @@ class CNNBase(nn.Module):
         self.fc = nn.Sequential(nn.Linear(64 * oh * ow, out), nn.ReLU())
 
     def forward(self, x: Tensor) -> Tensor:
-        x = x.permute(0, 3, 1, 2).float() / 255.0              # [M, C, H, W] in [0, 1]
-        return self.fc(self.convs(x))
+        x = x.permute(0, 3, 1, 2).float()                      # [M, C, H, W] on the 0..255 scale
+        first = self.convs[0]
+        # conv(x / 255) = conv_{W / 255}(x): scale the 32x4x8x8 kernel, not the whole batch of images
+        h = F.conv2d(x, first.weight / 255.0, first.bias, stride=first.stride)
+        return self.fc(self.convs[1:](h))
 
 
 def _conv_out(size: int, kernel: int, stride: int) -> int:

@@ -265,26 +265,32 @@ class MA2CL(Objective):
         return noise.argsort(dim=1)[:, : self.cfg.masked_agents]
 
     def masked_inputs(self, obs_t: Tensor, obs_prev: Tensor, act_t: Tensor, act_prev: Tensor,
-                      mask: Tensor) -> tuple[Tensor, Tensor]:
-        """Replace the masked agents (mask [B, N] bool) of obs_t [B, N, ...] and act_t [B, N, A]."""
+                      idx: Tensor) -> tuple[Tensor, Tensor]:
+        """obs_t/obs_prev [B, N, ...], act_t/act_prev [B, N, A], idx [B, N_m] masked agents -> masked (obs, act).
+
+        Only the masked rows are built (replacement [B, N_m, ...]) and written into a copy of the
+        step: one vectorised index_put, no per-row loop; images stay uint8 unless noise is added.
+        """
         strategy, std = self.cfg.mask_strategy, self.cfg.mask_noise_std
-        image = self.spec.obs_kind == "image"
-        scale = 255.0 * std if image else std
+        scale = 255.0 * std if self.spec.obs_kind == "image" else std
+        rows = torch.arange(obs_t.shape[0], device=obs_t.device)[:, None]
         if strategy == "previous":
-            o_rep, a_rep = obs_prev, act_prev
+            o_rep, a_rep = obs_prev[rows, idx], act_prev[rows, idx]
         elif strategy == "previous_noise":
-            o_rep = obs_prev.float() + scale * torch.randn(obs_prev.shape, device=obs_prev.device)
-            a_rep = act_prev
+            o_rep = obs_prev[rows, idx].float()
+            o_rep = o_rep + scale * torch.randn_like(o_rep)
+            a_rep = act_prev[rows, idx]
         elif strategy == "noise":
-            o_rep = scale * torch.randn(obs_t.shape, device=obs_t.device)
-            a_rep = std * torch.randn(act_t.shape, device=act_t.device)
+            shape = (*idx.shape, *obs_t.shape[2:])
+            o_rep = scale * torch.randn(shape, device=obs_t.device)
+            a_rep = std * torch.randn((*idx.shape, act_t.shape[-1]), device=act_t.device)
         else:  # zero
-            o_rep, a_rep = torch.zeros_like(obs_t), torch.zeros_like(act_t)
-        if o_rep.dtype != obs_t.dtype:
-            obs_t = obs_t.float()
-        m_obs = mask.view(*mask.shape, *([1] * (obs_t.dim() - 2)))
-        o_in = torch.where(m_obs, o_rep, obs_t)
-        a_in = torch.where(mask[..., None], a_rep, act_t)
+            o_rep = torch.zeros((*idx.shape, *obs_t.shape[2:]), dtype=obs_t.dtype, device=obs_t.device)
+            a_rep = torch.zeros((*idx.shape, act_t.shape[-1]), dtype=act_t.dtype, device=act_t.device)
+        o_in = obs_t.float() if o_rep.dtype != obs_t.dtype else obs_t.clone()
+        a_in = act_t.clone()
+        o_in[rows, idx] = o_rep.to(o_in.dtype)
+        a_in[rows, idx] = a_rep.to(a_in.dtype)
         return o_in, a_in
 
     def loss(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict[str, float]]:
@@ -298,8 +304,7 @@ class MA2CL(Objective):
         idx = batch.get("mask_index")
         if idx is None:
             idx = self.sample_mask(b, obs.device)
-        mask = torch.zeros(b, n, dtype=torch.bool, device=obs.device).scatter_(1, idx, True)
-        o_in, a_in = self.masked_inputs(obs_t, obs_prev, act_t, act_prev, mask)
+        o_in, a_in = self.masked_inputs(obs_t, obs_prev, act_t, act_prev, idx)
 
         z_hat = self.projector(self.encoder(o_in))                        # [B, N, E]
         tokens = torch.cat([z_hat, a_in.to(z_hat.dtype)], dim=-1) if self.act_width else z_hat

@@ -219,6 +219,25 @@ def _check(cfg: PretrainConfig) -> None:
         raise UserError(f"--lr {cfg.lr}: expected a positive learning rate")
 
 
+def train_step(model, objective, opt, sched, params, batch: dict[str, torch.Tensor], grad_clip: float,
+               autocast) -> dict[str, torch.Tensor]:
+    """One update: loss, backward, clip, AdamW, schedule, EMA of the targets. Returns the metrics (tensors)."""
+    with autocast:
+        loss, metrics = model(batch)
+    opt.zero_grad(set_to_none=True)
+    loss.backward()
+    grad_norm = torch.nn.utils.clip_grad_norm_(params, grad_clip if grad_clip > 0 else math.inf, foreach=True)
+    opt.step()
+    if sched is not None:
+        sched.step()
+    objective.ema_update()
+    return dict(metrics, grad_norm=grad_norm)
+
+
+def make_optimizer(params, cfg: "PretrainConfig") -> torch.optim.AdamW:
+    return torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay, eps=cfg.adam_eps, foreach=True)
+
+
 def _to_device(batch: dict[str, torch.Tensor], device: torch.device) -> dict[str, torch.Tensor]:
     return {k: v.to(device, non_blocking=True) for k, v in batch.items()}
 
@@ -263,7 +282,7 @@ def pretrain(cfg: PretrainConfig) -> dict:
             print(f"pretrain: {cfg.data}: the val split has no windows; validation is skipped", file=sys.stderr)
 
     params = [p for p in objective.parameters() if p.requires_grad]
-    opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay, eps=cfg.adam_eps)
+    opt = make_optimizer(params, cfg)
     sched = torch.optim.lr_scheduler.LambdaLR(
         opt, lambda s: lr_factor(s, min(cfg.warmup, cfg.steps // 5), cfg.steps, cfg.final_lr_ratio))
 
@@ -306,17 +325,8 @@ def pretrain(cfg: PretrainConfig) -> dict:
         for step, batch in enumerate(loader, start=start):
             if "t" in batch and bool((batch["t"] < k).any()):
                 raise RuntimeError(f"a window of k={k} reaches before its episode's first step")
-            batch = _to_device(batch, device)
-            with autocast:
-                loss, metrics = model(batch)
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            grad_norm = torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip if cfg.grad_clip > 0 else math.inf)
-            opt.step()
-            sched.step()
-            objective.ema_update()
-
-            metrics = dict(metrics, grad_norm=grad_norm)
+            metrics = train_step(model, objective, opt, sched, params, _to_device(batch, device), cfg.grad_clip,
+                                 autocast)
             for name, v in metrics.items():
                 v = v.detach().float() if torch.is_tensor(v) else torch.tensor(float(v), device=device)
                 sums[name] = sums[name] + v if name in sums else v

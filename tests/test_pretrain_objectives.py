@@ -100,7 +100,7 @@ def test_mask_strategies_touch_only_masked_agents(strategy):
     idx = obj.sample_mask(6, torch.device("cpu"))
     assert idx.shape == (6, 2) and (idx[:, 0] != idx[:, 1]).all()
     mask = torch.zeros(6, 4, dtype=torch.bool).scatter_(1, idx, True)
-    o_in, a_in = obj.masked_inputs(obs, prev, act, act_prev, mask)
+    o_in, a_in = obj.masked_inputs(obs, prev, act, act_prev, idx)
     torch.testing.assert_close(o_in[~mask], obs[~mask])
     torch.testing.assert_close(a_in[~mask], act[~mask])
     expected = {"previous": prev[mask], "zero": torch.zeros_like(prev[mask])}
@@ -192,7 +192,7 @@ def test_image_objectives_run_on_uint8_windows(name):
     obj = build_objective(name, ObjectiveConfig(projector_hidden=32, mask_strategy="previous_noise"), enc, spec)
     loss, m = obj.loss(random_batch(spec, 4, k=obj.window_k))
     loss.backward()
-    assert math.isfinite(float(loss)) and all(p.grad is not None for p in obj.encoder.parameters())
+    assert math.isfinite(float(loss.detach())) and all(p.grad is not None for p in obj.encoder.parameters())
 
 
 def test_random_shift_translates_and_keeps_dtype():
