@@ -60,7 +60,8 @@ def main() -> None:
     print("| env | raw parallel_env steps/s | adapter steps/s | adapter / raw |")
     print("| --- | ---: | ---: | ---: |")
     for r in rows:
-        print(f"| {r['env']} | {r['raw_steps_per_s']:,.0f} | {r['adapter_steps_per_s']:,.0f} | {r['ratio']:.2f}x |")
+        name = r["env"].replace("|", "\\|")  # Markdown cells cannot hold a bare |
+        print(f"| {name} | {r['raw_steps_per_s']:,.0f} | {r['adapter_steps_per_s']:,.0f} | {r['ratio']:.2f}x |")
     if args.json:
         print(json.dumps(rows))
 
