@@ -1,0 +1,185 @@
+"""Writing native datasets: a manifest plus append-only HDF5 shards that survive SIGKILL.
+
+Crash safety (why this design): each shard is written by one process in HDF5's SWMR mode
+(single writer, multiple readers). SWMR orders every metadata write so that the file on disk is
+always consistent for a reader; a killed writer therefore leaves a file that opens (read-only,
+``swmr=True``) with everything flushed before the kill. An episode becomes visible only when the
+``committed`` counter (episodes, steps) is overwritten and flushed *after* its data and index row;
+readers ignore rows and steps beyond it. A shard file appears under its final name only after all
+its datasets exist (created under a hidden temporary name, then renamed). A killed shard is never
+reopened for writing (HDF5 refuses without ``h5clear``): a resumed collection writes new shards.
+"""
+
+from __future__ import annotations
+
+import datetime
+import importlib.metadata
+import json
+import os
+import platform
+from pathlib import Path
+from typing import Iterable
+
+import h5py
+import numpy as np
+
+from ma2cl.collect.env import TeamSpec
+from ma2cl.core.errors import UserError
+from ma2cl.datasets.format import (FORMAT_NAME, MANIFEST, SCHEMA_VERSION, Episode, check_episode, label_dtype,
+                                   state_chunk_steps, step_layout)
+
+LIBVER = ("v110", "v114")
+"""SWMR needs the v110 file format; capping at v114 keeps shards readable by HDF5 1.14 tools."""
+
+PACKAGES = ("ma2cl", "numpy", "h5py", "torch", "mujoco", "gymnasium-robotics", "pybullet", "lerobot", "datasets")
+
+
+def package_versions() -> dict[str, str]:
+    out = {"python": platform.python_version(), "hdf5": h5py.version.hdf5_version}
+    for name in PACKAGES:
+        try:
+            out[name] = importlib.metadata.version(name)
+        except importlib.metadata.PackageNotFoundError:
+            pass
+    return out
+
+
+def shard_name(attempt: int, worker: int) -> str:
+    """``shard-<attempt>-<worker>.h5``: attempt 0 is the first collection, each --resume adds one."""
+    return f"shard-{attempt:02d}-{worker:03d}.h5"
+
+
+def write_manifest(path: Path, spec: TeamSpec, meta: dict | None = None, created: str | None = None) -> dict:
+    """Write ``DIR/manifest.json`` atomically (directory created if needed); return its content."""
+    path = Path(path)
+    path.mkdir(parents=True, exist_ok=True)
+    meta = dict(meta or {})
+    meta.setdefault("env_id", spec.env_id)
+    meta.setdefault("env_options", spec.options)
+    meta.setdefault("versions", package_versions())
+    manifest = {
+        "format": FORMAT_NAME,
+        "schema_version": SCHEMA_VERSION,
+        "created": created or datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+        "spec": spec.to_json(),
+        "meta": meta,
+    }
+    tmp = path / f".{MANIFEST}.tmp"
+    tmp.write_text(json.dumps(manifest, indent=2, default=_json_default) + "\n")
+    os.replace(tmp, path / MANIFEST)
+    return manifest
+
+
+def _json_default(v):
+    if isinstance(v, np.integer):
+        return int(v)
+    if isinstance(v, np.floating):
+        return float(v)
+    if isinstance(v, np.ndarray):
+        return v.tolist()
+    if isinstance(v, Path):
+        return str(v)
+    raise TypeError(f"not JSON serialisable: {type(v).__name__}")
+
+
+class ShardWriter:
+    """Appends finished episodes to one shard file; each append is committed (visible) on return.
+
+    The file is created at the first append (dtypes of labels come from that episode).
+    ``index`` is the episode's collection index (its seed is derived from it); readers order
+    episodes by it, so a dataset does not depend on how many workers collected it.
+    """
+
+    def __init__(self, path: Path, spec: TeamSpec, image_compression: str | None = "gzip",
+                 image_level: int = 1):
+        self.path = Path(path)
+        self.spec = spec
+        self.image_compression, self.image_level = image_compression, image_level
+        self.n_episodes = 0
+        self.n_steps = 0
+        self._f: h5py.File | None = None
+
+    def _create(self, arrays: dict[str, np.ndarray], labels: dict[str, np.ndarray]) -> None:
+        if self.path.exists():
+            raise UserError(f"{self.path}: shard already exists (a dataset is never overwritten; "
+                            f"choose another --out or pass --resume)")
+        spec = self.spec
+        layout = step_layout(spec, {k: label_dtype(v) for k, v in labels.items()})
+        tmp = self.path.with_name(f".{self.path.name}.tmp")
+        with h5py.File(tmp, "w", libver=LIBVER) as f:
+            f.attrs["format"] = FORMAT_NAME
+            f.attrs["schema_version"] = SCHEMA_VERSION
+            f.attrs["spec"] = json.dumps(spec.to_json(), default=_json_default)
+            image = spec.obs_kind == "image"
+            for name, (shape, dtype) in layout.items():
+                if name == "obs" and image:
+                    kw = dict(chunks=(1, *shape), compression=self.image_compression,
+                              compression_opts=self.image_level if self.image_compression == "gzip" else None)
+                else:
+                    kw = dict(chunks=(state_chunk_steps(shape, dtype), *shape))
+                f.create_dataset(f"steps/{name}", shape=(0, *shape), maxshape=(None, *shape), dtype=dtype, **kw)
+            for name, dtype in (("index", np.int64), ("seed", np.int64), ("start", np.int64),
+                                ("length", np.int64), ("return", np.float64)):
+                f.create_dataset(f"episodes/{name}", shape=(0,), maxshape=(None,), dtype=dtype, chunks=(1024,))
+            obs_shape, obs_dtype = layout["obs"]
+            if image:
+                kw = dict(chunks=(1, *obs_shape), compression=self.image_compression,
+                          compression_opts=self.image_level if self.image_compression == "gzip" else None)
+            else:
+                kw = dict(chunks=(state_chunk_steps(obs_shape, obs_dtype), *obs_shape))
+            f.create_dataset("episodes/final_obs", shape=(0, *obs_shape), maxshape=(None, *obs_shape),
+                             dtype=obs_dtype, **kw)
+            f.create_dataset("committed", data=np.zeros(2, np.int64))
+        os.replace(tmp, self.path)
+        self._f = h5py.File(self.path, "a", libver=LIBVER)
+        self._f.swmr_mode = True
+
+    def append(self, ep: Episode, index: int) -> None:
+        """Write one finished episode and commit it; ``index`` = its collection index."""
+        arrays = check_episode(ep, self.spec, where=f"{self.path.name}: episode {index}")
+        final_obs = arrays.pop("final_obs")
+        if self._f is None:
+            self._create(arrays, ep.labels)
+        f = self._f
+        t0, length, e = self.n_steps, ep.length, self.n_episodes
+        for name, a in arrays.items():
+            d = f[f"steps/{name}"]
+            d.resize(t0 + length, axis=0)
+            d[t0:t0 + length] = a
+        row = {"index": index, "seed": int(ep.seed), "start": t0, "length": length, "return": ep.episode_return}
+        for name, v in row.items():
+            d = f[f"episodes/{name}"]
+            d.resize(e + 1, axis=0)
+            d[e] = v
+        d = f["episodes/final_obs"]
+        d.resize(e + 1, axis=0)
+        d[e] = final_obs
+        f.flush()                                   # data and index row reach the file first
+        f["committed"][...] = np.array([e + 1, t0 + length], np.int64)
+        f.flush()                                   # then the commit makes them visible
+        self.n_episodes, self.n_steps = e + 1, t0 + length
+
+    def close(self) -> None:
+        if self._f is not None:
+            self._f.close()
+            self._f = None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+def write_dataset(path, spec: TeamSpec, episodes: Iterable[Episode], meta: dict | None = None) -> None:
+    """Write a complete dataset in one go: a manifest and one shard; episodes get indices 0, 1, ...
+
+    For tests, synthetic data and imports; ``ma2cl collect`` uses :class:`ShardWriter` per worker.
+    """
+    path = Path(path)
+    if (path / MANIFEST).exists() or (path.exists() and any(path.glob("shard-*.h5"))):
+        raise UserError(f"{path}: already holds a dataset (choose another output directory)")
+    write_manifest(path, spec, meta)
+    with ShardWriter(path / shard_name(0, 0), spec) as writer:
+        for i, ep in enumerate(episodes):
+            writer.append(ep, i)
