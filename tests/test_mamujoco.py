@@ -108,11 +108,11 @@ def test_every_joint_is_driven_by_exactly_one_agent(env_id):
     act_ids = sorted(j.act_ids for part in env.ma_env.agent_action_partitions for j in part)
     assert act_ids == list(range(env.ma_env.single_agent_env.action_space.shape[0]))
     assert [len(g) for g in env.joint_groups] == list(env.spec.act_valid_size)
-    layout = LAYOUTS[env_id]
-    n_agents, per_agent = (int(v) for v in layout.name.replace("|", "x").split("x")) \
-        if "|" not in layout.name else (2, None)
-    assert env.spec.n_agents == n_agents
-    if per_agent is not None:
+    name = LAYOUTS[env_id].name
+    if "|" in name:  # "9|8": joints per agent
+        assert env.spec.act_valid_size == tuple(int(v) for v in name.split("|"))
+    else:  # "NxM": N agents with M joints each
+        n_agents, per_agent = (int(v) for v in name.split("x"))
         assert env.spec.act_valid_size == (per_agent,) * n_agents
 
 
