@@ -399,10 +399,11 @@ def make(cfg) -> MaMuJoCoEnv:
                        episode_steps=cfg.episode_steps or DEFAULT_EPISODE_STEPS)
 
 
-def bare_steps_per_s(cfg, steps: int, seed: int, cpu_time: bool = False) -> float:
+def bare_steps_per_s(cfg, steps: int, seed: int, cpu_time: bool = False, zero_actions: bool = False) -> float:
     """Steps/s of a raw Gymnasium-Robotics ``parallel_env`` loop with random actions (resets included).
 
-    ``cpu_time`` measures this process's CPU time instead of wall time (steadier on a shared machine).
+    ``cpu_time`` measures this process's CPU time instead of wall time (steadier on a shared machine);
+    ``zero_actions`` holds every action at 0 instead (to match a loop that steps the adapter so).
     """
     clock = time.process_time if cpu_time else time.perf_counter
     layout = parse_id(cfg.env)
@@ -410,6 +411,8 @@ def bare_steps_per_s(cfg, steps: int, seed: int, cpu_time: bool = False) -> floa
     rng = np.random.default_rng(seed)
     actions = {a: rng.uniform(env.action_space(a).low, env.action_space(a).high,
                               size=(steps,) + env.action_space(a).shape) for a in env.possible_agents}
+    if zero_actions:
+        actions = {a: np.zeros_like(v) for a, v in actions.items()}
     env.reset(seed=seed)
     start = clock()
     for t in range(steps):
