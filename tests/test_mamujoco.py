@@ -286,3 +286,24 @@ def test_bare_steps_per_s_runs_the_raw_loop_through_resets():
     assert rate > 0 and np.isfinite(rate)
     with pytest.raises(UserError, match="layout"):
         bare_steps_per_s(EnvConfig(env="mamujoco/Hopper-2x1"), steps=10, seed=0)
+
+
+def test_obs_norm_statistics_are_the_mean_and_variance_of_the_stream():
+    env = make(EnvConfig(env="mamujoco/Hopper-3x1", obs_norm=True, agent_id=False))
+    rng = np.random.default_rng(2)
+    raws = []
+    env.reset(seed=0)
+    raws.append(env._raw_obs())
+    for _ in range(30):
+        step = env.step(rng.uniform(-1, 1, size=(3, 1)))
+        raws.append(env._raw_obs())
+        if step.terminated:
+            env.reset()
+            raws.append(env._raw_obs())
+    state = env.get_obs_norm_state()
+    raws = np.stack(raws)
+    assert state["count"] == len(raws)
+    valid = env._norm_mask
+    np.testing.assert_allclose(np.array(state["mean"])[valid], raws.mean(0)[valid], rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(np.array(state["var"])[valid], raws.var(0)[valid], rtol=1e-7, atol=1e-12)
+    assert np.all(np.abs(step.obs) <= 10.0)
