@@ -1,0 +1,115 @@
+"""The collector on a real environment (MaMuJoCo HalfCheetah-6x1, short episodes): seeds, shards,
+determinism across worker counts, SIGKILL + info + resume, clear errors."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from ma2cl.collect.collector import CollectConfig, collect, episode_seed
+from ma2cl.collect.registry import EnvConfig
+from ma2cl.core.errors import UserError
+from ma2cl.datasets.reader import open_dataset
+
+ROOT = Path(__file__).resolve().parents[1]
+ENV = EnvConfig(env="mamujoco/HalfCheetah-6x1", episode_steps=30)
+
+
+def _cfg(out, **kw):
+    return CollectConfig(env=ENV, out=out, progress=False, **{"episodes": 4, "workers": 1, **kw})
+
+
+def test_collect_matches_the_env_and_is_independent_of_workers(tmp_path):
+    one = collect(_cfg(tmp_path / "one", episodes=4, workers=1, seed=5))
+    assert one["episodes"] == 4 and one["steps"] == 120
+    collect(_cfg(tmp_path / "two", episodes=4, workers=2, seed=5))
+    a, b = open_dataset(tmp_path / "one"), open_dataset(tmp_path / "two")
+    assert len(b.shards) == 2 and len(a.shards) == 1
+    np.testing.assert_array_equal(a.episode_seed, [episode_seed(5, e) for e in range(4)])
+    for field in ("obs", "actions", "reward", "global_state", "truncated", "labels/root_pos"):
+        np.testing.assert_array_equal(a.read(field), b.read(field), err_msg=field)
+    assert a.read("truncated").sum() == 4 and a.read("truncated")[29]
+    assert a.meta["policy"] == {"name": "random"} and a.meta["collector"]["seed"] == 5
+    assert a.meta["env_options"]["episode_steps"] == 30 and "h5py" in a.meta["versions"]
+    # obs[t+1] of the stored episode is what the env returned after actions[t]
+    from ma2cl.collect.registry import make_env
+
+    env = make_env(ENV)
+    step = env.reset(int(a.episode_seed[1]))
+    obs, actions = a.read("obs", np.array([1])), a.read("actions", np.array([1]))
+    np.testing.assert_array_equal(step.obs, obs[0])
+    for t in range(3):
+        step = env.step(actions[t])
+        np.testing.assert_array_equal(step.obs, obs[t + 1])
+    env.close()
+
+
+def test_collect_errors(tmp_path):
+    collect(_cfg(tmp_path / "d", episodes=1))
+    with pytest.raises(UserError, match="already holds a dataset; pass --resume"):
+        collect(_cfg(tmp_path / "d", episodes=2))
+    with pytest.raises(UserError, match="nothing to resume"):
+        collect(_cfg(tmp_path / "new", resume=True))
+    with pytest.raises(UserError, match="no scripted policy for 'mamujoco/HalfCheetah-6x1'"):
+        collect(_cfg(tmp_path / "s", policy="scripted"))
+    with pytest.raises(UserError, match="--policy nowhere: expected random, zero, scripted"):
+        collect(_cfg(tmp_path / "s", policy="nowhere"))
+    with pytest.raises(UserError, match=r"different option\(s\) \['seed'\]"):
+        collect(_cfg(tmp_path / "d", episodes=3, seed=9, resume=True))
+
+
+def _ma2cl(*args, **kw):
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    return subprocess.run([sys.executable, "-m", "ma2cl.core.cli", *args], env=env, capture_output=True, text=True,
+                          **kw)
+
+
+def test_sigkill_then_info_then_resume(tmp_path):
+    out = tmp_path / "d"
+    args = ["collect", "mamujoco/HalfCheetah-6x1", "--episode-steps", "40", "--episodes", "400", "--workers", "2",
+            "--seed", "3", "--out", str(out), "--no-progress"]
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    p = subprocess.Popen([sys.executable, "-m", "ma2cl.core.cli", *args], env=env, start_new_session=True,
+                         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 120
+    while time.time() < deadline:      # wait until both workers have committed something
+        shards = list(out.glob("shard-*.h5"))
+        if len(shards) == 2 and sum(p.stat().st_size for p in shards) > 0:
+            try:
+                if open_dataset(out).n_episodes >= 4:
+                    break
+            except UserError:
+                pass
+        time.sleep(0.3)
+    os.killpg(p.pid, signal.SIGKILL)   # the parent and both workers, mid-episode
+    p.wait()
+    r = _ma2cl("info", str(out), "--json")
+    assert r.returncode == 0, r.stderr
+    summary = json.loads(r.stdout)
+    killed_at = summary["episodes"]
+    assert 4 <= killed_at < 400 and summary["n_agents"] == 6 and summary["steps"] == 40 * killed_at
+    r = _ma2cl(*[a if a != "400" else "12" for a in args][:-1], "--resume", "--no-progress")
+    if killed_at < 12:
+        assert r.returncode == 0, r.stderr
+        ds = open_dataset(out)
+        np.testing.assert_array_equal(ds.episode_index, np.arange(12))
+        np.testing.assert_array_equal(ds.episode_seed, [episode_seed(3, e) for e in range(12)])
+        assert len(set(ds.episode_seed.tolist())) == 12
+        assert any(s.name.startswith("shard-01-") for s in ds.shards)
+    else:
+        assert r.returncode == 2 and "already holds episode index" in r.stderr
+    # resuming to the larger target fills exactly the gaps
+    final = max(killed_at, 12) + 3
+    r = _ma2cl(*[a if a != "400" else str(final) for a in args], "--resume")
+    assert r.returncode == 0, r.stderr
+    ds = open_dataset(out)
+    np.testing.assert_array_equal(ds.episode_index, np.arange(final))
+    np.testing.assert_array_equal(ds.episode_seed, [episode_seed(3, e) for e in range(final)])
