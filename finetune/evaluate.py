@@ -6,6 +6,8 @@ import json
 from dataclasses import dataclass
 from pathlib import Path
 
+import tyro
+
 import numpy as np
 
 from ma2cl.collect.registry import EnvConfig, make_env
@@ -77,7 +79,7 @@ def write_video(path: Path, frames: list[np.ndarray], fps: int) -> None:
 class EvalConfig:
     """Evaluate a trained fine-tuning run with deterministic actions on fresh episodes."""
 
-    run: Path
+    run: tyro.conf.Positional[Path]
     """Run directory written by 'ma2cl finetune' (its last checkpoint is used)."""
     episodes: int = 10
     """Number of evaluation episodes."""

@@ -27,6 +27,7 @@ from ma2cl.collect.env import TeamSpec
 from ma2cl.collect.registry import EnvConfig
 from ma2cl.core.errors import UserError
 from ma2cl.finetune.presets import auto_preset, preset_values
+from ma2cl.finetune.seeds import EpisodeSeeds
 
 
 @dataclass
@@ -165,17 +166,6 @@ def resolve(cfg: FinetuneConfig) -> FinetuneConfig:
     if cfg.encoder_lr_scale < 0:
         raise UserError(f"--encoder-lr-scale {cfg.encoder_lr_scale}: expected >= 0")
     return cfg
-
-
-class EpisodeSeeds:
-    """Seed of env k's j-th episode, starting at episode ``offsets[k]`` (picklable for worker processes)."""
-
-    def __init__(self, base_seed: int, offsets: list[int]):
-        self.base_seed, self.offsets = base_seed, list(offsets)
-
-    def __call__(self, k: int, j: int) -> int:
-        ss = np.random.SeedSequence([self.base_seed, k, j + self.offsets[k]])
-        return int(ss.generate_state(1)[0] & 0x7FFFFFFF)
 
 
 # ----------------------------------------------------------------------------- the learner

@@ -1,0 +1,166 @@
+"""End-to-end fine-tuning jobs with tiny budgets: every algorithm x encoder type x aux loss,
+pretrained encoders, exact resume, evaluation, plots and trained runs as behaviour policies."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from ma2cl.collect.registry import EnvConfig, make_env
+from ma2cl.core.cli import main
+from ma2cl.core.errors import UserError
+from ma2cl.core.runs import Checkpoint, read_metrics, save_checkpoint
+from ma2cl.finetune.policy import load_policy
+from ma2cl.finetune.train import FinetuneConfig, finetune
+from ma2cl.pretrain.encoders import EncoderConfig, build_encoder
+
+torch.set_num_threads(1)
+
+
+def tiny(env: EnvConfig, out: Path, **kw) -> FinetuneConfig:
+    """A budget of 2 updates of 2 envs x 8 steps, episodes of 8 steps."""
+    base = dict(env=env, steps=32, envs=2, rollout=8, epochs=1, minibatches=2, aux_batch=8, eval_every=0,
+                eval_episodes=1, checkpoint_every=10**9, workers=False, tensorboard=False, progress=False,
+                embed_dim=16, hidden=16, out=out)
+    base.update(kw)
+    return FinetuneConfig(**base)
+
+
+def drones(obs: str) -> EnvConfig:
+    return EnvConfig(env="drones/leader_follower", obs=obs, agents=2, episode_steps=8)
+
+
+@pytest.mark.parametrize("aux", ["none", "ma2cl", "major"])
+@pytest.mark.parametrize("obs", ["kin", "rgb"])
+@pytest.mark.parametrize("algo", ["mappo", "mat"])
+def test_every_algorithm_encoder_and_aux_runs_end_to_end(tmp_path, algo, obs, aux):
+    run = finetune(tiny(drones(obs), tmp_path / "run", algo=algo, aux=aux))
+    rows = read_metrics(run)
+    train = [r for r in rows if "train/policy_loss" in r]
+    assert [r["step"] for r in train] == [16, 32]
+    assert all(np.isfinite(r["train/policy_loss"]) and np.isfinite(r["train/value_loss"]) for r in train)
+    if aux != "none":
+        assert all(np.isfinite(r["train/aux_loss"]) for r in train)
+    assert any("eval/mean_return" in r for r in rows)
+    enc = json.loads((run / "checkpoints" / "last" / "encoder.json").read_text())
+    expected = {("mappo", "kin"): "mlp", ("mappo", "rgb"): "cnn", ("mat", "kin"): "mat", ("mat", "rgb"): "mat"}
+    assert enc["config"]["kind"] == expected[(algo, obs)]
+    # the saved config is fully resolved (no preset placeholders left)
+    cfg = json.loads((run / "config.json").read_text())
+    assert cfg["preset"] == "maqc" and cfg["lr"] == 5e-4 and None not in (cfg["envs"], cfg["clip"], cfg["aux_tau"])
+
+
+def _pretrained(tmp_path: Path, kind: str, env: EnvConfig) -> tuple[Path, torch.nn.Module]:
+    spec = make_env(env).spec
+    torch.manual_seed(7)
+    enc = build_encoder(EncoderConfig(kind=kind, embed_dim=16, hidden=16), spec)
+    run = tmp_path / f"pretrain-{kind}"
+    save_checkpoint(run, Checkpoint(1, {"encoder": enc}, {}, {}, {}, module_meta={"encoder": enc.describe()}))
+    return run, enc
+
+
+def test_frozen_pretrained_encoder_stays_fixed(tmp_path):
+    env = drones("kin")
+    pre, enc = _pretrained(tmp_path, "mlp", env)
+    run = finetune(tiny(env, tmp_path / "run", algo="mappo", encoder=pre, encoder_mode="frozen"))
+    after = load_file(str(run / "checkpoints" / "last" / "encoder.safetensors"))
+    for k, v in enc.state_dict().items():
+        torch.testing.assert_close(after[k], v)
+    policy = load_file(str(run / "checkpoints" / "last" / "policy.safetensors"))
+    assert not torch.allclose(policy["action_head.weight"], torch.zeros(1)) 
+
+
+def test_finetuned_encoder_moves_and_lr_scale_zero_keeps_it(tmp_path):
+    env = drones("kin")
+    pre, enc = _pretrained(tmp_path, "mat", env)
+    run = finetune(tiny(env, tmp_path / "a", algo="mat", encoder=pre, aux="ma2cl"))
+    after = load_file(str(run / "checkpoints" / "last" / "encoder.safetensors"))
+    assert any(not torch.allclose(after[k], v) for k, v in enc.state_dict().items())
+    run = finetune(tiny(env, tmp_path / "b", algo="mat", encoder=pre, encoder_lr_scale=0.0))
+    after = load_file(str(run / "checkpoints" / "last" / "encoder.safetensors"))
+    for k, v in enc.state_dict().items():
+        torch.testing.assert_close(after[k], v)
+
+
+def test_wrong_pretrained_encoder_fails_before_training(tmp_path):
+    pre, _ = _pretrained(tmp_path, "cnn", drones("rgb"))
+    with pytest.raises(UserError, match="obs_kind"):
+        finetune(tiny(drones("kin"), tmp_path / "run", algo="mappo", encoder=pre))
+    assert not (tmp_path / "run" / "checkpoints").exists()
+
+
+def _weights(run: Path) -> dict[str, torch.Tensor]:
+    last = run / "checkpoints" / "last"
+    out = {f"policy.{k}": v for k, v in load_file(str(last / "policy.safetensors")).items()}
+    out.update({f"vn.{k}": v for k, v in load_file(str(last / "value_norm.safetensors")).items()})
+    out.update({f"opt.{k}": v for k, v in load_file(str(last / "training_state" / "optimizer_actor.safetensors")).items()})
+    return out
+
+
+@pytest.mark.parametrize("algo", ["mappo", "mat"])
+def test_resume_after_a_crash_is_exact(tmp_path, monkeypatch, algo):
+    """A run killed after its checkpoint at step 32 and resumed equals one that ran straight through:
+    weights, optimiser moments, value normaliser, learning-rate schedule and metrics."""
+    import ma2cl.finetune.train as train
+
+    env = EnvConfig(env="mamujoco/HalfCheetah-2x3", episode_steps=8)
+    kw = dict(algo=algo, steps=64, checkpoint_every=32, lr_decay=True, aux="ma2cl" if algo == "mat" else "none")
+    straight = finetune(tiny(env, tmp_path / "straight", **kw))
+
+    real_update, calls = train.Learner.update, []
+    def crashing_update(self, buf):
+        calls.append(1)
+        if len(calls) == 3:
+            raise KeyboardInterrupt
+        return real_update(self, buf)
+    monkeypatch.setattr(train.Learner, "update", crashing_update)
+    with pytest.raises(KeyboardInterrupt):
+        finetune(tiny(env, tmp_path / "resumed", **kw))
+    monkeypatch.setattr(train.Learner, "update", real_update)
+    part = finetune(tiny(env, tmp_path / "resumed", resume=True, **kw))
+    a, b = _weights(straight), _weights(part)
+    assert a.keys() == b.keys()
+    for k in a:
+        torch.testing.assert_close(a[k], b[k], rtol=0, atol=0, msg=k)
+    strip = lambda rows: [{k: v for k, v in r.items() if not k.startswith("perf/")} for r in rows]  # noqa: E731
+    assert strip(read_metrics(straight)) == strip(read_metrics(part))
+
+
+def test_resume_with_other_options_is_refused(tmp_path):
+    env = drones("kin")
+    run = finetune(tiny(env, tmp_path / "run"))
+    with pytest.raises(UserError, match="differs"):
+        finetune(tiny(env, run, resume=True, clip=0.3))
+    with pytest.raises(UserError, match="already holds a run"):
+        finetune(tiny(env, run))
+
+
+def test_worker_processes_eval_cli_plot_and_behaviour_policy(tmp_path, capsys):
+    env = EnvConfig(env="mamujoco/HalfCheetah-2x3", episode_steps=8)
+    run = finetune(tiny(env, tmp_path / "run", algo="mat", workers=True))
+    with pytest.raises(SystemExit) as e:
+        main(["eval", str(run), "--episodes", "2", "--json"])
+    assert e.value.code == 0
+    result = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert len(result["returns"]) == 2 and result["mean_return"] == pytest.approx(np.mean(result["returns"]))
+    assert result["lengths"] == [8, 8]
+    png = tmp_path / "curves.png"
+    with pytest.raises(SystemExit) as e:
+        main(["plot", str(run), "--out", str(png), "--metric", "train/value_loss"])
+    assert e.value.code == 0 and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    # the run as a behaviour policy for the collector
+    team = make_env(env)
+    policy = load_policy(run, team.spec, deterministic=True)
+    step = team.reset(seed=3)
+    policy.reset(step)
+    a = policy.act(step)
+    assert a.shape == (team.spec.n_agents, team.spec.act_size) and a.dtype == np.float32
+    np.testing.assert_array_equal(a, policy.act(step))          # deterministic
+    with pytest.raises(UserError, match="n_agents"):
+        load_policy(run, dataclasses.replace(team.spec, n_agents=3))
