@@ -160,6 +160,7 @@ class TrajectoryDataset:
         self.n_episodes = int(len(self.episode_length))
         self.n_steps = int(self.episode_length.sum())
         self._handles: dict[int, h5py.File] = {}
+        self._dsets: dict[tuple[int, str], h5py.Dataset] = {}
         self._pid = os.getpid()
 
     # ------------------------------------------------------------------ validation and index
@@ -227,22 +228,26 @@ class TrajectoryDataset:
     # ------------------------------------------------------------------ files (lazy, per process)
     def _file(self, s: int) -> h5py.File:
         if self._pid != os.getpid():
-            self._handles, self._pid = {}, os.getpid()   # inherited through fork: never reuse
+            self._handles, self._dsets, self._pid = {}, {}, os.getpid()   # inherited through fork: never reuse
         f = self._handles.get(s)
         if f is None:
             f = self._handles[s] = _open_shard(self.shards[s])
         return f
 
     def _dataset(self, s: int, field: str) -> h5py.Dataset:
+        d = self._dsets.get((s, field)) if self._pid == os.getpid() else None
+        if d is not None:
+            return d
         key = "episodes/final_obs" if field == "final_obs" else f"steps/{field}"
         try:
-            return self._file(s)[key]
+            d = self._dsets[(s, field)] = self._file(s)[key]
         except KeyError:
             raise UserError(f"{self.shards[s]}: field '{key}' is missing") from None
+        return d
 
     def __getstate__(self):
         state = dict(self.__dict__)
-        state["_handles"] = {}
+        state["_handles"], state["_dsets"] = {}, {}
         return state
 
     def close(self) -> None:
@@ -251,7 +256,7 @@ class TrajectoryDataset:
                 f.close()
             except Exception:
                 pass
-        self._handles = {}
+        self._handles, self._dsets = {}, {}
 
     # ------------------------------------------------------------------ public API
     def field_layout(self, field: str) -> tuple[tuple[int, ...], np.dtype]:
@@ -356,6 +361,7 @@ class WindowDataset(torch.utils.data.Dataset):
                        + self.k).astype(np.int64)
         """[W] step index (inside its episode) of each window's last element."""
         self._offsets = np.arange(-self.k, 1, dtype=np.int64)
+        self._layouts: dict[str, tuple] = {}
         self._arrays: dict[str, np.ndarray] | None = None
         if cache:
             # rows of the cached arrays: the split's episodes concatenated in order
@@ -392,7 +398,7 @@ class WindowDataset(torch.utils.data.Dataset):
         return out
 
     def _read_windows(self, field: str, idx: np.ndarray) -> np.ndarray:
-        shape, dtype = self.ds.field_layout(field)
+        shape, dtype = self._layouts.get(field) or self._layouts.setdefault(field, self.ds.field_layout(field))
         out = np.empty((len(idx), self.k + 1, *shape), dtype)
         k = self.k
         # read in file order (shard, row): sequential access is kinder to the chunk cache
@@ -402,7 +408,7 @@ class WindowDataset(torch.utils.data.Dataset):
             s, last = int(self._item_shard[i]), int(self._item_local[i])
             d = self.ds._dataset(s, field)
             try:
-                d.read_direct(out, np.s_[last - k:last + 1], np.s_[j])
+                out[j] = d[last - k:last + 1]
             except (OSError, RuntimeError) as err:
                 raise UserError(f"{self.ds.shards[s]}: field '{field}' cannot be read "
                                 f"({str(err).splitlines()[0]}); the file is corrupt or truncated") from None
