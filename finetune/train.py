@@ -124,6 +124,8 @@ class FinetuneConfig:
     """Deterministic evaluation every this many env steps (0 = only at the end)."""
     eval_episodes: int = 5
     """Episodes per evaluation."""
+    final_eval: bool = True
+    """Also evaluate after the last update."""
     checkpoint_every: int = 100_000
     """Checkpoint every this many env steps (and always at the end)."""
     workers: bool = True
@@ -406,7 +408,7 @@ def finetune(cfg: FinetuneConfig) -> Path:
                 row["train/episode_return"] = float(np.mean(finished))
             run.log(state["env_steps"], **row)
             last = state["update"] == n_updates
-            if (cfg.eval_every and state["env_steps"] - state["last_eval"] >= cfg.eval_every) or last:
+            if (cfg.eval_every and state["env_steps"] - state["last_eval"] >= cfg.eval_every) or (last and cfg.final_eval):
                 last_eval_return = evaluate_now()
             bar.set_postfix_str(f"return {row.get('train/episode_return', float('nan')):.1f} "
                                 f"eval {last_eval_return:.1f}")

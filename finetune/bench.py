@@ -1,0 +1,103 @@
+"""Fine-tuning throughput next to the raw environment: ``ma2cl bench finetune``.
+
+For each environment and algorithm: (1) the raw vectorised environment, K worker processes
+stepped with zero actions, steps/s; (2) a short fine-tuning run with the same K workers, steps/s
+over its rollouts and updates (from the run's ``perf/rollout_s`` and ``perf/update_s``, first
+update dropped as warm-up). ``learner_share`` = 1 - train/raw: the fraction of training time that
+is not environment stepping (acting, GAE, PPO updates). Goal: <= 0.5.
+"""
+
+from __future__ import annotations
+
+import json
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+
+from ma2cl.collect.registry import EnvConfig
+from ma2cl.core.errors import UserError
+
+
+@dataclass
+class FinetuneBenchConfig:
+    """Fine-tuning steps/s next to the raw environment with the same number of workers."""
+
+    envs: list[str] = field(default_factory=lambda: ["mamujoco/HalfCheetah-6x1", "drones/leader_follower"])
+    """Environment ids to measure (default options of each family)."""
+    algos: list[Literal["mappo", "mat"]] = field(default_factory=lambda: ["mappo", "mat"])
+    """Algorithms to measure."""
+    workers: int = 4
+    """Environment worker processes K (the same for the raw loop and training)."""
+    rollout: int = 250
+    """Steps per environment per update (batch = workers x rollout)."""
+    updates: int = 3
+    """Training updates to time (the first is dropped as warm-up)."""
+    preset: Literal["auto", "default", "maqc", "mamujoco"] = "auto"
+    """PPO epochs / minibatches etc. of this preset (auto = from the env id)."""
+    seed: int = 0
+    """Seed."""
+    json_out: Path | None = None
+    """Also write the results as JSON here."""
+
+
+def raw_env_sps(env: EnvConfig, workers: int, steps: int, seed: int) -> float:
+    """Steps/s of K workers stepped together with zero actions (team steps, all workers)."""
+    from ma2cl.collect.vec import VecTeamEnv
+
+    with VecTeamEnv(env, workers, seed=seed) as vec:
+        vec.reset()
+        spec = vec.spec
+        shape = (workers, spec.n_agents) if spec.act_kind == "discrete" else (workers, spec.n_agents, spec.act_size)
+        actions = np.zeros(shape, np.int64 if spec.act_kind == "discrete" else np.float32)
+        for _ in range(10):
+            vec.step(actions)
+        t0 = time.perf_counter()
+        n = max(steps // workers, 1)
+        for _ in range(n):
+            vec.step(actions)
+        return n * workers / (time.perf_counter() - t0)
+
+
+def train_sps(env: EnvConfig, algo: str, cfg: FinetuneBenchConfig) -> dict:
+    from ma2cl.core.runs import read_metrics
+    from ma2cl.finetune.train import FinetuneConfig, finetune
+
+    with tempfile.TemporaryDirectory() as tmp:
+        run = finetune(FinetuneConfig(env=env, algo=algo, preset=cfg.preset, envs=cfg.workers, rollout=cfg.rollout,
+                                      steps=cfg.updates * cfg.workers * cfg.rollout, seed=cfg.seed, out=Path(tmp) / "run",
+                                      eval_every=0, final_eval=False, checkpoint_every=10**12, tensorboard=False,
+                                      progress=False))
+        rows = [r for r in read_metrics(run) if "perf/rollout_s" in r][1:]
+    rollout_s = sum(r["perf/rollout_s"] for r in rows)
+    update_s = sum(r["perf/update_s"] for r in rows)
+    steps = len(rows) * cfg.workers * cfg.rollout
+    return {"train_sps": steps / (rollout_s + update_s), "rollout_sps": steps / rollout_s,
+            "update_share": update_s / (rollout_s + update_s)}
+
+
+def bench_finetune(cfg: FinetuneBenchConfig) -> list[dict]:
+    import torch
+
+    if cfg.updates < 2:
+        raise UserError(f"--updates {cfg.updates}: expected at least 2 (the first is warm-up)")
+    torch.set_num_threads(1)
+    results = []
+    print(f"{'env':<28} {'algo':<6} {'raw env/s':>10} {'train/s':>9} {'rollout/s':>10} {'update %':>9} {'learner %':>10}")
+    for env_id in cfg.envs:
+        env = EnvConfig(env=env_id)
+        raw = raw_env_sps(env, cfg.workers, cfg.workers * cfg.rollout, cfg.seed)
+        for algo in cfg.algos:
+            t = train_sps(env, algo, cfg)
+            row = {"env": env_id, "algo": algo, "workers": cfg.workers, "raw_sps": raw, **t,
+                   "learner_share": 1.0 - t["train_sps"] / raw}
+            results.append(row)
+            print(f"{env_id:<28} {algo:<6} {raw:>10.0f} {t['train_sps']:>9.0f} {t['rollout_sps']:>10.0f} "
+                  f"{100 * t['update_share']:>8.0f}% {100 * row['learner_share']:>9.0f}%", flush=True)
+    if cfg.json_out is not None:
+        cfg.json_out.parent.mkdir(parents=True, exist_ok=True)
+        cfg.json_out.write_text(json.dumps(results, indent=2) + "\n")
+    return results
