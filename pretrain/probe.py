@@ -41,7 +41,7 @@ import tyro
 from ma2cl.core.errors import UserError
 
 CATEGORIES = ("own", "teammates", "global")
-DEFAULT_ALPHAS = tuple(float(a) for a in np.logspace(-6, 3, 10))
+DEFAULT_ALPHAS = (1e-6, 1e-5, 1e-4, 1e-3, 1e-2, 1e-1, 1.0, 10.0, 100.0, 1000.0)
 
 
 @dataclass
