@@ -83,17 +83,7 @@ class ExportConfig:
 
 
 def export(cfg: ExportConfig) -> None:
-    if cfg.to == "native":
-        from ma2cl.datasets.exports import import_native
+    """Not implemented yet: LeRobot v3 / HF parquet exports and their import back."""
+    from ma2cl.core.errors import NotAvailableError
 
-        import_native(cfg.path, cfg.out)
-    elif cfg.to == "lerobot":
-        from ma2cl.datasets.exports import export_lerobot
-
-        export_lerobot(cfg.path, cfg.out, cfg.repo_id)
-    elif cfg.to == "hf":
-        from ma2cl.datasets.exports import export_hf
-
-        export_hf(cfg.path, cfg.out, cfg.repo_id)
-    else:
-        raise UserError(f"--to {cfg.to}: expected lerobot, hf or native")
+    raise NotAvailableError(f"ma2cl export --to {cfg.to}: not available in this version of ma2cl yet")
