@@ -201,3 +201,11 @@ def test_pettingzoo_parallel_api():
     team = tasks.individual_rewards("leader_follower", "paper", env.team.world.pos)
     np.testing.assert_allclose([rewards[f"drone_{i}"] for i in range(3)], team)
     env.close()
+
+
+@pytest.mark.parametrize("task", tasks.TASKS)
+@pytest.mark.parametrize("variant", tasks.REWARDS)
+def test_reward_function_matches_the_formulas(task, variant):
+    pos = np.random.default_rng(0).normal(size=(5, 3))
+    np.testing.assert_allclose(tasks.RewardFunction(task, variant, 5)(pos),
+                               tasks.individual_rewards(task, variant, pos), rtol=1e-12, atol=1e-14)

@@ -89,23 +89,49 @@ MIXER = np.array([[0.5, -0.5, -1.0], [0.5, 0.5, 1.0], [-0.5, 0.5, -1.0], [-0.5, 
 """[4, 3]: motor PWM offsets from (roll, pitch, yaw) torque commands."""
 
 
-_VEE_I = np.array([2, 0, 1])
-_VEE_J = np.array([1, 2, 0])
-_PWM_FROM_THRUST = 1.0 / (4 * v.KF)
+# rot_err = vee(A - A^T) for A = Rt^T R, read from the flattened A: (a21 - a12, a02 - a20, a10 - a01)
+_VEE_PLUS = np.array([7, 2, 3])
+_VEE_MINUS = np.array([5, 6, 1])
+_RPM_FROM_THRUST = 1.0 / (4 * v.KF)
+"""Collective rpm = sqrt(thrust * this); the PWM map is affine, so clipping PWM to [MIN, MAX] is
+clipping rpm to [SCALE MIN + CONST, SCALE MAX + CONST]."""
+MIN_RPM = PWM2RPM_SCALE * MIN_PWM + PWM2RPM_CONST
+MAX_RPM = PWM2RPM_SCALE * MAX_PWM + PWM2RPM_CONST
+_GRAVITY = np.array([0.0, 0.0, v.WEIGHT])
+
+
+def _skew(x: np.ndarray) -> np.ndarray:
+    """[3] -> [3, 3] K with z @ K = z x x for row vectors z."""
+    return np.array([[0.0, -x[2], x[1]], [x[2], 0.0, -x[0]], [-x[1], x[0], 0.0]])
 
 
 class CascadedPID:
     """Position loop -> desired thrust and attitude; attitude loop -> torques; mixer -> rpm.
 
     One controller holds the integral and rate state of all N drones. ``dt`` is the control period.
-    Every operation works on all drones at once ([N, ...] arrays). ``attitude_gain_scale`` (scalar
+    Every operation works on all drones at once ([N, ...] arrays); the gains are applied as small
+    matrices so that each loop is a few NumPy calls whatever N is. ``attitude_gain_scale`` (scalar
     or per axis) multiplies the attitude P, I and D gains; see ATTITUDE_GAIN_SCALE.
     """
 
     def __init__(self, n_drones: int, dt: float, attitude_gain_scale: np.ndarray | float = ATTITUDE_GAIN_SCALE):
         self.n, self.dt = n_drones, float(dt)
         scale = np.broadcast_to(np.asarray(attitude_gain_scale, dtype=np.float64), (3,))
-        self.att_p, self.att_i, self.att_d_over_dt = ATT_P * scale, ATT_I * scale, ATT_D * scale / self.dt
+        # thrust vector = [pos_err | pos_integral | vel_err] @ pos_gain + (0, 0, m g)
+        self.pos_gain = np.vstack([np.diag(POS_P), np.diag(POS_I), np.diag(POS_D)])
+        # torques = [att_integral | rot_err | rpy change] @ att_gain (I, -P, -D / dt)
+        self.att_gain = np.vstack([np.diag(ATT_I * scale), np.diag(-ATT_P * scale), np.diag(-ATT_D * scale / self.dt)])
+        self.mixer_rpm = (PWM2RPM_SCALE * MIXER).T  # [3, 4]: torques -> rpm offsets
+        self._heading_yaw, self._heading = None, None
+        # constants at full [N, k] shape: NumPy is about twice as fast without broadcasting here
+        full = lambda x, k=3: np.ascontiguousarray(np.broadcast_to(x, (n_drones, k)), dtype=np.float64)
+        self._dt = full(self.dt)
+        self._pos_i_lo, self._pos_i_hi = full(-POS_I_LIMIT), full(POS_I_LIMIT)
+        self._att_i_lo, self._att_i_hi = full(-ATT_I_LIMIT), full(ATT_I_LIMIT)
+        self._torque_lo, self._torque_hi = full(-TORQUE_LIMIT), full(TORQUE_LIMIT)
+        self._gravity, self._pi, self._two_pi = full(_GRAVITY), full(np.pi), full(2 * np.pi)
+        self._rpm_lo, self._rpm_hi = full(MIN_RPM, 4), full(MAX_RPM, 4)
+        self._ones = np.ones(3)
         self.reset()
 
     def reset(self) -> None:
@@ -121,32 +147,45 @@ class CascadedPID:
         pos, rpy, vel, target_pos, target_vel: [N, 3] (world frame); rot: [N, 3, 3] body-to-world;
         target_yaw: [N] or scalar (radians). Returns rpm: [N, 4].
         """
-        dt = self.dt
-        # position loop: desired thrust vector, its projection on body z, and the thrust PWM
+        n, dt, ones = self.n, self._dt, self._ones
+        # position loop: desired thrust vector and its projection on the body z axis
         pos_err = target_pos - pos
         vel_err = -vel if target_vel is None else target_vel - vel
-        self.pos_integral = np.minimum(np.maximum(self.pos_integral + pos_err * dt, -POS_I_LIMIT), POS_I_LIMIT)
-        thrust_vec = POS_P * pos_err + POS_I * self.pos_integral + POS_D * vel_err
-        thrust_vec[:, 2] += v.WEIGHT
-        scalar_thrust = np.maximum((thrust_vec * rot[:, :, 2]).sum(axis=1), 0.0)
-        thrust_pwm = (np.sqrt(scalar_thrust * _PWM_FROM_THRUST) - PWM2RPM_CONST) * (1.0 / PWM2RPM_SCALE)
-        # desired attitude: body z along the thrust vector, body x as close to the target yaw as possible
-        z_t = thrust_vec / np.maximum(np.sqrt((thrust_vec * thrust_vec).sum(axis=1)), 1e-12)[:, None]
-        c, s = np.cos(target_yaw), np.sin(target_yaw)  # scalars or [N]
-        y_t = np.empty_like(z_t)  # z_t x (c, s, 0)
-        y_t[:, 0] = -z_t[:, 2] * s
-        y_t[:, 1] = z_t[:, 2] * c
-        y_t[:, 2] = z_t[:, 0] * s - z_t[:, 1] * c
-        y_t /= np.maximum(np.sqrt((y_t * y_t).sum(axis=1)), 1e-12)[:, None]
-        target_axes = np.stack([_cross(y_t, z_t), y_t, z_t], axis=1)  # [N, 3, 3], rows x_t, y_t, z_t
+        integral = self.pos_integral + pos_err * dt
+        self.pos_integral = integral = np.minimum(np.maximum(integral, self._pos_i_lo), self._pos_i_hi)
+        thrust_vec = np.concatenate((pos_err, integral, vel_err), 1) @ self.pos_gain + self._gravity
+        scalar_thrust = (thrust_vec * rot[:, :, 2]) @ ones
+        # desired attitude: body z along the thrust vector, body x as close to the target heading
+        # x_c = (cos yaw, sin yaw, 0) as possible: y_t ~ z_t x x_c, x_t ~ x_c - (x_c . z_t) z_t
+        z_t = thrust_vec / np.maximum(np.sqrt((thrust_vec * thrust_vec) @ ones), 1e-12)[:, None]
+        if isinstance(target_yaw, (float, int)):
+            x_c, cross_x_c = self._heading_for(float(target_yaw))
+            y_raw = z_t @ cross_x_c
+            x_raw = x_c - (z_t @ x_c[0])[:, None] * z_t
+        else:
+            x_c = np.stack([np.cos(target_yaw), np.sin(target_yaw), np.zeros(n)], axis=1)
+            y_raw = _cross(z_t, x_c)
+            x_raw = x_c - ((z_t * x_c) @ ones)[:, None] * z_t
+        inv = (1.0 / np.maximum(np.sqrt((y_raw * y_raw) @ ones), 1e-12))[:, None]
+        target_axes = np.concatenate((x_raw * inv, y_raw * inv, z_t), 1).reshape(n, 3, 3)  # rows x_t, y_t, z_t
         # attitude loop: rotation error vee(Rt^T R - R^T Rt), rate error from finite differences of rpy
-        a = np.matmul(target_axes, rot)  # a[n, i, j] = target axis i . body axis j
-        rot_err = (a - a.transpose(0, 2, 1))[:, _VEE_I, _VEE_J]
+        a = np.matmul(target_axes, rot).reshape(n, 9)  # a[n, 3 i + j] = target axis i . body axis j
+        rot_err = a[:, _VEE_PLUS] - a[:, _VEE_MINUS]
         d_rpy = rpy - (rpy if self.last_rpy is None else self.last_rpy)
-        d_rpy[:, 2] = (d_rpy[:, 2] + np.pi) % (2 * np.pi) - np.pi  # yaw wraps at +-pi
+        d_rpy = np.remainder(d_rpy + self._pi, self._two_pi) - self._pi  # angles wrap at +-pi
         self.last_rpy = rpy.copy()
-        self.att_integral = np.minimum(np.maximum(self.att_integral - rot_err * dt, -ATT_I_LIMIT), ATT_I_LIMIT)
-        torques = self.att_i * self.att_integral - self.att_p * rot_err - self.att_d_over_dt * d_rpy
-        torques = np.minimum(np.maximum(torques, -TORQUE_LIMIT), TORQUE_LIMIT)
-        pwm = np.minimum(np.maximum(thrust_pwm[:, None] + torques @ MIXER.T, MIN_PWM), MAX_PWM)
-        return PWM2RPM_SCALE * pwm + PWM2RPM_CONST
+        integral = self.att_integral - rot_err * dt
+        self.att_integral = integral = np.minimum(np.maximum(integral, self._att_i_lo), self._att_i_hi)
+        torques = np.concatenate((integral, rot_err, d_rpy), 1) @ self.att_gain
+        torques = np.minimum(np.maximum(torques, self._torque_lo), self._torque_hi)
+        # mixer; thrust and torque PWM are affine in rpm, so it is done in rpm directly
+        collective = np.sqrt(np.maximum(scalar_thrust, 0.0) * _RPM_FROM_THRUST)[:, None]
+        rpm = torques @ self.mixer_rpm + collective
+        return np.minimum(np.maximum(rpm, self._rpm_lo), self._rpm_hi)
+
+    def _heading_for(self, yaw: float) -> tuple[np.ndarray, np.ndarray]:
+        """(x_c [N, 3], K [3, 3]) for a scalar target yaw, with z @ K = z x x_c; cached for the last yaw."""
+        if self._heading_yaw != yaw:
+            x_c = np.array([np.cos(yaw), np.sin(yaw), 0.0])
+            self._heading_yaw, self._heading = yaw, (np.tile(x_c, (self.n, 1)), _skew(x_c))
+        return self._heading

@@ -79,13 +79,15 @@ def check_config(cfg: EnvConfig) -> str:
     return task
 
 
-OBS_INV_SCALE = 1.0 / OBS_SCALE
+OBS_INV_SCALE = (1.0 / OBS_SCALE).astype(np.float32)
+OBS_LOW_NORMALISED = (OBS_LOW / OBS_SCALE).astype(np.float32)
 
 
-def _kin(world: DroneWorld) -> np.ndarray:
-    """[N, 12] float32 normalised kinematic vectors (pos, rpy, vel, ang_vel) of all drones."""
-    raw = world.state[:, :OBS_SIZE]
-    return (np.minimum(np.maximum(raw, OBS_LOW), OBS_SCALE) * OBS_INV_SCALE).astype(np.float32)
+def _full(x, n: int, dtype=np.float64) -> np.ndarray:
+    """A constant repeated to [n, len(x)]: elementwise NumPy on tiny arrays is about twice as fast
+    without broadcasting, which matters at thousands of steps per second."""
+    x = np.atleast_1d(np.asarray(x, dtype=dtype))
+    return np.ascontiguousarray(np.broadcast_to(x, (n, x.shape[0])))
 
 
 def _random_positions(rng: np.random.Generator, n: int) -> np.ndarray:
@@ -112,6 +114,8 @@ class DroneTeamEnv(TeamEnv):
         self.n = n
         self.max_steps = cfg.episode_steps or int(round(DEFAULT_EPISODE_SECONDS * cfg.control_hz))
         self.world = DroneWorld(n, cfg.physics_hz, cfg.control_hz, cfg.ground_effect, cfg.drag, cfg.downwash)
+        # rpm actions with kin observations need rotation matrices only for videos: computed on demand
+        self.world.keep_rot = cfg.act != "rpm" or cfg.obs == "rgb" or self.world.effects
         self.pid = CascadedPID(n, 1.0 / cfg.control_hz)
         act_size = 4 if cfg.act == "rpm" else 3
         obs_shape = (OBS_SIZE,) if cfg.obs == "kin" else (IMAGE_H, IMAGE_W, 4)
@@ -127,6 +131,12 @@ class DroneTeamEnv(TeamEnv):
             control_hz=float(cfg.control_hz), max_steps=self.max_steps, options=options)
         self.teammates = np.array([[j for j in range(n) if j != i] for i in range(n)], dtype=np.int64)
         self.images = np.zeros((n, IMAGE_H, IMAGE_W, 4), dtype=np.uint8) if cfg.obs == "rgb" else None
+        self.rewards = tasks.RewardFunction(self.task, cfg.reward, n)
+        self._obs_scale = _full(OBS_INV_SCALE, n, np.float32)
+        self._obs_lo, self._obs_hi = _full(OBS_LOW_NORMALISED, n, np.float32), _full(np.ones(OBS_SIZE), n, np.float32)
+        self._act_scale = _full({"rpm": RPM_ACTION_SCALE * v.HOVER_RPM, "pid": PID_ACTION_SCALE,
+                                 "vel": SPEED_LIMIT}[cfg.act], n)[:, :1].repeat(act_size, axis=1)
+        self._hover = _full(np.full(4, v.HOVER_RPM), n)
         self.rng = np.random.default_rng(0)
         self.t = 0
 
@@ -144,10 +154,10 @@ class DroneTeamEnv(TeamEnv):
 
     def step(self, actions: np.ndarray) -> TeamStep:
         """actions: [N, 4] (rpm) or [N, 3] (pid, vel) in [-1, 1]."""
-        a = self.check_actions(actions).astype(np.float64)
+        a = self.check_actions(actions)  # float32 [N, A], clipped to [-1, 1]
         self.world.step(self.action_to_rpm(a))
         self.t += 1
-        r = tasks.individual_rewards(self.task, self.cfg.reward, self.world.pos)
+        r = self.rewards(self.world.pos)
         return self._observe(float(r.sum()), r, truncated=self.t >= self.max_steps)
 
     def render(self) -> np.ndarray:
@@ -161,28 +171,29 @@ class DroneTeamEnv(TeamEnv):
     def action_to_rpm(self, a: np.ndarray) -> np.ndarray:
         """Clipped actions [N, A] -> motor speeds [N, 4] (runs the PID for pid/vel)."""
         w = self.world
+        scaled = a * self._act_scale  # rpm offsets, position offsets (m) or velocities (m/s)
         if self.cfg.act == "rpm":
-            return v.HOVER_RPM * (1.0 + RPM_ACTION_SCALE * a)
+            return scaled + self._hover
         if self.cfg.act == "pid":
-            return self.pid.rpm(w.pos, w.rot, w.rpy, w.vel, w.pos + PID_ACTION_SCALE * a)
-        return self.pid.rpm(w.pos, w.rot, w.rpy, w.vel, w.pos, target_vel=SPEED_LIMIT * a, target_yaw=w.rpy[:, 2])
+            return self.pid.rpm(w.pos, w.rot, w.rpy, w.vel, w.pos + scaled)
+        return self.pid.rpm(w.pos, w.rot, w.rpy, w.vel, w.pos, target_vel=scaled, target_yaw=w.rpy[:, 2])
 
     def _observe(self, reward: float, agent_rewards: np.ndarray, truncated: bool) -> TeamStep:
         w = self.world
-        kin = _kin(w)
+        raw = w.state[:, :OBS_SIZE].astype(np.float32)  # one copy; the labels are views of it
+        kin = np.minimum(np.maximum(raw * self._obs_scale, self._obs_lo), self._obs_hi)
         if self.images is None:
             obs = kin
         else:
             if self.t % self.cfg.frame_every == 0:
                 w.onboard_images(self.images, self.cfg.rgb_fourth)
             obs = self.images.copy()
-        raw = w.state[:, :OBS_SIZE].astype(np.float32)  # one copy; the labels are views of it
         labels = {
             "position": raw[:, 0:3],
             "velocity": raw[:, 6:9],
             "attitude": raw[:, 3:6],
             "angular_velocity": raw[:, 9:12],
-            "teammates_rel_position": (w.pos[self.teammates] - w.pos[:, None, :]).astype(np.float32),
+            "teammates_rel_position": raw[self.teammates, 0:3] - raw[:, None, 0:3],
         }
         return TeamStep(obs=obs, global_state=kin.reshape(-1), labels=labels, reward=reward,
                         terminated=False, truncated=truncated, info={"agent_rewards": agent_rewards, "t": self.t})

@@ -14,7 +14,7 @@ import pybullet as p
 import pybullet_data
 
 from ma2cl.collect.drones import vehicle as v
-from ma2cl.collect.drones.control import matrix_to_rpy, quat_to_matrix
+from ma2cl.collect.drones.control import quat_to_matrix
 
 IMAGE_H, IMAGE_W = 48, 64
 CAMERA_FOV = 60.0
@@ -54,6 +54,8 @@ class DroneWorld:
         self.substeps = physics_hz // control_hz
         self.ground_effect, self.drag, self.downwash = ground_effect, drag, downwash
         self.effects = ground_effect or drag or downwash
+        self.keep_rot = True
+        """Read rotation matrices with every state (set False when only a few steps need them)."""
         self.cid = p.connect(p.DIRECT)
         c = self.cid
         p.setPhysicsEngineParameter(deterministicOverlappingPairs=1, physicsClientId=c)
@@ -97,18 +99,28 @@ class DroneWorld:
         self.read_state()
 
     def read_state(self) -> None:
-        """Refresh ``state`` [N, 25] = pos, rpy, vel, ang_vel (world frame), quat (x, y, z, w), rot
-        (body-to-world, row-major), and the views pos, rpy, vel, ang_vel [N, 3], quat [N, 4], rot [N, 3, 3]."""
+        """Refresh ``state`` [N, 16] = pos, rpy, vel, ang_vel (world frame), quat (x, y, z, w), and
+        the views pos, rpy, vel, ang_vel [N, 3], quat [N, 4]; ``rot`` [N, 3, 3] (body-to-world)
+        comes from PyBullet too when ``keep_rot`` is set, else it is computed when first used."""
         c = self.cid
-        rows = []
+        rows, mats = [], []
         for b in self.ids:
             pos, quat = p.getBasePositionAndOrientation(b, physicsClientId=c)
             vel, ang = p.getBaseVelocity(b, physicsClientId=c)
-            rows.append(pos + p.getEulerFromQuaternion(quat) + vel + ang + quat + p.getMatrixFromQuaternion(quat))
+            rows.append(pos + p.getEulerFromQuaternion(quat) + vel + ang + quat)
+            if self.keep_rot:
+                mats.append(p.getMatrixFromQuaternion(quat))
         self.state = state = np.array(rows)
         self.pos, self.rpy, self.vel, self.ang_vel = state[:, 0:3], state[:, 3:6], state[:, 6:9], state[:, 9:12]
         self.quat = state[:, 12:16]
-        self.rot = state[:, 16:25].reshape(self.n, 3, 3)
+        self._rot = np.array(mats).reshape(self.n, 3, 3) if self.keep_rot else None
+
+    @property
+    def rot(self) -> np.ndarray:
+        """[N, 3, 3] body-to-world rotation matrices (columns: body axes in the world frame)."""
+        if self._rot is None:
+            self._rot = quat_to_matrix(self.quat)
+        return self._rot
 
     # forces and stepping ----------------------------------------------------------------------
     def wrench(self, rpm: np.ndarray) -> np.ndarray:

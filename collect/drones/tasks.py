@@ -25,6 +25,41 @@ TARGET = {"flock": np.array([0.0, 0.0, 1.0]), "leader_follower": np.array([0.0, 
 """The leader's target point p per task."""
 
 
+class RewardFunction:
+    """The individual rewards of one task and variant for N drones, as one quadratic form:
+    r = -(((M @ x - q) ** 2) @ S) with x the flattened positions [3N], M [3N, 3N] the weighted
+    differences each reward squares, q the weighted target, and S [3N, N] summing each drone's
+    three terms. Same numbers as ``individual_rewards``, in four NumPy operations."""
+
+    def __init__(self, task: str, variant: str, n: int):
+        weights = np.zeros((n, 3))  # per drone and axis: the weight of the squared difference
+        diff = np.zeros((n, n))  # row i: which positions drone i's difference combines
+        diff[0, 0] = 1.0
+        weights[0] = 1.0
+        for i in range(1, n):
+            diff[i, i] = 1.0
+            if task == "flock":
+                diff[i, i - 1] = -1.0
+                weights[i, 1 if variant == "paper" else 2] = 1.0
+            else:
+                diff[i, 0] = -1.0
+                if variant == "paper":
+                    weights[i] = 1.0 / n
+                else:
+                    weights[i, 2] = 1.0 / n
+        root = np.sqrt(weights).reshape(-1)  # [3N]
+        self.m = root[:, None] * np.kron(diff, np.eye(3))
+        q = np.zeros((n, 3))
+        q[0] = TARGET[task]
+        self.q = root * q.reshape(-1)
+        self.s = -np.kron(np.eye(n), np.ones((3, 1)))
+
+    def __call__(self, pos: np.ndarray) -> np.ndarray:
+        """pos: [N, 3] -> [N] individual rewards (float64)."""
+        d = self.m @ pos.reshape(-1) - self.q
+        return (d * d) @ self.s
+
+
 def individual_rewards(task: str, variant: str, pos: np.ndarray) -> np.ndarray:
     """pos: [N, 3] world positions -> [N] individual rewards (float64)."""
     n = pos.shape[0]
