@@ -96,20 +96,15 @@ def test_sigkill_then_info_then_resume(tmp_path):
     summary = json.loads(r.stdout)
     killed_at = summary["episodes"]
     assert 4 <= killed_at < 400 and summary["n_agents"] == 6 and summary["steps"] == 40 * killed_at
-    r = _ma2cl(*[a if a != "400" else "12" for a in args][:-1], "--resume", "--no-progress")
-    if killed_at < 12:
-        assert r.returncode == 0, r.stderr
-        ds = open_dataset(out)
-        np.testing.assert_array_equal(ds.episode_index, np.arange(12))
-        np.testing.assert_array_equal(ds.episode_seed, [episode_seed(3, e) for e in range(12)])
-        assert len(set(ds.episode_seed.tolist())) == 12
-        assert any(s.name.startswith("shard-01-") for s in ds.shards)
-    else:
-        assert r.returncode == 2 and "already holds episode index" in r.stderr
-    # resuming to the larger target fills exactly the gaps
-    final = max(killed_at, 12) + 3
+    # workers take every W-th index, so a killed run has gaps below its largest index
+    top = summary["episode_index_max"]
+    r = _ma2cl(*[a if a != "400" else str(top) for a in args], "--resume")
+    assert r.returncode == 2 and "already holds episode index" in r.stderr
+    final = top + 4
     r = _ma2cl(*[a if a != "400" else str(final) for a in args], "--resume")
     assert r.returncode == 0, r.stderr
     ds = open_dataset(out)
     np.testing.assert_array_equal(ds.episode_index, np.arange(final))
     np.testing.assert_array_equal(ds.episode_seed, [episode_seed(3, e) for e in range(final)])
+    assert any(s.name.startswith("shard-01-") for s in ds.shards)
+    assert ds.n_steps == 40 * final
