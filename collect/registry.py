@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import importlib
 from dataclasses import dataclass
-from typing import Callable, Literal
+from typing import Annotated, Callable, Literal
 
 import tyro
 
@@ -20,7 +20,7 @@ from ma2cl.core.errors import UserError
 class EnvConfig:
     """Which environment to build, and its options (each names the family it applies to)."""
 
-    env: tyro.conf.Positional[str] = "drones/flock"
+    env: Annotated[str, tyro.conf.Positional, tyro.conf.arg(metavar="ENV")] = "drones/flock"
     """Environment id: drones/flock, drones/leader_follower or mamujoco/<Scenario>-<layout>."""
     obs: Literal["kin", "rgb"] = "kin"
     """(drones) Observations: kin = 12-d kinematic state, rgb = 64x48x4 onboard camera."""
