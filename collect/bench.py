@@ -6,12 +6,15 @@ The environment is stepped with zero actions (drones: hover rpm, or hold positio
 so that it runs the same physics as the family's bare loop (``bare_steps_per_s`` in the family
 module: for drones the same bodies, forces and stepping at hover rpm with no environment logic).
 Episode resets are included in the environment's time. Environment and bare loop run
-alternately ``repeats`` times; the medians are reported, and ratio = env / bare.
+alternately ``repeats`` times; the medians are reported, and ratio = env / bare. Families whose
+bare loop takes ``zero_actions`` / ``cpu_time`` keywords get them (zero actions always; CPU time
+with ``--cpu-time``).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import inspect
 import json
 import statistics
 import time
@@ -35,12 +38,15 @@ class EnvBenchConfig:
     """Reset seed of the first episode (later episodes use seed + k)."""
     repeats: int = 3
     """Alternating environment / bare-loop measurements; the medians are reported."""
+    cpu_time: bool = False
+    """Measure this process's CPU time instead of wall time (steadier on a shared machine)."""
     json: bool = False
     """Print one JSON object instead of a readable line."""
 
 
-def env_steps_per_s(cfg: EnvConfig, steps: int, seed: int) -> float:
+def env_steps_per_s(cfg: EnvConfig, steps: int, seed: int, cpu_time: bool = False) -> float:
     """Steps per second of ``make_env(cfg)`` under zero actions, resets included."""
+    clock = time.process_time if cpu_time else time.perf_counter
     env = make_env(cfg)
     try:
         spec = env.spec
@@ -51,13 +57,13 @@ def env_steps_per_s(cfg: EnvConfig, steps: int, seed: int) -> float:
             env.step(actions)
         episode = 0
         env.reset(seed)
-        start = time.perf_counter()
+        start = clock()
         for _ in range(steps):
             step = env.step(actions)
             if step.terminated or step.truncated:
                 episode += 1
                 env.reset(seed + episode)
-        return steps / (time.perf_counter() - start)
+        return steps / (clock() - start)
     finally:
         env.close()
 
@@ -69,14 +75,18 @@ def bench_env(cfg: EnvBenchConfig) -> dict:
     family = _family(cfg.env.env)
     if not hasattr(family, "bare_steps_per_s"):
         raise UserError(f"environment family of '{cfg.env.env}' has no bare loop to compare with")
+    accepted = inspect.signature(family.bare_steps_per_s).parameters
+    if cfg.cpu_time and "cpu_time" not in accepted:
+        raise UserError(f"--cpu-time: the bare loop of '{cfg.env.env}' measures wall time only")
+    extra = {k: val for k, val in (("zero_actions", True), ("cpu_time", cfg.cpu_time)) if k in accepted}
     env_rates, bare_rates = [], []
     for _ in range(cfg.repeats):
-        env_rates.append(env_steps_per_s(cfg.env, cfg.steps, cfg.seed))
-        bare_rates.append(float(family.bare_steps_per_s(cfg.env, cfg.steps, cfg.seed)))
+        env_rates.append(env_steps_per_s(cfg.env, cfg.steps, cfg.seed, cfg.cpu_time))
+        bare_rates.append(float(family.bare_steps_per_s(cfg.env, cfg.steps, cfg.seed, **extra)))
     steps_per_s, bare = statistics.median(env_rates), statistics.median(bare_rates)
     result = {
         "env": cfg.env.env, "obs": cfg.env.obs, "act": cfg.env.act, "agents": cfg.env.agents,
-        "steps": cfg.steps, "repeats": cfg.repeats,
+        "steps": cfg.steps, "repeats": cfg.repeats, "clock": "cpu" if cfg.cpu_time else "wall",
         "steps_per_s": round(steps_per_s, 1), "bare_steps_per_s": round(bare, 1),
         "ratio": round(steps_per_s / bare, 3),
     }
@@ -84,5 +94,6 @@ def bench_env(cfg: EnvBenchConfig) -> dict:
         print(json.dumps(result))
     else:
         print(f"{cfg.env.env}: {steps_per_s:.0f} steps/s, bare loop {bare:.0f} steps/s, "
-              f"ratio {steps_per_s / bare:.2f} (median of {cfg.repeats} x {cfg.steps} steps)")
+              f"ratio {steps_per_s / bare:.2f} (median of {cfg.repeats} x {cfg.steps} steps, "
+              f"{'CPU' if cfg.cpu_time else 'wall'} time)")
     return result

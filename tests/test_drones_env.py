@@ -90,7 +90,7 @@ def test_team_reward_is_the_sum_of_individual_rewards_from_the_stepped_state():
     env.reset(3)
     step = env.step(np.zeros((3, 3)))
     r = tasks.individual_rewards("leader_follower", "original", env.world.pos)
-    np.testing.assert_allclose(step.info["agent_rewards"], r)
+    np.testing.assert_allclose(step.info["agent_rewards"], r, rtol=1e-12)
     assert step.reward == pytest.approx(r.sum())
     env.close()
 
@@ -207,5 +207,7 @@ def test_pettingzoo_parallel_api():
 @pytest.mark.parametrize("variant", tasks.REWARDS)
 def test_reward_function_matches_the_formulas(task, variant):
     pos = np.random.default_rng(0).normal(size=(5, 3))
-    np.testing.assert_allclose(tasks.RewardFunction(task, variant, 5)(pos),
-                               tasks.individual_rewards(task, variant, pos), rtol=1e-12, atol=1e-14)
+    rewards, team = tasks.RewardFunction(task, variant, 5)(pos)
+    expected = tasks.individual_rewards(task, variant, pos)
+    np.testing.assert_allclose(rewards, expected, rtol=1e-12, atol=1e-14)
+    assert team == pytest.approx(expected.sum(), rel=1e-12)

@@ -129,7 +129,13 @@ class DroneTeamEnv(TeamEnv):
             labels={"position": (n, 3), "velocity": (n, 3), "attitude": (n, 3), "angular_velocity": (n, 3),
                     "teammates_rel_position": (n, n - 1, 3)},
             control_hz=float(cfg.control_hz), max_steps=self.max_steps, options=options)
-        self.teammates = np.array([[j for j in range(n) if j != i] for i in range(n)], dtype=np.int64)
+        # teammates_rel_position = (rel_matrix @ positions).reshape(N, N-1, 3): row (i, k) is x_j - x_i
+        # for the k-th teammate j of i in increasing index order
+        self.rel_matrix = np.zeros((n * (n - 1), n), dtype=np.float32)
+        for i in range(n):
+            for k, j in enumerate(j for j in range(n) if j != i):
+                self.rel_matrix[i * (n - 1) + k, j] = 1.0
+                self.rel_matrix[i * (n - 1) + k, i] = -1.0
         self.images = np.zeros((n, IMAGE_H, IMAGE_W, 4), dtype=np.uint8) if cfg.obs == "rgb" else None
         self.rewards = tasks.RewardFunction(self.task, cfg.reward, n)
         self._obs_scale = _full(OBS_INV_SCALE, n, np.float32)
@@ -157,8 +163,8 @@ class DroneTeamEnv(TeamEnv):
         a = self.check_actions(actions)  # float32 [N, A], clipped to [-1, 1]
         self.world.step(self.action_to_rpm(a))
         self.t += 1
-        r = self.rewards(self.world.pos)
-        return self._observe(float(r.sum()), r, truncated=self.t >= self.max_steps)
+        r, team = self.rewards(self.world.pos)
+        return self._observe(team, r, truncated=self.t >= self.max_steps)
 
     def render(self) -> np.ndarray:
         """The chase view: [240, 320, 3] uint8."""
@@ -193,7 +199,7 @@ class DroneTeamEnv(TeamEnv):
             "velocity": raw[:, 6:9],
             "attitude": raw[:, 3:6],
             "angular_velocity": raw[:, 9:12],
-            "teammates_rel_position": raw[self.teammates, 0:3] - raw[:, None, 0:3],
+            "teammates_rel_position": (self.rel_matrix @ raw[:, 0:3]).reshape(self.n, self.n - 1, 3),
         }
         return TeamStep(obs=obs, global_state=kin.reshape(-1), labels=labels, reward=reward,
                         terminated=False, truncated=truncated, info={"agent_rewards": agent_rewards, "t": self.t})
@@ -203,12 +209,13 @@ def make(cfg: EnvConfig) -> DroneTeamEnv:
     return DroneTeamEnv(cfg)
 
 
-def bare_steps_per_s(cfg: EnvConfig, steps: int, seed: int = 0) -> float:
+def bare_steps_per_s(cfg: EnvConfig, steps: int, seed: int = 0, cpu_time: bool = False) -> float:
     """Control steps per second of a bare PyBullet loop over the same world: per physics step the
     same two force calls per drone (the hover wrench) and ``stepSimulation``; per control step the
     drones' states read as PyBullet returns them; for rgb the same camera images at the same rate.
     No controller, NumPy state, observations, labels or rewards. The loop is deterministic; ``seed``
-    is accepted for the common benchmark interface."""
+    is accepted for the common benchmark interface. ``cpu_time`` measures this process's CPU time
+    instead of wall time (steadier on a shared machine)."""
     import pybullet as p
 
     from ma2cl.collect.drones.sim import BODY_TORQUE_FLAG
@@ -217,15 +224,18 @@ def bare_steps_per_s(cfg: EnvConfig, steps: int, seed: int = 0) -> float:
     world = DroneWorld(cfg.agents, cfg.physics_hz, cfg.control_hz, cfg.ground_effect, cfg.drag, cfg.downwash)
     try:
         world.place(v.start_positions(cfg.agents))
-        wrench = world.wrench(np.full((cfg.agents, 4), v.HOVER_RPM)).tolist()
+        wrenches = [(w[:3], w[3:]) for w in world.wrench(np.full((cfg.agents, 4), v.HOVER_RPM)).tolist()]
         images = np.zeros((cfg.agents, IMAGE_H, IMAGE_W, 4), dtype=np.uint8)
         rgb, c, zero, bodies = cfg.obs == "rgb", world.cid, [0.0, 0.0, 0.0], world.ids
-        start = time.perf_counter()
-        for t in range(steps):
+        clock = time.process_time if cpu_time else time.perf_counter
+        start = None
+        for t in range(-5, steps):  # five untimed warm-up steps, as the environment benchmark has
+            if t == 0:
+                start = clock()
             for _ in range(world.substeps):
-                for body, w in zip(bodies, wrench):
-                    p.applyExternalForce(body, -1, w[:3], zero, p.LINK_FRAME, physicsClientId=c)
-                    p.applyExternalTorque(body, -1, w[3:], BODY_TORQUE_FLAG, physicsClientId=c)
+                for body, (force, torque) in zip(bodies, wrenches):
+                    p.applyExternalForce(body, -1, force, zero, p.LINK_FRAME, physicsClientId=c)
+                    p.applyExternalTorque(body, -1, torque, BODY_TORQUE_FLAG, physicsClientId=c)
                 p.stepSimulation(physicsClientId=c)
             for body in bodies:
                 p.getBasePositionAndOrientation(body, physicsClientId=c)
@@ -233,6 +243,6 @@ def bare_steps_per_s(cfg: EnvConfig, steps: int, seed: int = 0) -> float:
             if rgb and t % cfg.frame_every == 0:
                 world.read_state()
                 world.onboard_images(images, cfg.rgb_fourth)
-        return steps / (time.perf_counter() - start)
+        return steps / (clock() - start)
     finally:
         world.close()

@@ -5,7 +5,7 @@ Formation (the task's intended behaviour; drone 0 leads):
                     along +x from drone i-1 (same y and z: good for both reward variants).
   leader_follower:  the leader flies to p; the followers keep slots on a horizontal ring of radius
                     ``spacing`` around the leader, at its height.
-Every goal is pushed away from teammates closer than 0.3 m (collision avoidance).
+Every goal is pushed away from teammates closer than 0.18 m (collision avoidance).
 Exploration, all scaled by ``noise`` (0 = the clean formation controller, deterministic):
   per episode  the leader's goal is p + noise * U(-1, 1) * (0.5, 0.5, 0.3) m and the spacing is
                drawn from [0.2, 0.4] m;

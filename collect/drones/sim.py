@@ -159,13 +159,13 @@ class DroneWorld:
     def step(self, rpm: np.ndarray) -> None:
         """One control period: ``substeps`` physics steps at constant rpm [N, 4], then read state."""
         c = self.cid
-        wrench = None
+        wrenches = None
         for _ in range(self.substeps):
-            if wrench is None or self.effects:
-                wrench = self.wrench(rpm).tolist()
-            for body, w in zip(self.ids, wrench):
-                p.applyExternalForce(body, -1, w[:3], self._zero, p.LINK_FRAME, physicsClientId=c)
-                p.applyExternalTorque(body, -1, w[3:], BODY_TORQUE_FLAG, physicsClientId=c)
+            if wrenches is None or self.effects:
+                wrenches = [(w[:3], w[3:]) for w in self.wrench(rpm).tolist()]
+            for body, (force, torque) in zip(self.ids, wrenches):
+                p.applyExternalForce(body, -1, force, self._zero, p.LINK_FRAME, physicsClientId=c)
+                p.applyExternalTorque(body, -1, torque, BODY_TORQUE_FLAG, physicsClientId=c)
             p.stepSimulation(physicsClientId=c)
             if self.effects:
                 self.read_state()

@@ -29,7 +29,8 @@ class RewardFunction:
     """The individual rewards of one task and variant for N drones, as one quadratic form:
     r = -(((M @ x - q) ** 2) @ S) with x the flattened positions [3N], M [3N, 3N] the weighted
     differences each reward squares, q the weighted target, and S [3N, N] summing each drone's
-    three terms. Same numbers as ``individual_rewards``, in four NumPy operations."""
+    three terms (plus a column for the team sum). Same numbers as ``individual_rewards``, in four
+    NumPy operations."""
 
     def __init__(self, task: str, variant: str, n: int):
         weights = np.zeros((n, 3))  # per drone and axis: the weight of the squared difference
@@ -52,12 +53,15 @@ class RewardFunction:
         q = np.zeros((n, 3))
         q[0] = TARGET[task]
         self.q = root * q.reshape(-1)
-        self.s = -np.kron(np.eye(n), np.ones((3, 1)))
+        s = -np.kron(np.eye(n), np.ones((3, 1)))
+        self.s = np.concatenate([s, s.sum(axis=1, keepdims=True)], axis=1)  # last column: the team sum
+        self.n = n
 
-    def __call__(self, pos: np.ndarray) -> np.ndarray:
-        """pos: [N, 3] -> [N] individual rewards (float64)."""
+    def __call__(self, pos: np.ndarray) -> tuple[np.ndarray, float]:
+        """pos: [N, 3] -> ([N] individual rewards (float64), team reward = their sum)."""
         d = self.m @ pos.reshape(-1) - self.q
-        return (d * d) @ self.s
+        out = (d * d) @ self.s
+        return out[: self.n], float(out[self.n])
 
 
 def individual_rewards(task: str, variant: str, pos: np.ndarray) -> np.ndarray:

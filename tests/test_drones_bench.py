@@ -1,0 +1,22 @@
+"""The environment benchmark: command-line parsing and a tiny run."""
+
+import json
+
+from ma2cl.collect.bench import EnvBenchConfig, bench_env
+from ma2cl.core.config import parse
+
+
+def test_bench_command_line_parses_env_options_without_prefix():
+    cfg = parse(EnvBenchConfig, ["drones/leader_follower", "--obs", "kin", "--act", "rpm", "--agents", "3",
+                                 "--steps", "50", "--json"], prog="ma2cl bench env")
+    assert (cfg.env.env, cfg.env.act, cfg.env.agents, cfg.steps, cfg.json) == ("drones/leader_follower", "rpm", 3, 50, True)
+
+
+def test_bench_env_reports_env_and_bare_rates(capsys):
+    cfg = parse(EnvBenchConfig, ["drones/flock", "--act", "rpm", "--agents", "2", "--steps", "60",
+                                 "--repeats", "1", "--episode-steps", "25", "--json"], prog="ma2cl bench env")
+    result = bench_env(cfg)
+    printed = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert printed == result
+    assert result["steps_per_s"] > 0 and result["bare_steps_per_s"] > 0
+    assert abs(result["ratio"] - result["steps_per_s"] / result["bare_steps_per_s"]) < 0.01
