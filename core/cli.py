@@ -99,6 +99,9 @@ def main(argv: list[str] | None = None) -> None:
     except KeyboardInterrupt:
         print("ma2cl: interrupted", file=sys.stderr)
         code = 130
+    except BrokenPipeError:  # output piped into a command that stopped reading (e.g. head)
+        sys.stderr.close()
+        code = 0
     sys.exit(code)
 
 
