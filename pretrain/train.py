@@ -361,6 +361,8 @@ def pretrain(cfg: PretrainConfig) -> dict:
         bar.close()
         if run is not None:
             run.close()
+        if dist_info.world > 1 and torch.distributed.is_initialized():
+            torch.distributed.destroy_process_group()
     return {"run": str(cfg.out), "step": max(start, cfg.steps), **last_log}
 
 
