@@ -103,17 +103,21 @@ class DroneWorld:
         the views pos, rpy, vel, ang_vel [N, 3], quat [N, 4]; ``rot`` [N, 3, 3] (body-to-world)
         comes from PyBullet too when ``keep_rot`` is set, else it is computed when first used."""
         c = self.cid
-        rows, mats = [], []
+        flat, mats = [], []  # one flat list -> one np.fromiter: the cheapest conversion here
         for b in self.ids:
             pos, quat = p.getBasePositionAndOrientation(b, physicsClientId=c)
             vel, ang = p.getBaseVelocity(b, physicsClientId=c)
-            rows.append(pos + p.getEulerFromQuaternion(quat) + vel + ang + quat)
+            flat += pos
+            flat += p.getEulerFromQuaternion(quat)
+            flat += vel
+            flat += ang
+            flat += quat
             if self.keep_rot:
-                mats.append(p.getMatrixFromQuaternion(quat))
-        self.state = state = np.array(rows)
+                mats += p.getMatrixFromQuaternion(quat)
+        self.state = state = np.fromiter(flat, np.float64, 16 * self.n).reshape(self.n, 16)
         self.pos, self.rpy, self.vel, self.ang_vel = state[:, 0:3], state[:, 3:6], state[:, 6:9], state[:, 9:12]
         self.quat = state[:, 12:16]
-        self._rot = np.array(mats).reshape(self.n, 3, 3) if self.keep_rot else None
+        self._rot = np.fromiter(mats, np.float64, 9 * self.n).reshape(self.n, 3, 3) if self.keep_rot else None
 
     @property
     def rot(self) -> np.ndarray:
