@@ -30,6 +30,8 @@ class DemoConfig:
     """Environment id for collection and fine-tuning."""
     episodes: int = 40
     """Episodes to collect (240 steps each for drones)."""
+    episode_steps: int = 0
+    """Episode length in steps (0 = the environment's default: 240 = 5 s for drones)."""
     workers: int = 2
     """Collection worker processes."""
     pretrain_steps: int = 1000
@@ -66,11 +68,12 @@ def demo(cfg: DemoConfig) -> dict:
     (out / MARKER).write_text("written by ma2cl demo\n")
     data, pre, probe_dir, ft = out / "data", out / "pretrain", out / "probe", out / "finetune"
     seed = ["--seed", str(cfg.seed)]
+    env = [cfg.env, "--obs", "kin", "--act", "pid", "--agents", "4", "--episode-steps", str(cfg.episode_steps)]
     log: list = []
     t0 = time.perf_counter()
 
     _stage("collect", "ma2cl.collect.collector", "CollectConfig", "collect",
-           [cfg.env, "--obs", "kin", "--act", "pid", "--agents", "4", "--policy", "scripted",
+           [*env, "--policy", "scripted",
             "--episodes", str(cfg.episodes), "--workers", str(cfg.workers), "--out", str(data), *seed], log)
     _stage("pretrain", "ma2cl.pretrain.train", "PretrainConfig", "pretrain",
            [str(data), "--objective", "ma2cl", "--encoder", "mlp", "--steps", str(cfg.pretrain_steps),
@@ -79,7 +82,7 @@ def demo(cfg: DemoConfig) -> dict:
                     [str(pre), "--data", str(data), "--baseline", "random", "--baseline", "raw",
                      "--out", str(probe_dir), *seed], log)
     _stage("finetune", "ma2cl.finetune.train", "FinetuneConfig", "finetune",
-           [cfg.env, "--obs", "kin", "--act", "pid", "--agents", "4", "--algo", "mappo", "--encoder", str(pre),
+           [*env, "--algo", "mappo", "--encoder", str(pre),
             "--steps", str(cfg.finetune_steps), "--envs", str(cfg.envs),
             "--eval-every", str(max(cfg.finetune_steps // 4, 1)), "--eval-episodes", "2", "--out", str(ft), *seed],
            log)
