@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
+from typing import Annotated, Literal
 
 import numpy as np
 import tyro
@@ -70,20 +70,64 @@ def info(cfg: InfoConfig) -> dict:
 
 @dataclass
 class ExportConfig:
-    """Export a native dataset to LeRobot v3 or Hugging Face parquet, or import one back (--to native)."""
+    """Export a native dataset to LeRobot v3 or Hugging Face parquet, or import one back (--to native).
+
+    Nothing here touches the network: push an export later (see docs/dataset-format.md, Exports).
+    """
 
     path: tyro.conf.Positional[Path]
-    """Source directory (a native dataset, or a LeRobot / HF export with --to native)."""
+    """Source directory: a native dataset (--to lerobot/hf), or an export of one (--to native)."""
     to: Literal["lerobot", "hf", "native"] = "lerobot"
-    """Target format."""
+    """Target format: lerobot (LeRobot v3.0, PNG images), hf (parquet + dataset card) or native (HDF5)."""
     out: Path = Path("data/export")
-    """Output directory."""
+    """Output directory; must not exist or be empty (an export never overwrites)."""
+    source: Annotated[Literal["auto", "lerobot", "hf"], tyro.conf.arg(name="from")] = "auto"
+    """With --to native, the source kind: auto detects hf (ma2cl.json with format ma2cl-hf-export) or
+    lerobot (meta/info.json)."""
     repo_id: str = "local/ma2cl"
-    """Dataset id recorded in the export (LeRobot repo_id; nothing is uploaded)."""
+    """Dataset id recorded in the export (LeRobot repo_id, dataset card title); nothing is uploaded."""
+    progress: bool = True
+    """Show a progress bar (a log line every 10 s off a terminal)."""
 
 
-def export(cfg: ExportConfig) -> None:
-    """Not implemented yet: LeRobot v3 / HF parquet exports and their import back."""
-    from ma2cl.core.errors import NotAvailableError
+def source_kind(path: Path) -> str:
+    """'hf' or 'lerobot' for an export directory (UserError naming what was looked for otherwise)."""
+    from ma2cl.datasets.export_hf import is_hf_export
+    from ma2cl.datasets.export_lerobot import is_lerobot_export
 
-    raise NotAvailableError(f"ma2cl export --to {cfg.to}: not available in this version of ma2cl yet")
+    if is_hf_export(path):
+        return "hf"
+    if is_lerobot_export(path):
+        return "lerobot"
+    raise UserError(f"{path}: not an export (expected ma2cl.json of an HF export, or meta/info.json of a LeRobot "
+                    f"dataset); pass --from lerobot or --from hf to say which")
+
+
+def export(cfg: ExportConfig) -> dict:
+    """Run one export or import; returns a summary (format, out, episodes, steps, bytes)."""
+    if cfg.to == "native":
+        kind = source_kind(cfg.path) if cfg.source == "auto" else cfg.source
+        if kind == "hf":
+            from ma2cl.datasets.export_hf import import_hf
+
+            summary = import_hf(cfg.path, cfg.out, show_progress=cfg.progress)
+        else:
+            from ma2cl.datasets.export_lerobot import import_lerobot
+
+            summary = import_lerobot(cfg.path, cfg.out, show_progress=cfg.progress)
+    else:
+        if cfg.source != "auto":
+            raise UserError(f"--from {cfg.source}: only used with --to native (the source of --to {cfg.to} is a "
+                            f"native dataset)")
+        if cfg.to == "hf":
+            from ma2cl.datasets.export_hf import export_hf
+
+            summary = export_hf(cfg.path, cfg.out, repo_id=cfg.repo_id, show_progress=cfg.progress)
+        else:
+            from ma2cl.datasets.export_lerobot import export_lerobot
+
+            summary = export_lerobot(cfg.path, cfg.out, repo_id=cfg.repo_id, show_progress=cfg.progress)
+    size = summary.get("bytes")
+    print(f"{cfg.path} -> {summary['out']} ({cfg.to}): {summary['episodes']} episodes, {summary['steps']} steps"
+          + (f", {size / 1e6:.2f} MB" if size is not None else ""))
+    return summary
