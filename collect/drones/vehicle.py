@@ -18,6 +18,7 @@ and the yaw torque is KM * (-rpm0^2 + rpm1^2 - rpm2^2 + rpm3^2).
 
 from __future__ import annotations
 
+import hashlib
 import math
 import os
 import tempfile
@@ -114,16 +115,15 @@ def urdf_text() -> str:
 """
 
 
-_URDF_PATH: str | None = None
-
-
 def urdf_path() -> str:
-    """Path of the generated URDF (written once per process into a temporary directory)."""
-    global _URDF_PATH
-    if _URDF_PATH is None or not os.path.isfile(_URDF_PATH):
-        folder = tempfile.mkdtemp(prefix="ma2cl-cf2x-")
-        path = os.path.join(folder, "cf2x.urdf")
-        with open(path, "w") as f:
-            f.write(urdf_text())
-        _URDF_PATH = path
-    return _URDF_PATH
+    """Path of the generated URDF: a file named by the hash of its text in the temporary directory,
+    written once (atomically) and shared by all processes, so worker processes do not pile up copies."""
+    text = urdf_text()
+    digest = hashlib.sha1(text.encode()).hexdigest()[:12]
+    path = os.path.join(tempfile.gettempdir(), f"ma2cl-cf2x-{digest}.urdf")
+    if not os.path.isfile(path):
+        fd, tmp = tempfile.mkstemp(prefix="ma2cl-cf2x-", suffix=".tmp")
+        with os.fdopen(fd, "w") as f:
+            f.write(text)
+        os.replace(tmp, path)
+    return path
