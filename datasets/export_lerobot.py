@@ -142,6 +142,7 @@ def export_lerobot(src: Path, out: Path, repo_id: str = "local/ma2cl", show_prog
     ``meta/ma2cl.json`` and ``meta/ma2cl_episodes.parquet``. Returns a summary.
     """
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
+    from lerobot.utils.utils import SuppressProgressBars
 
     ds = open_source(src)
     out = check_new_output(out)
@@ -154,7 +155,8 @@ def export_lerobot(src: Path, out: Path, repo_id: str = "local/ma2cl", show_prog
     lr = LeRobotDataset.create(repo_id, fps_of(spec), features, root=out, robot_type=spec.env_id, use_videos=False,
                                video_backend=VIDEO_BACKEND, image_writer_threads=image_writer_threads)
     task = f"{spec.env_id} ({json.dumps(ds.meta.get('policy'))} policy)"
-    with progress(ds.n_episodes, f"export lerobot {out.name}", unit="episodes", enabled=show_progress) as bar:
+    with progress(ds.n_episodes, f"export lerobot {out.name}", unit="episodes", enabled=show_progress) as bar, \
+            SuppressProgressBars():      # datasets' per-episode "Map" bars
         for e in range(ds.n_episodes):
             arrays = {f: ds.read(f, np.array([e])) for f in fields}
             frames = frames_of_episode(spec, arrays)
