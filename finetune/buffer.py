@@ -72,13 +72,16 @@ class RolloutBuffer:
         tt, ee = np.nonzero(crossings == 0)
         return np.stack([t[tt], ee], 1)
 
-    def sample_windows(self, k: int, batch: int, generator: torch.Generator | None = None) -> dict[str, Tensor] | None:
+    def sample_windows(self, k: int, batch: int, generator: torch.Generator | None = None,
+                       starts: np.ndarray | None = None) -> dict[str, Tensor] | None:
         """An auxiliary batch like a dataset window batch: obs [B, k+1, N, ...], actions [B, k+1, N, A]
         ([B, k+1, N] int64 for discrete actions).
 
         Windows never cross an episode boundary; None when the rollout has no valid window.
+        ``starts``: ``window_starts(k)`` computed once for this rollout (recomputed when None).
         """
-        starts = self.window_starts(k)
+        if starts is None:
+            starts = self.window_starts(k)
         if len(starts) == 0:
             return None
         idx = torch.randint(len(starts), (batch,), generator=generator).numpy()

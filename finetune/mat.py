@@ -10,15 +10,62 @@ over the shifted joint action; causal masks make both give the same distribution
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor, nn
 
 from ma2cl.collect.env import TeamSpec
+from ma2cl.core.errors import UserError
 from ma2cl.finetune.distributions import Categorical, Gaussian, action_mask, init_linear
 
 
-def causal_mask(n: int, device) -> Tensor:
-    """[n, n] bool, True where attention is NOT allowed (a later position)."""
-    return torch.triu(torch.ones(n, n, dtype=torch.bool, device=device), diagonal=1)
+class Attention(nn.Module):
+    """Multi-head attention with the query from one sequence and keys/values from another.
+
+    The parameters are named and initialised like ``torch.nn.MultiheadAttention`` (``in_proj_weight``
+    [3E, E] = query, key, value rows; ``in_proj_bias`` [3E]; ``out_proj``), so checkpoints keep their
+    keys. The forward is lean (fused projections, ``scaled_dot_product_attention``) and has the
+    pieces incremental decoding needs: projecting the query, projecting keys/values, attending.
+    Heads are laid out as [B, H, L, E/H].
+    """
+
+    def __init__(self, embed_dim: int, heads: int):
+        super().__init__()
+        if embed_dim % heads:
+            raise UserError(f"--heads {heads}: must divide the embedding size {embed_dim}")
+        self.embed_dim, self.heads = embed_dim, heads
+        self.in_proj_weight = nn.Parameter(torch.empty(3 * embed_dim, embed_dim))
+        self.in_proj_bias = nn.Parameter(torch.empty(3 * embed_dim))
+        self.out_proj = nn.Linear(embed_dim, embed_dim)
+        nn.init.xavier_uniform_(self.in_proj_weight)
+        nn.init.zeros_(self.in_proj_bias)
+        nn.init.zeros_(self.out_proj.bias)
+
+    def _heads(self, x: Tensor, parts: int) -> Tensor:
+        """[B, L, parts * E] -> [parts, B, H, L, E/H]."""
+        b, n, _ = x.shape
+        return x.view(b, n, parts, self.heads, self.embed_dim // self.heads).permute(2, 0, 3, 1, 4)
+
+    def query(self, x: Tensor) -> Tensor:
+        """x [B, L, E] -> queries [B, H, L, E/H]."""
+        e = self.embed_dim
+        return self._heads(F.linear(x, self.in_proj_weight[:e], self.in_proj_bias[:e]), 1)[0]
+
+    def keys_values(self, x: Tensor) -> tuple[Tensor, Tensor]:
+        """x [B, L, E] -> keys, values [B, H, L, E/H]."""
+        e = self.embed_dim
+        k, v = self._heads(F.linear(x, self.in_proj_weight[e:], self.in_proj_bias[e:]), 2)
+        return k, v
+
+    def query_keys_values(self, x: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """Self-attention projections in one matmul: x [B, L, E] -> q, k, v [B, H, L, E/H]."""
+        q, k, v = self._heads(F.linear(x, self.in_proj_weight, self.in_proj_bias), 3)
+        return q, k, v
+
+    def attend(self, q: Tensor, k: Tensor, v: Tensor, causal: bool) -> Tensor:
+        """q [B, H, Lq, d], k / v [B, H, Lk, d] -> [B, Lq, E] (causal: query i sees keys 0..i)."""
+        y = F.scaled_dot_product_attention(q, k, v, is_causal=causal)
+        b, _, n, _ = y.shape
+        return self.out_proj(y.transpose(1, 2).reshape(b, n, self.embed_dim))
 
 
 class DecodeBlock(nn.Module):
@@ -26,16 +73,42 @@ class DecodeBlock(nn.Module):
 
     def __init__(self, embed_dim: int, heads: int):
         super().__init__()
-        self.self_attn = nn.MultiheadAttention(embed_dim, heads, batch_first=True)
-        self.cross_attn = nn.MultiheadAttention(embed_dim, heads, batch_first=True)
+        self.self_attn = Attention(embed_dim, heads)
+        self.cross_attn = Attention(embed_dim, heads)
         self.ln1, self.ln2, self.ln3 = nn.LayerNorm(embed_dim), nn.LayerNorm(embed_dim), nn.LayerNorm(embed_dim)
         self.mlp = nn.Sequential(init_linear(nn.Linear(embed_dim, embed_dim), 2**0.5), nn.GELU(),
                                  init_linear(nn.Linear(embed_dim, embed_dim), 0.01))
 
     def forward(self, x: Tensor, rep: Tensor) -> Tensor:
-        mask = causal_mask(x.shape[1], x.device)
-        x = self.ln1(x + self.self_attn(x, x, x, attn_mask=mask, need_weights=False)[0])
-        x = self.ln2(rep + self.cross_attn(rep, x, x, attn_mask=mask, need_weights=False)[0])
+        """Teacher-forced: x [B, N, E] embedded shifted actions, rep [B, N, E] -> [B, N, E]."""
+        x = self.ln1(x + self.self_attn.attend(*self.self_attn.query_keys_values(x), causal=True))
+        x = self.ln2(rep + self.cross_attn.attend(self.cross_attn.query(rep), *self.cross_attn.keys_values(x),
+                                                  causal=True))
+        return self.ln3(x + self.mlp(x))
+
+    def start(self, rep: Tensor) -> dict[str, Tensor]:
+        """Decoding cache for rep [B, N, E]: the queries of rep (computed once) and empty key/value slots."""
+        b, n, e = rep.shape
+        h = self.self_attn.heads
+        empty = lambda: rep.new_zeros(b, h, n, e // h)  # noqa: E731
+        return {"rep": rep, "rep_q": self.cross_attn.query(rep), "self_k": empty(), "self_v": empty(),
+                "cross_k": empty(), "cross_v": empty()}
+
+    def step(self, x: Tensor, i: int, cache: dict[str, Tensor]) -> Tensor:
+        """Position i only: x [B, 1, E] (the embedded action of agent i - 1) -> [B, 1, E].
+
+        Equals ``forward(...)[:, i:i+1]`` given positions 0..i-1 went through ``step`` before:
+        their keys and values are in ``cache``, which this call extends by position i.
+        """
+        q, k, v = self.self_attn.query_keys_values(x)
+        cache["self_k"][:, :, i:i + 1], cache["self_v"][:, :, i:i + 1] = k, v
+        x = self.ln1(x + self.self_attn.attend(q, cache["self_k"][:, :, :i + 1], cache["self_v"][:, :, :i + 1],
+                                               causal=False))
+        k, v = self.cross_attn.keys_values(x)
+        cache["cross_k"][:, :, i:i + 1], cache["cross_v"][:, :, i:i + 1] = k, v
+        x = self.ln2(cache["rep"][:, i:i + 1] + self.cross_attn.attend(
+            cache["rep_q"][:, :, i:i + 1], cache["cross_k"][:, :, :i + 1], cache["cross_v"][:, :, :i + 1],
+            causal=False))
         return self.ln3(x + self.mlp(x))
 
 
@@ -59,9 +132,21 @@ class MATDecoder(nn.Module):
             self.log_std = nn.Parameter(torch.full((spec.act_size,), float(torch.tensor(init_std).log())))
 
     def forward(self, shifted_actions: Tensor, rep: Tensor) -> Tensor:
+        """Teacher-forced pass over all N positions."""
         x = self.ln(self.action_embed(shifted_actions))
         for block in self.blocks:
             x = block(x, rep)
+        return self.head(x)
+
+    def start(self, rep: Tensor) -> list[dict[str, Tensor]]:
+        """Per-block decoding caches for representations rep [B, N, E]."""
+        return [block.start(rep) for block in self.blocks]
+
+    def step(self, shifted_action: Tensor, i: int, caches: list[dict[str, Tensor]]) -> Tensor:
+        """Incremental decoding of position i: shifted_action [B, 1, A'] -> policy output [B, 1, A]."""
+        x = self.ln(self.action_embed(shifted_action))
+        for block, cache in zip(self.blocks, caches):
+            x = block.step(x, i, cache)
         return self.head(x)
 
 
@@ -109,20 +194,27 @@ class MATPolicy(nn.Module):
 
     @torch.no_grad()
     def act(self, obs: Tensor, global_state: Tensor, deterministic: bool = False) -> tuple[Tensor, Tensor, Tensor]:
-        """Autoregressive decoding (N decoder passes) -> actions, log_prob [B, N], values [B, N]."""
+        """Autoregressive decoding -> actions, log_prob [B, N], values [B, N].
+
+        Agent i's action is drawn given agents 0..i-1's; each of the N steps runs the decoder on
+        position i only, reusing the keys/values of the earlier positions and the encoder-side
+        queries (``MATDecoder.step``), so a joint action costs about one teacher-forced pass.
+        """
         rep = self.encoder(obs)
         b, n = rep.shape[:2]
         spec = self.spec
         discrete = spec.act_kind == "discrete"
-        shifted = torch.zeros(b, n, spec.act_size + 1 if discrete else spec.act_size, device=rep.device)
+        caches = self.decoder.start(rep)
         if discrete:
+            shifted = rep.new_zeros(b, 1, spec.act_size + 1)
             shifted[:, 0, 0] = 1.0
             actions = torch.zeros(b, n, dtype=torch.long, device=rep.device)
         else:
-            actions = torch.zeros(b, n, spec.act_size, device=rep.device)
-        log_prob = torch.zeros(b, n, device=rep.device)
+            shifted = rep.new_zeros(b, 1, spec.act_size)
+            actions = rep.new_zeros(b, n, spec.act_size)
+        log_prob = rep.new_zeros(b, n)
         for i in range(n):
-            out = self.decoder(shifted, rep)[:, i : i + 1]         # [B, 1, A]
+            out = self.decoder.step(shifted, i, caches)             # [B, 1, A]
             if discrete:
                 dist = Categorical(out)
             else:
@@ -130,11 +222,10 @@ class MATPolicy(nn.Module):
             a = dist.mode() if deterministic else dist.sample()    # [B, 1, A] or [B, 1]
             log_prob[:, i] = dist.log_prob(a)[:, 0]
             actions[:, i] = a[:, 0]
-            if i + 1 < n:
-                if discrete:
-                    shifted[:, i + 1] = nn.functional.one_hot(a[:, 0] + 1, spec.act_size + 1).float()
-                else:
-                    shifted[:, i + 1] = a[:, 0]
+            if discrete:
+                shifted = nn.functional.one_hot(a + 1, spec.act_size + 1).float()
+            else:
+                shifted = a
         return actions, log_prob, self.values_from_rep(rep)
 
     def evaluate_actions(self, obs: Tensor, global_state: Tensor, actions: Tensor) -> tuple[Tensor, Tensor, Tensor]:

@@ -172,6 +172,10 @@ def resolve(cfg: FinetuneConfig) -> FinetuneConfig:
 
 # ----------------------------------------------------------------------------- the learner
 
+GATHER_PER_EPOCH_BYTES = 64 * 2**20
+"""Rollout fields up to this size are shuffled once per epoch; larger ones per minibatch."""
+
+
 class Learner:
     """Policy, value normaliser, optimisers and the optional auxiliary objective; one PPO update."""
 
@@ -199,10 +203,12 @@ class Learner:
             groups.append({"params": encoder_params, "lr": cfg.lr * cfg.encoder_lr_scale})
         if aux_params:
             groups.append({"params": aux_params, "lr": cfg.lr})
-        self.optimizers = {"actor": torch.optim.Adam(groups, eps=cfg.adam_eps, foreach=True)}
+        # fused: one kernel per step for all parameters (about 4x faster than foreach for these small nets)
+        self.optimizers = {"actor": torch.optim.Adam(groups, eps=cfg.adam_eps, fused=True)}
         critic = self.policy.critic_parameters()
         if critic:
-            self.optimizers["critic"] = torch.optim.Adam([{"params": critic, "lr": cfg.critic_lr}], eps=cfg.adam_eps, foreach=True)
+            self.optimizers["critic"] = torch.optim.Adam([{"params": critic, "lr": cfg.critic_lr}], eps=cfg.adam_eps,
+                                                         fused=True)
         self.actor_params = [p for g in groups for p in g["params"]]
         self.base_lrs = {name: [g["lr"] for g in opt.param_groups] for name, opt in self.optimizers.items()}
 
@@ -231,27 +237,33 @@ class Learner:
         active = data["active"]
         if self.value_norm is not None:
             self.value_norm.update(data["returns"], active)
-        adv = normalize_advantages(data["advantages"], active)
+        data["advantages"] = normalize_advantages(data["advantages"], active)
         rows = data["obs"].shape[0]
         mb = rows // cfg.minibatches
+        window_starts = buf.window_starts(self.objective.window_k) if self.objective is not None else None
+        critic_params = self.policy.critic_parameters()
         sums: dict[str, float] = {}
         count = 0
         self.policy.train()
         for _ in range(cfg.epochs):
             perm = torch.randperm(rows)
+            # small fields: one gather per epoch, minibatches are contiguous slices of it (views);
+            # large ones (image observations) are gathered per minibatch, never copied whole
+            shuffled = {k: v[perm] for k, v in data.items() if v.numel() * v.element_size() <= GATHER_PER_EPOCH_BYTES}
             for m in range(cfg.minibatches):
                 idx = perm[m * mb:(m + 1) * mb]
-                log_prob, ent, values = self.policy.evaluate_actions(data["obs"][idx], data["global_state"][idx],
-                                                                     data["actions"][idx])
-                act = active[idx]
-                pl, info = policy_loss(log_prob, data["log_prob"][idx], adv[idx], act, cfg.clip)
-                vl = value_loss(values, data["values"][idx], data["returns"][idx], act, cfg.value_clip,
+                batch = {k: shuffled[k][m * mb:(m + 1) * mb] if k in shuffled else v[idx] for k, v in data.items()}
+                log_prob, ent, values = self.policy.evaluate_actions(batch["obs"], batch["global_state"],
+                                                                     batch["actions"])
+                act = batch["active"]
+                pl, info = policy_loss(log_prob, batch["log_prob"], batch["advantages"], act, cfg.clip)
+                vl = value_loss(values, batch["values"], batch["returns"], act, cfg.value_clip,
                                 cfg.huber_delta, self.value_norm)
                 entropy = masked_mean(ent, act)
                 loss = pl - cfg.entropy * entropy + vl
                 metrics = {"policy_loss": pl.item(), "value_loss": vl.item(), "entropy": entropy.item(), **info}
                 if self.objective is not None:
-                    window = buf.sample_windows(self.objective.window_k, cfg.aux_batch)
+                    window = buf.sample_windows(self.objective.window_k, cfg.aux_batch, starts=window_starts)
                     if window is not None:
                         aux_loss, aux_metrics = self.objective.loss(window)
                         loss = loss + cfg.aux_weight * aux_loss
@@ -262,7 +274,7 @@ class Learner:
                 loss.backward()
                 metrics["actor_grad_norm"] = grad_norm_clip(self.actor_params, cfg.max_grad_norm)
                 if "critic" in self.optimizers:
-                    metrics["critic_grad_norm"] = grad_norm_clip(self.policy.critic_parameters(), cfg.max_grad_norm)
+                    metrics["critic_grad_norm"] = grad_norm_clip(critic_params, cfg.max_grad_norm)
                 for opt in self.optimizers.values():
                     opt.step()
                 if self.objective is not None:
@@ -365,7 +377,7 @@ def finetune(cfg: FinetuneConfig) -> Path:
             finished: list[float] = []
             for t in range(T):
                 buf.obs[t], buf.global_state[t] = obs, gs
-                with torch.no_grad():
+                with torch.inference_mode():
                     actions, log_prob, values = policy.act(obs, gs)
                 env_actions = actions.numpy()
                 if spec.act_kind == "continuous":
@@ -379,7 +391,7 @@ def finetune(cfg: FinetuneConfig) -> Path:
                 buf.final_values[t] = 0.0
                 if done.any():
                     ix = np.flatnonzero(done)
-                    with torch.no_grad():
+                    with torch.inference_mode():
                         fv = policy.values(_to_tensor(b.final_obs[ix]),
                                            _to_tensor(b.final_global_state[ix].astype(np.float32)))
                     buf.final_values[t, torch.from_numpy(ix)] = learner.raw_values(fv)
@@ -389,7 +401,7 @@ def finetune(cfg: FinetuneConfig) -> Path:
                         state["episodes"][i] += 1
                 obs, gs = _to_tensor(b.obs), _to_tensor(b.global_state.astype(np.float32))
             buf.obs[T], buf.global_state[T] = obs, gs
-            with torch.no_grad():
+            with torch.inference_mode():
                 buf.values[T] = policy.values(obs, gs)
             buf.compute_returns(learner.raw_values(buf.values), cfg.gamma, cfg.gae_lambda)
             t1 = time.perf_counter()
