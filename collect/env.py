@@ -127,9 +127,13 @@ class TeamEnv:
         if a.shape != (spec.n_agents, spec.act_size):
             raise UserError(f"{spec.env_id}: actions have shape {a.shape}, "
                             f"expected ({spec.n_agents}, {spec.act_size})")
-        a = a.astype(np.float32)
-        if not np.isfinite(a).all():
+        a = a.astype(np.float32)  # a fresh copy: clipped in place below
+        # one reduction instead of an elementwise isfinite (a float64 sum of float32 values cannot
+        # overflow, so it is non-finite exactly when some entry is)
+        if not np.isfinite(a.sum(dtype=np.float64)):
             bad = np.argwhere(~np.isfinite(a))[0]
             raise UserError(f"{spec.env_id}: action of agent {bad[0]} entry {bad[1]} is {a[tuple(bad)]}; "
                             f"actions must be finite numbers in [-1, 1]")
-        return np.clip(a, -1.0, 1.0)
+        np.minimum(a, 1.0, out=a)  # (np.clip has a higher fixed cost on these tiny arrays)
+        np.maximum(a, -1.0, out=a)
+        return a
