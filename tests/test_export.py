@@ -155,20 +155,40 @@ def test_hf_export_loads_with_datasets_offline(tmp_path):
     assert "load_dataset(\"parquet\"" in card and "upload_folder" in card and '"env_id": "synthetic/image"' in card
 
 
-def test_real_collected_dataset_round_trips(tmp_path):
+@pytest.mark.parametrize("env,options,fps,image_keys", [
+    ("mamujoco/HalfCheetah-2x3", {}, 20, []),
+    ("drones/flock", {"obs": "rgb", "agents": 2}, 48, ["agent_0", "agent_0_depth", "agent_1", "agent_1_depth"]),
+])
+def test_real_collected_dataset_round_trips(tmp_path, env, options, fps, image_keys):
     from ma2cl.collect.collector import CollectConfig, collect
     from ma2cl.collect.registry import EnvConfig
 
-    src = tmp_path / "hc"
-    collect(CollectConfig(env=EnvConfig(env="mamujoco/HalfCheetah-2x3", episode_steps=12), policy="random",
-                          episodes=2, out=src, progress=False))
+    src = tmp_path / "collected"
+    collect(CollectConfig(env=EnvConfig(env=env, episode_steps=8, **options), policy="random", episodes=2, out=src,
+                          progress=False))
     export_lerobot(src, tmp_path / "lr", show_progress=False)
     import_lerobot(tmp_path / "lr", tmp_path / "from_lr", show_progress=False)
     _assert_same_dataset(src, tmp_path / "from_lr")
     export_hf(src, tmp_path / "hf", show_progress=False)
     import_hf(tmp_path / "hf", tmp_path / "from_hf", show_progress=False)
     _assert_same_dataset(src, tmp_path / "from_hf")
-    assert json.loads((tmp_path / "lr" / "meta" / "info.json").read_text())["fps"] == 20
+    info = json.loads((tmp_path / "lr" / "meta" / "info.json").read_text())
+    assert info["fps"] == fps
+    assert sorted(k[len("observation.images."):] for k in info["features"]
+                  if k.startswith("observation.images.")) == image_keys
+
+
+def test_command_line_export_and_errors(tmp_path, capsys):
+    from ma2cl.core.cli import main
+
+    src = _native(tmp_path / "native")
+    with pytest.raises(SystemExit) as e:
+        main(["export", str(src), "--to", "hf", "--out", str(tmp_path / "hf"), "--no-progress"])
+    assert e.value.code == 0 and "3 episodes, 12 steps" in capsys.readouterr().out
+    with pytest.raises(SystemExit) as e:
+        main(["export", str(tmp_path / "hf"), "--to", "native", "--from", "lerobot", "--out", str(tmp_path / "n")])
+    assert e.value.code == 2
+    assert "not a LeRobot dataset (meta/info.json not found)" in capsys.readouterr().err
 
 
 def test_export_errors_name_the_problem(tmp_path):
