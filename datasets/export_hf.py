@@ -39,7 +39,7 @@ MA2CL_JSON = "ma2cl.json"
 STEPS_DIR = "data"
 EPISODES_FILE = "episodes/episodes.parquet"
 ROWS_BYTES = 64 * 1024 * 1024
-"""Raw bytes of step data per parquet file (whole episodes; one row group per file)."""
+"""Raw bytes of step data per parquet file (whole episodes) and per row group."""
 COMPRESSION = "zstd"
 
 STEP_COLUMNS = ("obs", "actions", "reward", "terminated", "truncated", "global_state")
@@ -111,14 +111,23 @@ def hf_table(columns: dict[str, pa.Array], features) -> pa.Table:
     return pa.Table.from_arrays(arrays, schema=schema)
 
 
-def write_table(path: Path, columns: dict[str, np.ndarray], layout: dict[str, tuple[tuple, np.dtype]]) -> int:
-    """Write columns ([R, *shape] arrays) as one zstd parquet file with ``datasets`` metadata; return its bytes."""
+def write_table(path: Path, columns: dict[str, np.ndarray], layout: dict[str, tuple[tuple, np.dtype]],
+                group_bytes: int = ROWS_BYTES) -> int:
+    """Write columns ([R, *shape] arrays) as one zstd parquet file with ``datasets`` metadata; return its bytes.
+
+    Row groups hold about ``group_bytes`` of raw data each (and so stay far below Arrow's 2^31
+    list offsets, whatever the episode length).
+    """
     import datasets
 
     features = datasets.Features({name: hf_feature(*layout[name]) for name in columns})
-    table = hf_table({name: to_arrow(a) for name, a in columns.items()}, features)
+    rows = len(next(iter(columns.values())))
+    row_bytes = max(1, sum(a[:1].nbytes for a in columns.values()))
+    step = max(1, group_bytes // row_bytes)
     path.parent.mkdir(parents=True, exist_ok=True)
-    pq.write_table(table, path, compression=COMPRESSION)
+    with pq.ParquetWriter(path, features.arrow_schema, compression=COMPRESSION) as writer:
+        for lo in range(0, rows, step):
+            writer.write_table(hf_table({name: to_arrow(a[lo:lo + step]) for name, a in columns.items()}, features))
     return path.stat().st_size
 
 

@@ -12,7 +12,7 @@ import pytest
 import torch
 
 from ma2cl.core.errors import UserError
-from ma2cl.datasets.export_hf import export_hf, import_hf
+from ma2cl.datasets.export_hf import export_hf, import_hf, read_table, split_episodes, write_table
 from ma2cl.datasets.export_lerobot import export_lerobot, import_lerobot
 from ma2cl.datasets.jobs import ExportConfig, export
 from ma2cl.datasets.reader import open_dataset
@@ -212,3 +212,21 @@ def test_export_errors_name_the_problem(tmp_path):
     (tmp_path / "hf" / doc["files"][0]).unlink()
     with pytest.raises(UserError, match="steps-00000.parquet: file not found"):
         import_hf(tmp_path / "hf", tmp_path / "o2", show_progress=False)
+
+
+def test_parquet_row_groups_and_episode_regrouping(tmp_path):
+    """Small row groups read back whole; rows regroup into episodes across chunk boundaries."""
+    rows = np.arange(7 * 2 * 3, dtype=np.float32).reshape(7, 2, 3)
+    layout = {"x": ((2, 3), np.dtype(np.float32)), "flag": ((), np.dtype(bool))}
+    write_table(tmp_path / "t.parquet", {"x": rows, "flag": rows[:, 0, 0] > 10}, layout, group_bytes=2 * 25)   # rows of 24 + 1 bytes
+    assert pq.ParquetFile(tmp_path / "t.parquet").metadata.num_row_groups == 4
+    back = read_table(tmp_path / "t.parquet", layout)
+    np.testing.assert_array_equal(back["x"], rows)
+    np.testing.assert_array_equal(back["flag"], rows[:, 0, 0] > 10)
+    chunks = [(np.array([0, 0, 1]), {"v": np.array([1, 2, 3])}), (np.array([1, 1, 2]), {"v": np.array([4, 5, 6])})]
+    got = [(e, a["v"].tolist()) for e, a in split_episodes(chunks, "t")]
+    assert got == [(0, [1, 2]), (1, [3, 4, 5]), (2, [6])]
+    with pytest.raises(UserError, match="episode_index jumps to 2 after 0"):
+        list(split_episodes([(np.array([0, 2]), {"v": np.array([1, 2])})], "t"))
+    with pytest.raises(UserError, match="not ordered by episode_index"):
+        list(split_episodes([(np.array([1, 0]), {"v": np.array([1, 2])})], "t"))
