@@ -30,7 +30,7 @@ from ma2cl.core.errors import UserError
 from ma2cl.core.progress import progress
 from ma2cl.datasets.format import Episode, split_of_seeds
 from ma2cl.datasets.reader import TrajectoryDataset, open_dataset
-from ma2cl.datasets.writer import ShardWriter, shard_name, write_manifest
+from ma2cl.datasets.writer import ShardWriter, package_versions, shard_name, write_manifest
 
 HF_FORMAT = "ma2cl-hf-export"
 EXPORT_VERSION = 1
@@ -365,7 +365,7 @@ def export_hf(src: Path, out: Path, repo_id: str = "local/ma2cl", show_progress:
             bar.update(len(episodes))
     total += write_episode_table(out / EPISODES_FILE, ds)
     doc = {"format": HF_FORMAT, "export_version": EXPORT_VERSION, "repo_id": repo_id,
-           "source": source_manifest(ds), "steps_layout": encode_layout(layout),
+           "exported_with": package_versions(), "source": source_manifest(ds), "steps_layout": encode_layout(layout),
            "columns": {f: hf_column(f) for f in fields}, "files": files, "episodes_file": EPISODES_FILE,
            "episodes": ds.n_episodes, "steps": ds.n_steps}
     (out / MA2CL_JSON).write_text(json.dumps(doc, indent=2) + "\n")

@@ -39,7 +39,7 @@ from ma2cl.core.progress import progress
 from ma2cl.datasets.export_hf import (EXPORT_VERSION, check_new_output, decode_layout, encode_layout, label_layout,
                                       open_source, read_episode_table, read_ma2cl_json, source_manifest,
                                       split_episodes, write_episode_table, write_native)
-from ma2cl.datasets.reader import TrajectoryDataset
+from ma2cl.datasets.writer import package_versions
 
 LEROBOT_FORMAT = "ma2cl-lerobot-export"
 MA2CL_JSON = "meta/ma2cl.json"
@@ -171,7 +171,7 @@ def export_lerobot(src: Path, out: Path, repo_id: str = "local/ma2cl", show_prog
         shutil.rmtree(images)
     write_episode_table(out / EPISODES_FILE, ds)
     doc = {"format": LEROBOT_FORMAT, "export_version": EXPORT_VERSION, "repo_id": repo_id,
-           "source": source_manifest(ds), "labels": encode_layout(labels),
+           "exported_with": package_versions(), "source": source_manifest(ds), "labels": encode_layout(labels),
            "image_channels": {s or "rgb": c for s, c in channel_groups(spec)} if spec.obs_kind == "image" else None,
            "keys": {k: {"dtype": v["dtype"], "shape": list(v["shape"])} for k, v in features.items()},
            "episodes_file": EPISODES_FILE, "episodes": ds.n_episodes, "steps": ds.n_steps}
