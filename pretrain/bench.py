@@ -42,7 +42,7 @@ class PretrainBenchConfig:
     cnn_batches: tuple[int, ...] = (128, 512)
     """Batches of the cnn case."""
     iters: int = 20
-    """Timed iterations per measurement (after warmup); the median is reported."""
+    """Timed iterations per measurement (after warmup); the best (minimum) time is reported."""
     warmup: int = 3
     """Untimed iterations first."""
     threads: int = 1
@@ -55,8 +55,9 @@ class PretrainBenchConfig:
     """Also write the JSON result to this file."""
 
 
-def _median_ms(fns: dict, iters: int, warmup: int, device: torch.device) -> dict[str, float]:
-    """Median wall time (ms) of each function; the functions take turns, so load drift hits all alike."""
+def _best_ms(fns: dict, iters: int, warmup: int, device: torch.device) -> dict[str, float]:
+    """Best (minimum) wall time in ms of each function over ``iters`` runs. The functions take turns,
+    so load drift hits all alike, and the minimum is the run least disturbed by other processes."""
     for _ in range(warmup):
         for fn in fns.values():
             fn()
@@ -70,7 +71,7 @@ def _median_ms(fns: dict, iters: int, warmup: int, device: torch.device) -> dict
             if device.type == "cuda":
                 torch.cuda.synchronize()
             times[name].append(time.perf_counter() - t0)
-    return {name: 1000.0 * sorted(t)[len(t) // 2] for name, t in times.items()}
+    return {name: 1000.0 * min(t) for name, t in times.items()}
 
 
 def measure(spec, enc_cfg: EncoderConfig, objective: str, batch: int, iters: int, warmup: int,
@@ -106,7 +107,7 @@ def measure(spec, enc_cfg: EncoderConfig, objective: str, batch: int, iters: int
         z.float().square().mean().backward()
         obj.zero_grad(set_to_none=True)
 
-    ms = _median_ms({"update": full, "objective": objective_only, "encoder": encoder_only}, iters, warmup, device)
+    ms = _best_ms({"update": full, "objective": objective_only, "encoder": encoder_only}, iters, warmup, device)
     update, fwd_bwd, enc = ms["update"], ms["objective"], ms["encoder"]
     return {"batch": batch, "n_agents": spec.n_agents, "obs_shape": list(spec.obs_shape),
             "update_ms": update, "samples_per_s": batch / (update / 1000.0),
