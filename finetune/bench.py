@@ -2,9 +2,13 @@
 
 For each environment and algorithm: (1) the raw vectorised environment, K worker processes
 stepped with zero actions, steps/s; (2) a short fine-tuning run with the same K workers, steps/s
-over its rollouts and updates (from the run's ``perf/rollout_s`` and ``perf/update_s``, first
-update dropped as warm-up). ``learner_share`` = 1 - train/raw: the fraction of training time that
-is not environment stepping (acting, GAE, PPO updates). Goal: <= 0.5.
+over its rollouts and updates (from the run's ``perf/rollout_s``, ``perf/env_s`` and
+``perf/update_s``, first update dropped as warm-up). ``learner_share`` = 1 - train/raw: the
+fraction of training time that is not environment stepping (acting, GAE, PPO updates). Goal: <= 0.5.
+
+By default every update sees the preset's batch (``envs x rollout`` of the preset, e.g. 4000 rows)
+with ``rollout = batch / workers``, so the minibatches have the preset's size and the ratio of
+gradient steps to environment steps is the one real training runs have.
 """
 
 from __future__ import annotations
@@ -32,10 +36,12 @@ class FinetuneBenchConfig:
     """Algorithms to measure."""
     workers: int = 4
     """Environment worker processes K (the same for the raw loop and training)."""
-    rollout: int = 250
-    """Steps per environment per update (batch = workers x rollout)."""
+    rollout: int | None = None
+    """Steps per environment per update (batch = workers x rollout); unset = the preset's batch / workers."""
     updates: int = 3
     """Training updates to time (the first is dropped as warm-up)."""
+    raw_steps: int = 4000
+    """Team steps (all workers together) of the raw environment loop."""
     preset: Literal["auto", "default", "maqc", "mamujoco"] = "auto"
     """PPO epochs / minibatches etc. of this preset (auto = from the env id)."""
     seed: int = 0
@@ -62,21 +68,35 @@ def raw_env_sps(env: EnvConfig, workers: int, steps: int, seed: int) -> float:
         return n * workers / (time.perf_counter() - t0)
 
 
+def bench_rollout(env: EnvConfig, algo: str, cfg: FinetuneBenchConfig) -> int:
+    """Steps per worker per update: ``cfg.rollout``, or the preset's batch divided by the workers."""
+    from ma2cl.finetune.train import FinetuneConfig, resolve
+
+    if cfg.rollout is not None:
+        return cfg.rollout
+    preset = resolve(FinetuneConfig(env=env, algo=algo, preset=cfg.preset))
+    return max(preset.envs * preset.rollout // cfg.workers, 1)
+
+
 def train_sps(env: EnvConfig, algo: str, cfg: FinetuneBenchConfig) -> dict:
+    """A short fine-tuning run with ``cfg.workers`` workers; steps/s and where the time went."""
     from ma2cl.core.runs import read_metrics
     from ma2cl.finetune.train import FinetuneConfig, finetune
 
+    rollout = bench_rollout(env, algo, cfg)
     with tempfile.TemporaryDirectory() as tmp:
-        run = finetune(FinetuneConfig(env=env, algo=algo, preset=cfg.preset, envs=cfg.workers, rollout=cfg.rollout,
-                                      steps=cfg.updates * cfg.workers * cfg.rollout, seed=cfg.seed, out=Path(tmp) / "run",
+        run = finetune(FinetuneConfig(env=env, algo=algo, preset=cfg.preset, envs=cfg.workers, rollout=rollout,
+                                      steps=cfg.updates * cfg.workers * rollout, seed=cfg.seed, out=Path(tmp) / "run",
                                       eval_every=0, final_eval=False, checkpoint_every=10**12, tensorboard=False,
                                       progress=False))
         rows = [r for r in read_metrics(run) if "perf/rollout_s" in r][1:]
     rollout_s = sum(r["perf/rollout_s"] for r in rows)
+    env_s = sum(r["perf/env_s"] for r in rows)
     update_s = sum(r["perf/update_s"] for r in rows)
-    steps = len(rows) * cfg.workers * cfg.rollout
-    return {"train_sps": steps / (rollout_s + update_s), "rollout_sps": steps / rollout_s,
-            "update_share": update_s / (rollout_s + update_s)}
+    total = rollout_s + update_s
+    steps = len(rows) * cfg.workers * rollout
+    return {"batch": cfg.workers * rollout, "train_sps": steps / total, "rollout_sps": steps / rollout_s,
+            "env_share": env_s / total, "act_share": (rollout_s - env_s) / total, "update_share": update_s / total}
 
 
 def bench_finetune(cfg: FinetuneBenchConfig) -> list[dict]:
@@ -84,19 +104,24 @@ def bench_finetune(cfg: FinetuneBenchConfig) -> list[dict]:
 
     if cfg.updates < 2:
         raise UserError(f"--updates {cfg.updates}: expected at least 2 (the first is warm-up)")
+    if cfg.workers < 1 or cfg.raw_steps < 1 or (cfg.rollout is not None and cfg.rollout < 1):
+        raise UserError(f"--workers {cfg.workers} / --rollout {cfg.rollout} / --raw-steps {cfg.raw_steps}: "
+                        f"expected positive numbers")
     torch.set_num_threads(1)
     results = []
-    print(f"{'env':<28} {'algo':<6} {'raw env/s':>10} {'train/s':>9} {'rollout/s':>10} {'update %':>9} {'learner %':>10}")
+    print(f"{'env':<28} {'algo':<6} {'batch':>6} {'raw env/s':>10} {'train/s':>8} {'env wait':>9} "
+          f"{'act+buf':>8} {'update':>7} {'learner':>8}")
     for env_id in cfg.envs:
         env = EnvConfig(env=env_id)
-        raw = raw_env_sps(env, cfg.workers, cfg.workers * cfg.rollout, cfg.seed)
+        raw = raw_env_sps(env, cfg.workers, cfg.raw_steps, cfg.seed)
         for algo in cfg.algos:
             t = train_sps(env, algo, cfg)
             row = {"env": env_id, "algo": algo, "workers": cfg.workers, "raw_sps": raw, **t,
                    "learner_share": 1.0 - t["train_sps"] / raw}
             results.append(row)
-            print(f"{env_id:<28} {algo:<6} {raw:>10.0f} {t['train_sps']:>9.0f} {t['rollout_sps']:>10.0f} "
-                  f"{100 * t['update_share']:>8.0f}% {100 * row['learner_share']:>9.0f}%", flush=True)
+            print(f"{env_id:<28} {algo:<6} {t['batch']:>6} {raw:>10.0f} {t['train_sps']:>8.0f} "
+                  f"{100 * t['env_share']:>8.0f}% {100 * t['act_share']:>7.0f}% {100 * t['update_share']:>6.0f}% "
+                  f"{100 * row['learner_share']:>7.0f}%", flush=True)
     if cfg.json_out is not None:
         cfg.json_out.parent.mkdir(parents=True, exist_ok=True)
         cfg.json_out.write_text(json.dumps(results, indent=2) + "\n")

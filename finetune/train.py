@@ -375,6 +375,7 @@ def finetune(cfg: FinetuneConfig) -> Path:
             t0 = time.perf_counter()
             policy.eval()
             finished: list[float] = []
+            env_s = 0.0                     # time waiting for the environments (the rest is the learner's)
             for t in range(T):
                 buf.obs[t], buf.global_state[t] = obs, gs
                 with torch.inference_mode():
@@ -382,7 +383,9 @@ def finetune(cfg: FinetuneConfig) -> Path:
                 env_actions = actions.numpy()
                 if spec.act_kind == "continuous":
                     env_actions = np.clip(env_actions, -1.0, 1.0)
+                t_env = time.perf_counter()
                 b = vec.step(env_actions)
+                env_s += time.perf_counter() - t_env
                 buf.actions[t], buf.log_prob[t], buf.values[t] = actions, log_prob, values
                 buf.rewards[t] = _to_tensor(b.reward)
                 buf.terminated[t], buf.truncated[t] = _to_tensor(b.terminated), _to_tensor(b.truncated)
@@ -415,7 +418,8 @@ def finetune(cfg: FinetuneConfig) -> Path:
             bar.update(per_update)
             sps = (state["env_steps"] - steps_start) / max(time.perf_counter() - t_start, 1e-9)
             row = {f"train/{k}": v for k, v in metrics.items()}
-            row.update({"perf/steps_per_s": sps, "perf/rollout_s": t1 - t0, "perf/update_s": t2 - t1})
+            row.update({"perf/steps_per_s": sps, "perf/rollout_s": t1 - t0, "perf/env_s": env_s,
+                        "perf/update_s": t2 - t1})
             if finished:
                 row["train/episode_return"] = float(np.mean(finished))
             run.log(state["env_steps"], **row)
