@@ -209,23 +209,25 @@ class MATPolicy(nn.Module):
             shifted = rep.new_zeros(b, 1, spec.act_size + 1)
             shifted[:, 0, 0] = 1.0
             actions = torch.zeros(b, n, dtype=torch.long, device=rep.device)
-        else:
-            shifted = rep.new_zeros(b, 1, spec.act_size)
-            actions = rep.new_zeros(b, n, spec.act_size)
-        log_prob = rep.new_zeros(b, n)
-        for i in range(n):
-            out = self.decoder.step(shifted, i, caches)             # [B, 1, A]
-            if discrete:
-                dist = Categorical(out)
-            else:
-                dist = Gaussian(out, self.decoder.log_std, self.act_mask[i : i + 1])
-            a = dist.mode() if deterministic else dist.sample()    # [B, 1, A] or [B, 1]
-            log_prob[:, i] = dist.log_prob(a)[:, 0]
-            actions[:, i] = a[:, 0]
-            if discrete:
+            log_prob = rep.new_zeros(b, n)
+            for i in range(n):
+                dist = Categorical(self.decoder.step(shifted, i, caches))          # logits [B, 1, A]
+                a = dist.mode() if deterministic else dist.sample()                 # [B, 1]
+                log_prob[:, i] = dist.log_prob(a)[:, 0]
+                actions[:, i] = a[:, 0]
                 shifted = nn.functional.one_hot(a + 1, spec.act_size + 1).float()
-            else:
-                shifted = a
+            return actions, log_prob, self.values_from_rep(rep)
+        # continuous: sample agent by agent, then one log-probability for the whole joint action
+        shifted = rep.new_zeros(b, 1, spec.act_size)
+        means = rep.new_zeros(b, n, spec.act_size)
+        actions = rep.new_zeros(b, n, spec.act_size)
+        std = self.decoder.log_std.exp()
+        for i in range(n):
+            mean = self.decoder.step(shifted, i, caches)                            # [B, 1, A]
+            shifted = mean if deterministic else mean + torch.randn_like(mean) * std
+            shifted = shifted * self.act_mask[i]
+            means[:, i : i + 1], actions[:, i : i + 1] = mean, shifted
+        log_prob = Gaussian(means, self.decoder.log_std, self.act_mask).log_prob(actions)
         return actions, log_prob, self.values_from_rep(rep)
 
     def evaluate_actions(self, obs: Tensor, global_state: Tensor, actions: Tensor) -> tuple[Tensor, Tensor, Tensor]:
