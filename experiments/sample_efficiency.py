@@ -27,10 +27,13 @@ from ma2cl.core.config import parse
 from ma2cl.core.runs import read_metrics
 
 ENVS = {
-    # env id -> (collection args, fine-tune env args)
+    # env id -> (collection args, fine-tune args). The paper's presets (batch 4000 from 20-40 envs)
+    # apply except where named: MA-MuJoCo runs use batch 1000 in 4 minibatches and actor lr 5e-4,
+    # which learns within the small budgets this study can afford on a CPU.
     "drones/flock": (["--obs", "kin", "--act", "pid", "--agents", "4", "--policy", "scripted", "--episodes", "40"],
-                     ["--obs", "kin", "--act", "pid", "--agents", "4"]),
-    "mamujoco/HalfCheetah-6x1": (["--policy", "random", "--episodes", "20"], []),
+                     ["--obs", "kin", "--act", "pid", "--agents", "4", "--rollout", "240"]),
+    "mamujoco/HalfCheetah-6x1": (["--policy", "random", "--episodes", "20"],
+                                 ["--rollout", "250", "--minibatches", "4", "--lr", "5e-4"]),
 }
 VARIANTS = {"scratch": [], "pretrained": ["--encoder", "{enc}"], "aux": ["--aux", "ma2cl"]}
 ENCODER = {"mappo": "mlp", "mat": "mat"}
