@@ -90,8 +90,10 @@ MIXER = np.array([[0.5, -0.5, -1.0], [0.5, 0.5, 1.0], [-0.5, 0.5, -1.0], [-0.5, 
 
 
 # rot_err = vee(A - A^T) for A = Rt^T R, read from the flattened A: (a21 - a12, a02 - a20, a10 - a01)
-_VEE_PLUS = np.array([7, 2, 3])
-_VEE_MINUS = np.array([5, 6, 1])
+_VEE = np.zeros((9, 3))
+"""[9, 3]: rot_err = A.reshape(N, 9) @ _VEE."""
+for _axis, (_plus, _minus) in enumerate(((7, 5), (2, 6), (3, 1))):
+    _VEE[_plus, _axis], _VEE[_minus, _axis] = 1.0, -1.0
 _RPM_FROM_THRUST = 1.0 / (4 * v.KF)
 """Collective rpm = sqrt(thrust * this); the PWM map is affine, so clipping PWM to [MIN, MAX] is
 clipping rpm to [SCALE MIN + CONST, SCALE MAX + CONST]."""
@@ -117,8 +119,8 @@ class CascadedPID:
     def __init__(self, n_drones: int, dt: float, attitude_gain_scale: np.ndarray | float = ATTITUDE_GAIN_SCALE):
         self.n, self.dt = n_drones, float(dt)
         scale = np.broadcast_to(np.asarray(attitude_gain_scale, dtype=np.float64), (3,))
-        # thrust vector = [pos_err | pos_integral | vel_err] @ pos_gain + (0, 0, m g)
-        self.pos_gain = np.vstack([np.diag(POS_P), np.diag(POS_I), np.diag(POS_D)])
+        # thrust vector = [pos_err | pos_integral | vel - target_vel | 1] @ pos_gain: P, I, -D, m g
+        self.pos_gain = np.vstack([np.diag(POS_P), np.diag(POS_I), np.diag(-POS_D), _GRAVITY[None]])
         # torques = [att_integral | rot_err | rpy change] @ att_gain (I, -P, -D / dt)
         self.att_gain = np.vstack([np.diag(ATT_I * scale), np.diag(-ATT_P * scale), np.diag(-ATT_D * scale / self.dt)])
         self.mixer_rpm = (PWM2RPM_SCALE * MIXER).T  # [3, 4]: torques -> rpm offsets
@@ -129,15 +131,20 @@ class CascadedPID:
         self._pos_i_lo, self._pos_i_hi = full(-POS_I_LIMIT), full(POS_I_LIMIT)
         self._att_i_lo, self._att_i_hi = full(-ATT_I_LIMIT), full(ATT_I_LIMIT)
         self._torque_lo, self._torque_hi = full(-TORQUE_LIMIT), full(TORQUE_LIMIT)
-        self._gravity, self._pi, self._two_pi = full(_GRAVITY), full(np.pi), full(2 * np.pi)
+        self._pi, self._two_pi = full(np.pi), full(2 * np.pi)
         self._rpm_lo, self._rpm_hi = full(MIN_RPM, 4), full(MAX_RPM, 4)
         self._ones = np.ones(3)
+        # input rows of the two loops' gain matrices and the target axes, filled in place
+        self._pos_in = np.ones((n_drones, 10))
+        self._att_in = np.zeros((n_drones, 9))
+        self._axes = np.zeros((n_drones, 9))
         self.reset()
 
     def reset(self) -> None:
         self.pos_integral = np.zeros((self.n, 3))
         self.att_integral = np.zeros((self.n, 3))
-        self.last_rpy: np.ndarray | None = None
+        self.last_rpy_shifted: np.ndarray | None = None
+        """[N, 3]: the previous call's rpy minus pi (None before the first call)."""
 
     def rpm(self, pos: np.ndarray, rot: np.ndarray, rpy: np.ndarray, vel: np.ndarray,
             target_pos: np.ndarray, target_vel: np.ndarray | None = None,
@@ -146,46 +153,70 @@ class CascadedPID:
 
         pos, rpy, vel, target_pos, target_vel: [N, 3] (world frame); rot: [N, 3, 3] body-to-world;
         target_yaw: [N] or scalar (radians). Returns rpm: [N, 4].
+
+        About 40 NumPy calls whatever N is (each costs ~1-2 us on these tiny arrays, which is what
+        this function's time is); constants are folded into the gain matrices where possible.
         """
-        n, dt, ones = self.n, self._dt, self._ones
-        # position loop: desired thrust vector and its projection on the body z axis
+        n, dt, ones = self.n, self.dt, self._ones
+        # position loop: thrust vector = [pos_err | pos_integral | vel - target_vel | 1] @ pos_gain
         pos_err = target_pos - pos
-        vel_err = -vel if target_vel is None else target_vel - vel
         integral = self.pos_integral + pos_err * dt
-        self.pos_integral = integral = np.minimum(np.maximum(integral, self._pos_i_lo), self._pos_i_hi)
-        thrust_vec = np.concatenate((pos_err, integral, vel_err), 1) @ self.pos_gain + self._gravity
-        scalar_thrust = (thrust_vec * rot[:, :, 2]) @ ones
+        np.maximum(integral, self._pos_i_lo, out=integral)
+        np.minimum(integral, self._pos_i_hi, out=integral)
+        self.pos_integral = integral
+        loop_in = self._pos_in
+        loop_in[:, 0:3] = pos_err
+        loop_in[:, 3:6] = integral
+        loop_in[:, 6:9] = vel if target_vel is None else vel - target_vel
+        thrust_vec = loop_in @ self.pos_gain
         # desired attitude: body z along the thrust vector, body x as close to the target heading
-        # x_c = (cos yaw, sin yaw, 0) as possible: y_t ~ z_t x x_c, x_t ~ x_c - (x_c . z_t) z_t
-        z_t = thrust_vec / np.maximum(np.sqrt((thrust_vec * thrust_vec) @ ones), 1e-12)[:, None]
+        # x_c = (cos yaw, sin yaw, 0) as possible: y_t ~ z_t x x_c, x_t ~ x_c - (x_c . z_t) z_t;
+        # |x_t| = |y_t| before normalising, so one norm serves both
+        z_t = thrust_vec / np.sqrt(np.maximum((thrust_vec * thrust_vec) @ ones, 1e-24))[:, None]
+        axes = self._axes  # [N, 9]: rows x_t, y_t, z_t of the target rotation (transposed)
         if isinstance(target_yaw, (float, int)):
-            x_c, cross_x_c = self._heading_for(float(target_yaw))
-            y_raw = z_t @ cross_x_c
-            x_raw = x_c - (z_t @ x_c[0])[:, None] * z_t
+            x_c, heading = self._heading_for(float(target_yaw))
+            proj = z_t @ heading  # [N, 4]: z_t x x_c, z_t . x_c
+            axes[:, 3:6] = proj[:, :3]
+            np.multiply(proj[:, 3:], z_t, out=axes[:, 0:3])
         else:
             x_c = np.stack([np.cos(target_yaw), np.sin(target_yaw), np.zeros(n)], axis=1)
-            y_raw = _cross(z_t, x_c)
-            x_raw = x_c - ((z_t * x_c) @ ones)[:, None] * z_t
-        inv = (1.0 / np.maximum(np.sqrt((y_raw * y_raw) @ ones), 1e-12))[:, None]
-        target_axes = np.concatenate((x_raw * inv, y_raw * inv, z_t), 1).reshape(n, 3, 3)  # rows x_t, y_t, z_t
-        # attitude loop: rotation error vee(Rt^T R - R^T Rt), rate error from finite differences of rpy
-        a = np.matmul(target_axes, rot).reshape(n, 9)  # a[n, 3 i + j] = target axis i . body axis j
-        rot_err = a[:, _VEE_PLUS] - a[:, _VEE_MINUS]
-        d_rpy = rpy - (rpy if self.last_rpy is None else self.last_rpy)
-        d_rpy = np.remainder(d_rpy + self._pi, self._two_pi) - self._pi  # angles wrap at +-pi
-        self.last_rpy = rpy.copy()
+            axes[:, 3:6] = _cross(z_t, x_c)
+            np.multiply(((z_t * x_c) @ ones)[:, None], z_t, out=axes[:, 0:3])
+        np.subtract(x_c, axes[:, 0:3], out=axes[:, 0:3])
+        y_raw = axes[:, 3:6]
+        axes[:, 0:6] *= (1.0 / np.sqrt(np.maximum((y_raw * y_raw) @ ones, 1e-24)))[:, None]
+        axes[:, 6:9] = z_t
+        # attitude loop: rotation error vee(Rt^T R - R^T Rt), rate error from finite differences of
+        # rpy (wrapped to [-pi, pi)); torques = [att_integral | rot_err | rpy change] @ att_gain
+        att_in = self._att_in
+        rot_err = np.matmul(axes.reshape(n, 3, 3), rot).reshape(n, 9) @ _VEE  # [N, 3]
+        att_in[:, 3:6] = rot_err
+        # last_rpy_shifted = last rpy - pi, so that rpy - it = change + pi
+        shifted = rpy - self._pi if self.last_rpy_shifted is None else self.last_rpy_shifted
+        np.subtract(np.remainder(rpy - shifted, self._two_pi), self._pi, out=att_in[:, 6:9])
+        self.last_rpy_shifted = rpy - self._pi
         integral = self.att_integral - rot_err * dt
-        self.att_integral = integral = np.minimum(np.maximum(integral, self._att_i_lo), self._att_i_hi)
-        torques = np.concatenate((integral, rot_err, d_rpy), 1) @ self.att_gain
-        torques = np.minimum(np.maximum(torques, self._torque_lo), self._torque_hi)
-        # mixer; thrust and torque PWM are affine in rpm, so it is done in rpm directly
-        collective = np.sqrt(np.maximum(scalar_thrust, 0.0) * _RPM_FROM_THRUST)[:, None]
-        rpm = torques @ self.mixer_rpm + collective
-        return np.minimum(np.maximum(rpm, self._rpm_lo), self._rpm_hi)
+        np.maximum(integral, self._att_i_lo, out=integral)
+        np.minimum(integral, self._att_i_hi, out=integral)
+        self.att_integral = integral
+        att_in[:, 0:3] = integral
+        torques = att_in @ self.att_gain
+        np.maximum(torques, self._torque_lo, out=torques)
+        np.minimum(torques, self._torque_hi, out=torques)
+        # mixer; thrust and torque PWM are affine in rpm, so it is done in rpm directly; the
+        # collective thrust is the thrust vector's body-z component
+        scalar_thrust = np.matmul(rot.transpose(0, 2, 1)[:, 2:3, :], thrust_vec[:, :, None]).reshape(n, 1)
+        rpm = torques @ self.mixer_rpm
+        rpm += np.sqrt(np.maximum(scalar_thrust, 0.0) * _RPM_FROM_THRUST)
+        np.maximum(rpm, self._rpm_lo, out=rpm)
+        return np.minimum(rpm, self._rpm_hi, out=rpm)
 
     def _heading_for(self, yaw: float) -> tuple[np.ndarray, np.ndarray]:
-        """(x_c [N, 3], K [3, 3]) for a scalar target yaw, with z @ K = z x x_c; cached for the last yaw."""
+        """(x_c [N, 3], H [3, 4]) for a scalar target yaw, with z @ H = (z x x_c, z . x_c); cached
+        for the last yaw."""
         if self._heading_yaw != yaw:
             x_c = np.array([np.cos(yaw), np.sin(yaw), 0.0])
-            self._heading_yaw, self._heading = yaw, (np.tile(x_c, (self.n, 1)), _skew(x_c))
+            heading = np.concatenate([_skew(x_c), x_c[:, None]], axis=1)
+            self._heading_yaw, self._heading = yaw, (np.tile(x_c, (self.n, 1)), heading)
         return self._heading
