@@ -14,8 +14,9 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from ma2cl.core.config import parse
+from ma2cl.core.config import parse, to_dict
 from ma2cl.core.errors import UserError
+from ma2cl.core.runs import write_json
 
 MARKER = ".ma2cl-demo"
 
@@ -103,5 +104,9 @@ def demo(cfg: DemoConfig) -> dict:
               + f" / {enc[name]['mean']:.3f}")
     print(f"  fine-tuned MAPPO mean return over {cfg.eval_episodes} episodes: {result['mean_return']:.2f}")
     print(f"  outputs: dataset {data}, encoder {pre}, probe report {probe_dir}, policy {ft}")
-    return {"seconds": total, "stages": {t: s for t, _, s in log}, "probe": report,
-            "mean_return": result["mean_return"], "out": str(out)}
+    summary = {"seconds": total, "stages": {t: s for t, _, s in log}, "commands": [c for _, c, _ in log],
+               "probe": {n: {"categories": enc[n]["categories"], "mean": enc[n]["mean"]} for n in names},
+               "mean_return": result["mean_return"], "out": str(out), "config": to_dict(cfg)}
+    write_json(out / "summary.json", summary)
+    print(f"  summary: {out / 'summary.json'}")
+    return summary

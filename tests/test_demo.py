@@ -15,6 +15,7 @@ def test_demo_pipeline_end_to_end(tmp_path):
     assert set(res["stages"]) == {"collect", "pretrain", "probe", "finetune", "eval"}
     report = json.loads((out / "probe" / "probe.json").read_text())
     assert set(report["encoders"]) == {"pretrain", "random", "raw"}
+    assert json.loads((out / "summary.json").read_text())["stages"].keys() == res["stages"].keys()
     assert res["mean_return"] < 0  # drone rewards are negative squared distances
     for run in ("pretrain", "finetune"):
         assert (out / run / "config.json").is_file() and (out / run / "checkpoints" / "last").exists()

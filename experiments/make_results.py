@@ -1,0 +1,96 @@
+"""Regenerate docs/results.md from the outputs of the committed scripts.
+
+    python experiments/make_results.py [--demo demo_out] [--studies runs/se_drones runs/se_cheetah]
+
+Inputs (each produced by the command named in its section of the page):
+- ``DEMO/summary.json``          from ``make demo`` (``ma2cl demo``)
+- ``STUDY/results.json`` + curves from ``experiments/sample_efficiency.py``
+- ``docs/throughput.md``         from ``bench/run_all.py``
+- ``docs/probe.md``              the probe study (``bench/probe_study.sh``), linked
+Curves are copied into ``docs/img/``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+DOCS = ROOT / "docs"
+
+
+def main() -> None:
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("sample_efficiency", ROOT / "experiments" / "sample_efficiency.py")
+    se = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(se)
+
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--demo", type=Path, default=ROOT / "demo_out", help="a `ma2cl demo` output directory")
+    ap.add_argument("--studies", type=Path, nargs="+", default=[ROOT / "runs" / "se_drones", ROOT / "runs" / "se_cheetah"],
+                    help="output directories of experiments/sample_efficiency.py")
+    args = ap.parse_args()
+    out = ["# Results", "",
+           "Everything on this page was produced by committed scripts; each section names its command. "
+           "Unless said otherwise the machine is the project's 2-core x86_64 CPU machine without a GPU, "
+           "shared with other jobs while these ran (absolute rates drift; ratios are measured within one run).", ""]
+
+    out += ["## `make demo`", ""]
+    summary_file = args.demo / "summary.json"
+    if summary_file.is_file():
+        s = json.loads(summary_file.read_text())
+        out += [f"`make demo` (= `ma2cl demo`) ran the whole pipeline in **{s['seconds']:.0f} s** after setup:", "",
+                "| stage | seconds | command |", "| --- | ---: | --- |"]
+        out += [f"| {name} | {sec:.1f} | `{cmd}` |" for (name, sec), cmd in zip(s["stages"].items(), s["commands"])]
+        out += ["", "Probe R^2 on the demo's test episodes (own state / teammates relative / global):", "",
+                "| encoder | own | teammates | global | mean |", "| --- | --- | --- | --- | --- |"]
+        for name, r in s["probe"].items():
+            c = r["categories"]
+            out.append(f"| {name} | {c.get('own', float('nan')):.3f} | {c.get('teammates', float('nan')):.3f} | "
+                       f"{c.get('global', float('nan')):.3f} | {r['mean']:.3f} |")
+        out += ["", f"Fine-tuned MAPPO (from the MA2CL encoder) mean evaluation return: {s['mean_return']:.1f}.", ""]
+    else:
+        out += [f"(no {summary_file}: run `make demo`)", ""]
+
+    out += ["## Sample efficiency: from scratch, from an MA2CL encoder, with the online MA2CL loss", ""]
+    for study in args.studies:
+        f = study / "results.json"
+        if not f.is_file():
+            out += [f"(no {f})", ""]
+            continue
+        res = json.loads(f.read_text())
+        cfg = res["config"]
+        cmd = (f"python experiments/sample_efficiency.py --out {cfg['out']} --envs {' '.join(cfg['envs'])} "
+               f"--algos {' '.join(cfg['algos'])} --seeds {' '.join(map(str, cfg['seeds']))} --steps {cfg['steps']} "
+               f"--pretrain-steps {cfg['pretrain_steps']} --workers {cfg['workers']} --evals {cfg['evals']}")
+        out += [f"Command: `{cmd}` ({res['seconds'] / 60:.0f} min).", ""]
+        out += se.markdown(res).splitlines()
+        for env_id in res["envs"]:
+            tag = env_id.replace("/", "_")
+            png = study / f"curves_{tag}.png"
+            if png.is_file():
+                (DOCS / "img").mkdir(exist_ok=True)
+                shutil.copy(png, DOCS / "img" / png.name)
+                out += ["", f"![{env_id} learning curves](img/{png.name})",
+                        f"*Mean evaluation return and 95% t-interval over seeds ({env_id}); `{cmd}`.*"]
+        out.append("")
+
+    out += ["## Probes", "",
+            "The probe study (4-drone KIN and RGB datasets; MA2CL, MAJOR and CURL encoders against a random "
+            "encoder and the raw observation) is in [probe.md](probe.md) with its commands (`bench/probe_study.sh`).", ""]
+    out += ["## Throughput of every stage", ""]
+    tp = DOCS / "throughput.md"
+    if tp.is_file():
+        body = tp.read_text().splitlines()
+        out += [ln for ln in body if not ln.startswith("# ")]
+    else:
+        out += ["(no docs/throughput.md: run `python bench/run_all.py`)"]
+    (DOCS / "results.md").write_text("\n".join(out).rstrip() + "\n")
+    print(f"wrote {DOCS / 'results.md'}")
+
+
+if __name__ == "__main__":
+    main()
