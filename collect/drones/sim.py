@@ -103,7 +103,7 @@ class DroneWorld:
         the views pos, rpy, vel, ang_vel [N, 3], quat [N, 4]; ``rot`` [N, 3, 3] (body-to-world)
         comes from PyBullet too when ``keep_rot`` is set, else it is computed when first used."""
         c = self.cid
-        flat, mats = [], []  # one flat list -> one np.fromiter: the cheapest conversion here
+        flat, mats = [], []  # one flat list -> one np.array: the cheapest conversion here
         for b in self.ids:
             pos, quat = p.getBasePositionAndOrientation(b, physicsClientId=c)
             vel, ang = p.getBaseVelocity(b, physicsClientId=c)
@@ -114,10 +114,10 @@ class DroneWorld:
             flat += quat
             if self.keep_rot:
                 mats += p.getMatrixFromQuaternion(quat)
-        self.state = state = np.fromiter(flat, np.float64, 16 * self.n).reshape(self.n, 16)
+        self.state = state = np.array(flat).reshape(self.n, 16)
         self.pos, self.rpy, self.vel, self.ang_vel = state[:, 0:3], state[:, 3:6], state[:, 6:9], state[:, 9:12]
         self.quat = state[:, 12:16]
-        self._rot = np.fromiter(mats, np.float64, 9 * self.n).reshape(self.n, 3, 3) if self.keep_rot else None
+        self._rot = np.array(mats).reshape(self.n, 3, 3) if self.keep_rot else None
 
     @property
     def rot(self) -> np.ndarray:
@@ -162,15 +162,16 @@ class DroneWorld:
 
     def step(self, rpm: np.ndarray) -> None:
         """One control period: ``substeps`` physics steps at constant rpm [N, 4], then read state."""
-        c = self.cid
-        wrenches = None
+        c, zero, frame = self.cid, self._zero, p.LINK_FRAME
+        apply_force, apply_torque, step_simulation = p.applyExternalForce, p.applyExternalTorque, p.stepSimulation
+        calls = None
         for _ in range(self.substeps):
-            if wrenches is None or self.effects:
-                wrenches = [(w[:3], w[3:]) for w in self.wrench(rpm).tolist()]
-            for body, (force, torque) in zip(self.ids, wrenches):
-                p.applyExternalForce(body, -1, force, self._zero, p.LINK_FRAME, physicsClientId=c)
-                p.applyExternalTorque(body, -1, torque, BODY_TORQUE_FLAG, physicsClientId=c)
-            p.stepSimulation(physicsClientId=c)
+            if calls is None or self.effects:
+                calls = [(body, w[:3], w[3:]) for body, w in zip(self.ids, self.wrench(rpm).tolist())]
+            for body, force, torque in calls:
+                apply_force(body, -1, force, zero, frame, physicsClientId=c)
+                apply_torque(body, -1, torque, BODY_TORQUE_FLAG, physicsClientId=c)
+            step_simulation(physicsClientId=c)
             if self.effects:
                 self.read_state()
         if not self.effects:
