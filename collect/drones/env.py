@@ -187,7 +187,9 @@ class DroneTeamEnv(TeamEnv):
     def _observe(self, reward: float, agent_rewards: np.ndarray, truncated: bool) -> TeamStep:
         w = self.world
         raw = w.state[:, :OBS_SIZE].astype(np.float32)  # one copy; the labels are views of it
-        kin = np.minimum(np.maximum(raw * self._obs_scale, self._obs_lo), self._obs_hi)
+        kin = raw * self._obs_scale
+        np.maximum(kin, self._obs_lo, out=kin)
+        np.minimum(kin, self._obs_hi, out=kin)
         if self.images is None:
             obs = kin
         else:
