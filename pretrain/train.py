@@ -363,7 +363,12 @@ def pretrain(cfg: PretrainConfig) -> dict:
             run.close()
         if dist_info.world > 1 and torch.distributed.is_initialized():
             torch.distributed.destroy_process_group()
-    return {"run": str(cfg.out), "step": max(start, cfg.steps), **last_log}
+    summary = {"run": str(cfg.out), "step": max(start, cfg.steps), **last_log}
+    if dist_info.rank == 0:
+        shown = " ".join(f"{k} {float(v):.4g}" for k, v in last_log.items() if k in ("loss", "acc", "val_loss", "val_acc"))
+        print(f"pretrain: {summary['step']} steps of {cfg.objective}/{cfg.encoder} {shown}; "
+              f"encoder in {cfg.out / 'checkpoints' / 'last'}", flush=True)
+    return summary
 
 
 def _reduce_log(sums: dict[str, torch.Tensor], count: int, dist_info: Dist) -> dict[str, float]:
