@@ -78,6 +78,13 @@ def main() -> None:
                         f"*Mean evaluation return and 95% t-interval over seeds ({env_id}); `{cmd}`.*"]
         out.append("")
 
+    out += ["## What a larger machine or a GPU would add", "",
+            "These budgets are 0.2-1% of the paper's (10M environment steps, 5 seeds). The fine-tuning runs are "
+            "bound by environment stepping and per-op overhead on tiny tensors, so many CPU cores (the paper's "
+            "20-40 rollout workers) matter more than a GPU for KIN and MA-MuJoCo; a GPU would pay off for the RGB "
+            "path (the CNN encoder is 78-91% of each MA2CL update here, and `ma2cl pretrain` switches to bf16 "
+            "autocast and `torch.compile` on CUDA) and for MAT's attention updates at the paper's batch sizes. "
+            "The commands above scale unchanged: raise `--steps`, `--seeds` and `--workers`.", ""]
     out += ["## Probes", "",
             "The probe study (4-drone KIN and RGB datasets; MA2CL, MAJOR and CURL encoders against a random "
             "encoder and the raw observation) is in [probe.md](probe.md) with its commands (`bench/probe_study.sh`).", ""]
