@@ -1,6 +1,6 @@
 """Regenerate docs/results.md from the outputs of the committed scripts.
 
-    python experiments/make_results.py [--demo demo_out] [--studies runs/se_drones runs/se_cheetah]
+    python experiments/make_results.py [--demo demo_out] [--studies runs/se_drones runs/se_cheetah runs/se_cheetah_mat]
 
 Inputs (each produced by the command named in its section of the page):
 - ``DEMO/summary.json``          from ``make demo`` (``ma2cl demo``)
@@ -30,7 +30,7 @@ def main() -> None:
 
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--demo", type=Path, default=ROOT / "demo_out", help="a `ma2cl demo` output directory")
-    ap.add_argument("--studies", type=Path, nargs="+", default=[ROOT / "runs" / "se_drones", ROOT / "runs" / "se_cheetah"],
+    ap.add_argument("--studies", type=Path, nargs="+", default=[ROOT / "runs" / "se_drones", ROOT / "runs" / "se_cheetah", ROOT / "runs" / "se_cheetah_mat"],
                     help="output directories of experiments/sample_efficiency.py")
     args = ap.parse_args()
     out = ["# Results", "",
