@@ -28,6 +28,7 @@ import pyarrow.parquet as pq
 from ma2cl.collect.env import TeamSpec
 from ma2cl.core.errors import UserError
 from ma2cl.core.progress import progress
+from ma2cl.core.runs import read_json
 from ma2cl.datasets.format import Episode, split_of_seeds
 from ma2cl.datasets.reader import TrajectoryDataset, open_dataset
 from ma2cl.datasets.writer import ShardWriter, package_versions, shard_name, write_manifest
@@ -211,10 +212,7 @@ def read_ma2cl_json(path: Path, expected_format: str) -> tuple[dict, TeamSpec]:
     """An export's ``ma2cl.json``: checked format/version; returns it and the source spec."""
     if not path.is_file():
         raise UserError(f"{path}: not found; the directory is not a ma2cl export (or was written by another tool)")
-    try:
-        doc = json.loads(path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise UserError(f"{path}: not valid JSON ({e})") from None
+    doc = read_json(path)
     if not isinstance(doc, dict) or doc.get("format") != expected_format:
         got = doc.get("format") if isinstance(doc, dict) else None
         raise UserError(f"{path}: field 'format' is {got!r}, expected {expected_format!r}")

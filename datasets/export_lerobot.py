@@ -36,6 +36,7 @@ import pyarrow.parquet as pq
 from ma2cl.collect.env import TeamSpec
 from ma2cl.core.errors import UserError
 from ma2cl.core.progress import progress
+from ma2cl.core.runs import read_json
 from ma2cl.datasets.export_hf import (EXPORT_VERSION, check_new_output, decode_layout, encode_layout, label_layout,
                                       open_source, read_episode_table, read_ma2cl_json, source_manifest,
                                       split_episodes, write_episode_table, write_native)
@@ -251,10 +252,7 @@ def import_lerobot(src: Path, out: Path, show_progress: bool = True) -> dict:
     info_path = src / "meta" / "info.json"
     if not info_path.is_file():
         raise UserError(f"{src}: not a LeRobot dataset (meta/info.json not found)")
-    try:
-        info = json.loads(info_path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise UserError(f"{info_path}: not valid JSON ({e})") from None
+    info = read_json(info_path)
     if info.get("codebase_version") != "v3.0":
         raise UserError(f"{info_path}: field 'codebase_version' is {info.get('codebase_version')!r}, expected 'v3.0'")
     doc, spec = read_ma2cl_json(src / MA2CL_JSON, LEROBOT_FORMAT)
