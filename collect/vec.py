@@ -1,5 +1,8 @@
-"""K environments in worker processes, stepped together.
+"""K environments in P worker processes, stepped together.
 
+Each worker holds a contiguous slice of the K environments and steps its slice in turn, so one
+message per worker carries many environments (and the policy acts on all K at once). Environment k
+gets the same seeds whatever P is, so results do not depend on the number of workers.
 Arrays carry a leading K axis. When an episode ends, the worker resets its environment at once
 (with the next seed from ``seed_fn``) and returns the first step of the new episode; the finished
 episode's last observation and global state are kept in ``final_obs`` / ``final_global_state``
@@ -11,7 +14,7 @@ from __future__ import annotations
 import multiprocessing as mp
 import os
 import signal
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from typing import Callable
 
 import numpy as np
@@ -100,12 +103,12 @@ def _pack(step: TeamStep, final_obs, final_gs, ret, length) -> tuple:
             final_obs, final_gs, ret, length)
 
 
-def _worker(conn, cfg: EnvConfig, k: int, seed_fn, parent_pid: int) -> None:
+def _worker(conn, cfg: EnvConfig, ks: list[int], seed_fn, parent_pid: int) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent handles Ctrl-C and closes us
-    env = None
+    envs: list[_AutoReset] = []
     try:
-        env = _AutoReset(cfg, k, seed_fn)
-        conn.send(("ok", env.env.spec))
+        envs = [_AutoReset(cfg, k, seed_fn) for k in ks]
+        conn.send(("ok", envs[0].env.spec))
         while True:
             if not conn.poll(1.0):
                 if not _alive(parent_pid):  # (a forkserver child's getppid() is the server, not the parent)
@@ -113,9 +116,9 @@ def _worker(conn, cfg: EnvConfig, k: int, seed_fn, parent_pid: int) -> None:
                 continue
             cmd, arg = conn.recv()
             if cmd == "reset":
-                conn.send(("ok", env.reset()))
+                conn.send(("ok", _stack([e.reset() for e in envs])))
             elif cmd == "step":
-                conn.send(("ok", env.step(arg)))
+                conn.send(("ok", _stack([e.step(a) for e, a in zip(envs, arg)])))
             elif cmd == "close":
                 return
     except (EOFError, BrokenPipeError, KeyboardInterrupt):
@@ -126,23 +129,37 @@ def _worker(conn, cfg: EnvConfig, k: int, seed_fn, parent_pid: int) -> None:
         except Exception:
             pass
     finally:
-        if env is not None:
-            env.env.close()
+        for e in envs:
+            e.env.close()
+
+
+def default_workers(n_envs: int) -> int:
+    """One worker process per CPU core this process may use, at most one per environment."""
+    return max(1, min(n_envs, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1))
 
 
 class VecTeamEnv:
-    """K copies of one environment; ``workers=False`` steps them in this process (for tests/debug)."""
+    """K copies of one environment in ``workers`` processes (0 = stepped in this process; unset = one
+    per CPU core, at most K). Worker p holds environments ``slices[p]``."""
 
-    def __init__(self, cfg: EnvConfig, n_envs: int, seed: int = 0, workers: bool = True,
+    def __init__(self, cfg: EnvConfig, n_envs: int, seed: int = 0, workers: int | None = None,
                  seed_fn: Callable[[int, int], int] | None = None):
+        if n_envs < 1:
+            raise ValueError(f"n_envs {n_envs}: expected at least 1")
         self.n_envs = n_envs
         self.seed_fn = seed_fn or default_seed_fn(seed)
         self._procs, self._conns, self._local = [], [], []
-        if workers:
+        n_workers = default_workers(n_envs) if workers is None else min(int(workers), n_envs)
+        if n_workers < 0:
+            raise ValueError(f"workers {workers}: expected 0 (in this process) or more")
+        self.workers = n_workers
+        bounds = np.linspace(0, n_envs, max(n_workers, 1) + 1).round().astype(int)
+        self.slices = [list(range(a, b)) for a, b in zip(bounds[:-1], bounds[1:])]
+        if n_workers:
             ctx = mp.get_context("forkserver")
-            for k in range(n_envs):
+            for ks in self.slices:
                 parent, child = ctx.Pipe()
-                p = ctx.Process(target=_worker, args=(child, cfg, k, self.seed_fn, os.getpid()), daemon=True)
+                p = ctx.Process(target=_worker, args=(child, cfg, ks, self.seed_fn, os.getpid()), daemon=True)
                 p.start()
                 child.close()
                 self._procs.append(p)
@@ -160,19 +177,23 @@ class VecTeamEnv:
             raise payload
         return payload
 
-    def _all(self, cmd: str, args: list) -> list:
+    def _all(self, cmd: str, actions: np.ndarray | None = None) -> TeamBatch:
         if self._local:
-            return [getattr(e, cmd)(*([] if a is None else [a])) for e, a in zip(self._local, args)]
-        for c, a in zip(self._conns, args):
-            c.send((cmd, a))
-        return [self._recv(c) for c in self._conns]
+            if cmd == "reset":
+                return _stack([e.reset() for e in self._local])
+            return _stack([e.step(a) for e, a in zip(self._local, actions)])
+        for c, ks in zip(self._conns, self.slices):
+            c.send((cmd, None if actions is None else actions[ks[0]:ks[-1] + 1]))
+        return _concat([self._recv(c) for c in self._conns])
 
     def reset(self) -> TeamBatch:
-        return _stack(self._all("reset", [None] * self.n_envs))
+        return self._all("reset")
 
     def step(self, actions: np.ndarray) -> TeamBatch:
         """actions: [K, N, A] (continuous) or [K, N] (discrete)."""
-        return _stack(self._all("step", list(actions)))
+        if len(actions) != self.n_envs:
+            raise ValueError(f"actions: expected {self.n_envs} rows (one per environment), got {len(actions)}")
+        return self._all("step", np.asarray(actions))
 
     def close(self) -> None:
         for c in self._conns:
@@ -210,3 +231,13 @@ def _stack(rows: list[tuple]) -> TeamBatch:
         final_obs=np.stack(fobs), final_global_state=np.stack(fgs),
         episode_return=np.asarray(ret, np.float64), episode_length=np.asarray(length, np.int64),
     )
+
+
+def _concat(batches: list[TeamBatch]) -> TeamBatch:
+    """Workers' batches (in environment order) -> one batch over all K environments."""
+    if len(batches) == 1:
+        return batches[0]
+    parts = {f.name: np.concatenate([getattr(b, f.name) for b in batches]) for f in fields(TeamBatch)
+             if f.name != "labels"}
+    labels = {k: np.concatenate([b.labels[k] for b in batches]) for k in batches[0].labels}
+    return TeamBatch(labels=labels, **parts)

@@ -1,14 +1,14 @@
 """Fine-tuning throughput next to the raw environment: ``ma2cl bench finetune``.
 
-For each environment and algorithm: (1) the raw vectorised environment, K worker processes
-stepped with zero actions, steps/s; (2) a short fine-tuning run with the same K workers, steps/s
-over its rollouts and updates (from the run's ``perf/rollout_s``, ``perf/env_s`` and
+For each environment and algorithm: (1) the raw vectorised environment, E environments in W
+worker processes stepped with zero actions, steps/s; (2) a short fine-tuning run with the same E
+environments in the same W workers, steps/s over its rollouts and updates (from the run's ``perf/rollout_s``, ``perf/env_s`` and
 ``perf/update_s``, first update dropped as warm-up). ``learner_share`` = 1 - train/raw: the
 fraction of training time that is not environment stepping (acting, GAE, PPO updates). Goal: <= 0.5.
 
-By default every update sees the preset's batch (``envs x rollout`` of the preset, e.g. 4000 rows)
-with ``rollout = batch / workers``, so the minibatches have the preset's size and the ratio of
-gradient steps to environment steps is the one real training runs have.
+By default E and the rollout length are the preset's (e.g. 40 x 100 = 4000 rows per update), so the
+minibatches have the preset's size and the ratio of gradient steps to environment steps is the one
+real training runs have.
 """
 
 from __future__ import annotations
@@ -34,14 +34,16 @@ class FinetuneBenchConfig:
     """Environment ids to measure (default options of each family)."""
     algos: list[Literal["mappo", "mat"]] = field(default_factory=lambda: ["mappo", "mat"])
     """Algorithms to measure."""
-    workers: int = 4
-    """Environment worker processes K (the same for the raw loop and training)."""
+    workers: int = 2
+    """Environment worker processes W (the same for the raw loop and training)."""
+    vec_envs: int | None = None
+    """Environments E, split among the workers; unset = the preset's."""
     rollout: int | None = None
-    """Steps per environment per update (batch = workers x rollout); unset = the preset's batch / workers."""
+    """Steps per environment per update (batch = E x rollout); unset = the preset's batch / E."""
     updates: int = 3
     """Training updates to time (the first is dropped as warm-up)."""
     raw_steps: int = 4000
-    """Team steps (all workers together) of the raw environment loop."""
+    """Team steps (all environments together) of the raw environment loop."""
     preset: Literal["auto", "default", "maqc", "mamujoco"] = "auto"
     """PPO epochs / minibatches etc. of this preset (auto = from the env id)."""
     seed: int = 0
@@ -50,52 +52,52 @@ class FinetuneBenchConfig:
     """Also write the results as JSON here."""
 
 
-def raw_env_sps(env: EnvConfig, workers: int, steps: int, seed: int) -> float:
-    """Steps/s of K workers stepped together with zero actions (team steps, all workers)."""
+def raw_env_sps(env: EnvConfig, n_envs: int, workers: int, steps: int, seed: int) -> float:
+    """Steps/s of E environments in W workers stepped together with zero actions (all environments)."""
     from ma2cl.collect.vec import VecTeamEnv
 
-    with VecTeamEnv(env, workers, seed=seed) as vec:
+    with VecTeamEnv(env, n_envs, seed=seed, workers=workers) as vec:
         vec.reset()
         spec = vec.spec
-        shape = (workers, spec.n_agents) if spec.act_kind == "discrete" else (workers, spec.n_agents, spec.act_size)
+        shape = (n_envs, spec.n_agents) if spec.act_kind == "discrete" else (n_envs, spec.n_agents, spec.act_size)
         actions = np.zeros(shape, np.int64 if spec.act_kind == "discrete" else np.float32)
         for _ in range(10):
             vec.step(actions)
         t0 = time.perf_counter()
-        n = max(steps // workers, 1)
+        n = max(steps // n_envs, 1)
         for _ in range(n):
             vec.step(actions)
-        return n * workers / (time.perf_counter() - t0)
+        return n * n_envs / (time.perf_counter() - t0)
 
 
-def bench_rollout(env: EnvConfig, algo: str, cfg: FinetuneBenchConfig) -> int:
-    """Steps per worker per update: ``cfg.rollout``, or the preset's batch divided by the workers."""
+def bench_shape(env: EnvConfig, algo: str, cfg: FinetuneBenchConfig) -> tuple[int, int]:
+    """(E environments, rollout steps per environment): the flags, else the preset's batch."""
     from ma2cl.finetune.train import FinetuneConfig, resolve
 
-    if cfg.rollout is not None:
-        return cfg.rollout
     preset = resolve(FinetuneConfig(env=env, algo=algo, preset=cfg.preset))
-    return max(preset.envs * preset.rollout // cfg.workers, 1)
+    n_envs = cfg.vec_envs or preset.envs
+    rollout = cfg.rollout or max(preset.envs * preset.rollout // n_envs, 1)
+    return n_envs, rollout
 
 
 def train_sps(env: EnvConfig, algo: str, cfg: FinetuneBenchConfig) -> dict:
-    """A short fine-tuning run with ``cfg.workers`` workers; steps/s and where the time went."""
+    """A short fine-tuning run with E environments in W workers; steps/s and where the time went."""
     from ma2cl.core.runs import read_metrics
     from ma2cl.finetune.train import FinetuneConfig, finetune
 
-    rollout = bench_rollout(env, algo, cfg)
+    n_envs, rollout = bench_shape(env, algo, cfg)
     with tempfile.TemporaryDirectory() as tmp:
-        run = finetune(FinetuneConfig(env=env, algo=algo, preset=cfg.preset, envs=cfg.workers, rollout=rollout,
-                                      steps=cfg.updates * cfg.workers * rollout, seed=cfg.seed, out=Path(tmp) / "run",
-                                      eval_every=0, final_eval=False, checkpoint_every=10**12, tensorboard=False,
-                                      progress=False))
+        run = finetune(FinetuneConfig(env=env, algo=algo, preset=cfg.preset, envs=n_envs, rollout=rollout,
+                                      workers=cfg.workers, steps=cfg.updates * n_envs * rollout, seed=cfg.seed,
+                                      out=Path(tmp) / "run", eval_every=0, final_eval=False,
+                                      checkpoint_every=10**12, tensorboard=False, progress=False))
         rows = [r for r in read_metrics(run) if "perf/rollout_s" in r][1:]
     rollout_s = sum(r["perf/rollout_s"] for r in rows)
     env_s = sum(r["perf/env_s"] for r in rows)
     update_s = sum(r["perf/update_s"] for r in rows)
     total = rollout_s + update_s
-    steps = len(rows) * cfg.workers * rollout
-    return {"batch": cfg.workers * rollout, "train_sps": steps / total, "rollout_sps": steps / rollout_s,
+    steps = len(rows) * n_envs * rollout
+    return {"envs": n_envs, "batch": n_envs * rollout, "train_sps": steps / total, "rollout_sps": steps / rollout_s,
             "env_share": env_s / total, "act_share": (rollout_s - env_s) / total, "update_share": update_s / total}
 
 
@@ -104,22 +106,26 @@ def bench_finetune(cfg: FinetuneBenchConfig) -> list[dict]:
 
     if cfg.updates < 2:
         raise UserError(f"--updates {cfg.updates}: expected at least 2 (the first is warm-up)")
-    if cfg.workers < 1 or cfg.raw_steps < 1 or (cfg.rollout is not None and cfg.rollout < 1):
-        raise UserError(f"--workers {cfg.workers} / --rollout {cfg.rollout} / --raw-steps {cfg.raw_steps}: "
-                        f"expected positive numbers")
+    for name in ("workers", "vec_envs", "rollout", "raw_steps"):
+        v = getattr(cfg, name)
+        if v is not None and v < 1:
+            raise UserError(f"--{name.replace('_', '-')} {v}: expected a positive number")
     torch.set_num_threads(1)
     results = []
-    print(f"{'env':<28} {'algo':<6} {'batch':>6} {'raw env/s':>10} {'train/s':>8} {'env wait':>9} "
+    print(f"{'env':<28} {'algo':<6} {'envs':>5} {'batch':>6} {'raw env/s':>10} {'train/s':>8} {'env wait':>9} "
           f"{'act+buf':>8} {'update':>7} {'learner':>8}")
     for env_id in cfg.envs:
         env = EnvConfig(env=env_id)
-        raw = raw_env_sps(env, cfg.workers, cfg.raw_steps, cfg.seed)
+        raws: dict[int, float] = {}
         for algo in cfg.algos:
             t = train_sps(env, algo, cfg)
+            if t["envs"] not in raws:           # the raw loop with the same environments and workers
+                raws[t["envs"]] = raw_env_sps(env, t["envs"], cfg.workers, cfg.raw_steps, cfg.seed)
+            raw = raws[t["envs"]]
             row = {"env": env_id, "algo": algo, "workers": cfg.workers, "raw_sps": raw, **t,
                    "learner_share": 1.0 - t["train_sps"] / raw}
             results.append(row)
-            print(f"{env_id:<28} {algo:<6} {t['batch']:>6} {raw:>10.0f} {t['train_sps']:>8.0f} "
+            print(f"{env_id:<28} {algo:<6} {t['envs']:>5} {t['batch']:>6} {raw:>10.0f} {t['train_sps']:>8.0f} "
                   f"{100 * t['env_share']:>8.0f}% {100 * t['act_share']:>7.0f}% {100 * t['update_share']:>6.0f}% "
                   f"{100 * row['learner_share']:>7.0f}%", flush=True)
     if cfg.json_out is not None:

@@ -51,7 +51,7 @@ class FinetuneConfig:
 
     # --- rollout and PPO (None = from the preset)
     envs: int | None = None
-    """Parallel environments (worker processes)."""
+    """Parallel environments (split among the --workers processes; the policy acts on all at once)."""
     rollout: int | None = None
     """Steps per environment between updates (batch = envs x rollout)."""
     lr: float | None = None
@@ -128,8 +128,8 @@ class FinetuneConfig:
     """Also evaluate after the last update."""
     checkpoint_every: int = 100_000
     """Checkpoint every this many env steps (and always at the end)."""
-    workers: bool = True
-    """Step the environments in worker processes (off = in this process)."""
+    workers: int | None = None
+    """Environment worker processes (0 = step in this process; unset = one per CPU core, at most --envs)."""
     threads: int = 1
     """Torch CPU threads of the learner."""
     tensorboard: bool = True
@@ -155,6 +155,12 @@ def resolve(cfg: FinetuneConfig) -> FinetuneConfig:
     for name, v in positive.items():
         if v < 1:
             raise UserError(f"--{name.replace('_', '-')} {v}: expected a positive number")
+    if cfg.workers is not None and cfg.workers < 0:
+        raise UserError(f"--workers {cfg.workers}: expected 0 (step in this process) or more")
+    if cfg.workers is None or cfg.workers > cfg.envs:
+        from ma2cl.collect.vec import default_workers
+
+        cfg = dataclasses.replace(cfg, workers=default_workers(cfg.envs) if cfg.workers is None else cfg.envs)
     if cfg.envs * cfg.rollout < cfg.minibatches:
         raise UserError(f"--minibatches {cfg.minibatches}: more than the {cfg.envs * cfg.rollout} rows of a "
                         f"rollout (--envs x --rollout)")

@@ -108,3 +108,32 @@ def test_sigkill_then_info_then_resume(tmp_path):
     np.testing.assert_array_equal(ds.episode_seed, [episode_seed(3, e) for e in range(final)])
     assert any(s.name.startswith("shard-01-") for s in ds.shards)
     assert ds.n_steps == 40 * final
+
+
+def test_vec_env_results_do_not_depend_on_the_number_of_workers():
+    from dataclasses import fields
+
+    from ma2cl.collect.vec import TeamBatch, VecTeamEnv
+
+    cfg = EnvConfig(env="mamujoco/Hopper-3x1", episode_steps=4)
+    rng = np.random.default_rng(0)
+    actions = rng.uniform(-1, 1, size=(9, 5, 3, 1)).astype(np.float32)
+    runs = {}
+    for workers in (0, 1, 2, 3):
+        with VecTeamEnv(cfg, n_envs=5, seed=7, workers=workers) as vec:
+            assert [len(ks) for ks in vec.slices] == ([5] if workers <= 1 else [2, 3] if workers == 2 else [2, 1, 2])
+            batches = [vec.reset()] + [vec.step(a) for a in actions]      # 9 steps of 4-step episodes: 2 resets
+        runs[workers] = batches
+    assert runs[0][4].truncated.all() and (runs[0][4].episode_length == 4).all()
+    for workers in (1, 2, 3):
+        for a, b in zip(runs[0], runs[workers]):
+            for f in fields(TeamBatch):
+                x, y = getattr(a, f.name), getattr(b, f.name)
+                if f.name == "labels":
+                    assert x.keys() == y.keys() and all(np.array_equal(x[k], y[k]) for k in x)
+                else:
+                    assert x.shape[0] == 5 and np.array_equal(x, y, equal_nan=True), (workers, f.name)
+    with VecTeamEnv(cfg, n_envs=2, seed=7, workers=2) as vec:
+        vec.reset()
+        with pytest.raises(ValueError, match="expected 2 rows"):
+            vec.step(actions[0])

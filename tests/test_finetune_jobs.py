@@ -26,7 +26,7 @@ torch.set_num_threads(1)
 def tiny(env: EnvConfig, out: Path, **kw) -> FinetuneConfig:
     """A budget of 2 updates of 2 envs x 8 steps, episodes of 8 steps."""
     base = dict(env=env, steps=32, envs=2, rollout=8, epochs=1, minibatches=2, aux_batch=8, eval_every=0,
-                eval_episodes=1, checkpoint_every=10**9, workers=False, tensorboard=False, progress=False,
+                eval_episodes=1, checkpoint_every=10**9, workers=0, tensorboard=False, progress=False,
                 embed_dim=16, hidden=16, out=out)
     base.update(kw)
     return FinetuneConfig(**base)
@@ -143,7 +143,7 @@ def test_resume_with_other_options_is_refused(tmp_path):
 
 def test_worker_processes_eval_cli_plot_and_behaviour_policy(tmp_path, capsys):
     env = EnvConfig(env="mamujoco/HalfCheetah-2x3", episode_steps=8)
-    run = finetune(tiny(env, tmp_path / "run", algo="mat", workers=True))
+    run = finetune(tiny(env, tmp_path / "run", algo="mat", workers=1))
     with pytest.raises(SystemExit) as e:
         main(["eval", str(run), "--episodes", "2", "--json"])
     assert e.value.code == 0

@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from ma2cl.collect.registry import EnvConfig
-from ma2cl.finetune.bench import FinetuneBenchConfig, bench_finetune, bench_rollout
+from ma2cl.finetune.bench import FinetuneBenchConfig, bench_finetune, bench_shape
 from ma2cl.finetune.mat import Attention, DecodeBlock
 from ma2cl.finetune.policy import build_policy
 from ma2cl.finetune.train import FinetuneConfig, resolve
@@ -64,17 +64,18 @@ def test_mat_deterministic_act_is_the_teacher_forced_mode():
     assert actions.abs().sum() > 0
 
 
-def test_bench_rollout_keeps_the_presets_batch():
+def test_bench_shape_keeps_the_presets_batch():
     env = EnvConfig(env="mamujoco/HalfCheetah-6x1")
-    assert bench_rollout(env, "mat", FinetuneBenchConfig(workers=4)) == 1000          # 40 x 100 / 4
-    assert bench_rollout(env, "mat", FinetuneBenchConfig(workers=4, rollout=7)) == 7
-    assert bench_rollout(EnvConfig(env="drones/leader_follower"), "mappo", FinetuneBenchConfig(workers=8)) == 500
+    assert bench_shape(env, "mat", FinetuneBenchConfig(workers=2)) == (40, 100)         # the preset's 40 x 100
+    assert bench_shape(env, "mat", FinetuneBenchConfig(vec_envs=4)) == (4, 1000)        # same batch, 4 envs
+    assert bench_shape(env, "mat", FinetuneBenchConfig(vec_envs=4, rollout=7)) == (4, 7)
+    assert bench_shape(EnvConfig(env="drones/leader_follower"), "mappo", FinetuneBenchConfig(vec_envs=8)) == (8, 500)
 
 
 def test_bench_reports_shares_that_add_up(tmp_path):
     out = tmp_path / "bench.json"
     rows = bench_finetune(FinetuneBenchConfig(envs=["mamujoco/HalfCheetah-2x3"], algos=["mappo", "mat"], workers=1,
-                                              rollout=40, updates=2, raw_steps=100, preset="default", json_out=out))
+                                              vec_envs=2, rollout=20, updates=2, raw_steps=100, preset="default", json_out=out))
     assert [r["algo"] for r in rows] == ["mappo", "mat"] and out.is_file()
     for r in rows:
         assert r["batch"] == 40 and r["raw_sps"] > 0 and r["train_sps"] > 0

@@ -270,7 +270,7 @@ def test_worker_processes_build_and_auto_reset():
 
     # ManySegmentSwimmer generates its model file: two workers building it at once must not collide
     cfg = EnvConfig(env="mamujoco/ManySegmentSwimmer-10x2", episode_steps=3)
-    with VecTeamEnv(cfg, n_envs=2, seed=0, workers=True) as vec:
+    with VecTeamEnv(cfg, n_envs=2, seed=0, workers=2) as vec:
         batch = vec.reset()
         assert batch.obs.shape == (2, 10, 16) and batch.global_state.shape == (2, 44)
         for t in range(3):
