@@ -65,7 +65,7 @@ def main() -> None:
         cfg = res["config"]
         cmd = (f"python experiments/sample_efficiency.py --out {cfg['out']} --envs {' '.join(cfg['envs'])} "
                f"--algos {' '.join(cfg['algos'])} --seeds {' '.join(map(str, cfg['seeds']))} --steps {cfg['steps']} "
-               f"--pretrain-steps {cfg['pretrain_steps']} --workers {cfg['workers']} --evals {cfg['evals']}")
+               f"--pretrain-steps {cfg['pretrain_steps']} --run-envs {cfg['run_envs']} --workers {cfg['workers']} --evals {cfg['evals']}")
         out += [f"Command: `{cmd}` ({res['seconds'] / 60:.0f} min).", ""]
         out += se.markdown(res).splitlines()
         for env_id in res["envs"]:

@@ -7,7 +7,7 @@ directories, ``curves_<env>.png`` (mean and 95% t-interval of the evaluation ret
 ``results.json`` / ``results.md`` (final returns, and the steps each variant needs to reach the
 from-scratch final return).
 
-    python experiments/sample_efficiency.py --out runs/sample_efficiency --steps 24000 --seeds 0 1 2
+    python experiments/sample_efficiency.py --out runs/sample_efficiency --steps 200000 --seeds 0 1 2
 
 Every stage is the ``ma2cl`` job of the same name called from Python (the printed commands repeat it).
 """
@@ -27,14 +27,21 @@ from ma2cl.core.config import parse
 from ma2cl.core.runs import read_metrics
 
 ENVS = {
-    # env id -> (collection args, fine-tune args). The paper's presets (batch 4000 from 20-40 envs)
-    # apply except where named: MA-MuJoCo runs use batch 1000 in 4 minibatches and actor lr 5e-4,
-    # which learns within the small budgets this study can afford on a CPU.
+    # env id -> (collection args, fine-tune args). The paper's presets apply except where named: a
+    # batch of 1000 (--envs x --rollout) instead of 4000, so the small budgets a CPU affords still
+    # see many updates; MA-MuJoCo runs use 4 minibatches and actor lr 5e-4.
     "drones/flock": (["--obs", "kin", "--act", "pid", "--agents", "4", "--policy", "scripted", "--episodes", "40"],
-                     ["--obs", "kin", "--act", "pid", "--agents", "4", "--rollout", "240"]),
+                     ["--obs", "kin", "--act", "pid", "--agents", "4"]),
     "mamujoco/HalfCheetah-6x1": (["--policy", "random", "--episodes", "20"],
-                                 ["--rollout", "250", "--minibatches", "4", "--lr", "5e-4"]),
+                                 ["--minibatches", "4", "--lr", "5e-4"]),
 }
+ALGO_ARGS = {
+    # MAT with MAPPO's PPO clip and epochs: the presets' clip 0.05 is the paper's value for 10M-step
+    # runs and barely moves the policy within these budgets (docs/finetune.md).
+    "mappo": [],
+    "mat": ["--clip", "0.2", "--value-clip", "0.2", "--epochs", "5"],
+}
+BATCH = 1000
 VARIANTS = {"scratch": [], "pretrained": ["--encoder", "{enc}"], "aux": ["--aux", "ma2cl"]}
 ENCODER = {"mappo": "mlp", "mat": "mat"}
 
@@ -75,8 +82,9 @@ def main() -> None:
     ap.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2], help="fine-tuning seeds")
     ap.add_argument("--steps", type=int, default=24_000, help="environment steps per fine-tuning run")
     ap.add_argument("--pretrain-steps", type=int, default=1000, help="MA2CL pretraining steps")
-    ap.add_argument("--workers", type=int, default=4, help="parallel environments per fine-tuning run")
-    ap.add_argument("--evals", type=int, default=6, help="evaluations per run")
+    ap.add_argument("--run-envs", type=int, default=20, help="environments per fine-tuning run (rollout = 1000 / this)")
+    ap.add_argument("--workers", type=int, default=2, help="worker processes the environments of a run are split among")
+    ap.add_argument("--evals", type=int, default=10, help="evaluations per run")
     args = ap.parse_args()
     out: Path = args.out
     out.mkdir(parents=True, exist_ok=True)
@@ -107,7 +115,9 @@ def main() -> None:
                     if not (run / "checkpoints" / "last").exists():
                         extra = [a.replace("{enc}", str(encoders[algo])) for a in VARIANTS[variant]]
                         job("finetune", "ma2cl.finetune.train", "FinetuneConfig", "finetune",
-                            [env_id, *env_args, "--algo", algo, "--steps", str(args.steps), "--envs", str(args.workers),
+                            [env_id, *env_args, *ALGO_ARGS[algo], "--algo", algo, "--steps", str(args.steps),
+                             "--envs", str(args.run_envs), "--rollout", str(max(BATCH // args.run_envs, 1)),
+                             "--workers", str(args.workers),
                              "--eval-every", str(args.steps // args.evals), "--eval-episodes", "3",
                              "--seed", str(seed), "--out", str(run), "--no-progress", *extra])
                     curves.append(eval_curve(run))
@@ -160,7 +170,7 @@ def plot(env_id: str, env_res: dict, path: Path) -> None:
 def markdown(results: dict) -> str:
     cfg = results["config"]
     lines = [f"Budget: {cfg['steps']} environment steps per run, seeds {cfg['seeds']}, "
-             f"{cfg['workers']} environments, MA2CL pretraining {cfg['pretrain_steps']} steps.", ""]
+             f"{cfg['run_envs']} environments in {cfg['workers']} worker processes, MA2CL pretraining {cfg['pretrain_steps']} steps.", ""]
     for env_id, env_res in results["envs"].items():
         lines += [f"**{env_id}**", "", "| algorithm / variant | final return (mean +- 95% CI) | steps to reach scratch final |",
                   "| --- | --- | --- |"]
