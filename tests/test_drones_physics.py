@@ -90,17 +90,18 @@ def test_mixer_rows_turn_torque_commands_into_matching_body_torques(world):
         assert torque[axis] > 0 and np.abs(np.delete(torque, axis)).max() < 1e-3 * torque[axis]
 
 
-def _reference_pid(state, pos, rot, rpy, vel, target, dt, scale):
-    """Per-drone loop written directly from the published controller, for comparison."""
+def _reference_pid(state, pos, rot, rpy, vel, target, dt, scale, target_vel=None, yaw=None):
+    """Per-drone loop written directly from the published controller, for comparison (yaw: [N]
+    target yaws, default 0)."""
     out = []
     for i in range(pos.shape[0]):
-        pe, ve = target[i] - pos[i], -vel[i]
+        pe, ve = target[i] - pos[i], -vel[i] if target_vel is None else target_vel[i] - vel[i]
         state["pi"][i] = np.clip(state["pi"][i] + pe * dt, -C.POS_I_LIMIT, C.POS_I_LIMIT)
         thrust = C.POS_P * pe + C.POS_I * state["pi"][i] + C.POS_D * ve + np.array([0, 0, v.WEIGHT])
         scalar = max(0.0, thrust @ rot[i][:, 2])
         thrust_pwm = (np.sqrt(scalar / (4 * v.KF)) - C.PWM2RPM_CONST) / C.PWM2RPM_SCALE
         z = thrust / np.linalg.norm(thrust)
-        y = np.cross(z, [1.0, 0.0, 0.0])
+        y = np.cross(z, [1.0, 0.0, 0.0] if yaw is None else [np.cos(yaw[i]), np.sin(yaw[i]), 0.0])
         y /= np.linalg.norm(y)
         rot_t = np.stack([np.cross(y, z), y, z], axis=1)
         e = rot_t.T @ rot[i] - rot[i].T @ rot_t
@@ -128,6 +129,26 @@ def test_vectorised_pid_equals_per_drone_reference():
         np.testing.assert_allclose(pid.rpm(pos, rot, rpy, vel, target),
                                    _reference_pid(state, pos, rot, rpy, vel, target, dt, C.ATTITUDE_GAIN_SCALE),
                                    rtol=1e-12)
+
+
+def test_vectorised_pid_equals_per_drone_reference_with_target_yaw_and_velocity():
+    # the scalar-yaw path (yaw folded into the gains) and the per-drone-yaw path (velocity mode)
+    rng = np.random.default_rng(4)
+    n, dt = 3, 1 / 48
+    for scalar in (True, False):
+        pid = C.CascadedPID(n, dt)
+        state = {"pi": np.zeros((n, 3)), "ai": np.zeros((n, 3)), "last": None}
+        for _ in range(4):
+            rpy = rng.uniform(-0.5, 0.5, (n, 3))
+            rot = C.rpy_to_matrix(rpy)
+            pos, vel = rng.normal(size=(n, 3)), rng.normal(size=(n, 3))
+            target, target_vel = pos + rng.uniform(-0.1, 0.1, (n, 3)), rng.uniform(-0.3, 0.3, (n, 3))
+            yaw = 0.7 if scalar else rng.uniform(-3, 3, n)
+            np.testing.assert_allclose(
+                pid.rpm(pos, rot, rpy, vel, target, target_vel=target_vel, target_yaw=yaw),
+                _reference_pid(state, pos, rot, rpy, vel, target, dt, C.ATTITUDE_GAIN_SCALE, target_vel,
+                               np.full(n, yaw) if scalar else yaw),
+                rtol=1e-12)
 
 
 def test_rotation_helpers_agree_with_pybullet():

@@ -56,15 +56,6 @@ def rpy_to_matrix(rpy: np.ndarray) -> np.ndarray:
     return m
 
 
-def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Row-wise cross product of [N, 3] arrays."""
-    out = np.empty_like(a)
-    out[:, 0] = a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1]
-    out[:, 1] = a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2]
-    out[:, 2] = a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]
-    return out
-
-
 # Published "DSL" gains of the Crazyflie cascaded PID, and its X mixer.
 POS_P = np.array([0.4, 0.4, 1.25])
 POS_I = np.array([0.05, 0.05, 0.05])
@@ -89,60 +80,117 @@ MIXER = np.array([[0.5, -0.5, -1.0], [0.5, 0.5, 1.0], [-0.5, 0.5, -1.0], [-0.5, 
 """[4, 3]: motor PWM offsets from (roll, pitch, yaw) torque commands."""
 
 
-# rot_err = vee(A - A^T) for A = Rt^T R, read from the flattened A: (a21 - a12, a02 - a20, a10 - a01)
-_VEE = np.zeros((9, 3))
-"""[9, 3]: rot_err = A.reshape(N, 9) @ _VEE."""
-for _axis, (_plus, _minus) in enumerate(((7, 5), (2, 6), (3, 1))):
-    _VEE[_plus, _axis], _VEE[_minus, _axis] = 1.0, -1.0
 _RPM_FROM_THRUST = 1.0 / (4 * v.KF)
 """Collective rpm = sqrt(thrust * this); the PWM map is affine, so clipping PWM to [MIN, MAX] is
 clipping rpm to [SCALE MIN + CONST, SCALE MAX + CONST]."""
 MIN_RPM = PWM2RPM_SCALE * MIN_PWM + PWM2RPM_CONST
 MAX_RPM = PWM2RPM_SCALE * MAX_PWM + PWM2RPM_CONST
 _GRAVITY = np.array([0.0, 0.0, v.WEIGHT])
+_NORM_EPS = 1e-24
+"""Squared norms are clipped to this before dividing (a zero thrust vector gives zero axes)."""
+
+# The target attitude from the thrust vector u, in the frame turned by the target yaw (where the target
+# heading is e_x): z_t = u / |u|, y_t = y_raw / |y_raw| with y_raw = u x e_x = (0, u_z, -u_y), and
+# x_t = x_raw / (|u| |y_raw|) with x_raw = y_raw x u = (u_y^2 + u_z^2, -u_x u_y, -u_x u_z). All the
+# quadratic terms are sums of squares of w = (u_x, u_y, u_z, u_x + u_y, u_x + u_z) (u_x u_y =
+# ((u_x + u_y)^2 - u_x^2 - u_y^2) / 2), so one square and one matmul give them.
+# [3, 5]: u -> w
+_W_FROM_THRUST = np.array([[1.0, 0.0, 0.0, 1.0, 1.0], [0.0, 1.0, 0.0, 1.0, 0.0], [0.0, 0.0, 1.0, 0.0, 1.0]])
+# [3, 9]: u -> [y_raw | u | u / (4 kf)], the rows of the target matrix linear in u
+_LINEAR_FROM_THRUST = np.zeros((3, 9))
+_LINEAR_FROM_THRUST[2, 1], _LINEAR_FROM_THRUST[1, 2] = 1.0, -1.0
+_LINEAR_FROM_THRUST[:, 3:6] = np.eye(3)
+_LINEAR_FROM_THRUST[:, 6:9] = _RPM_FROM_THRUST * np.eye(3)
+# [5, 12]: w^2 -> [x_raw | 0 (9)]
+_QUADRATIC_FROM_W2 = np.zeros((5, 12))
+_QUADRATIC_FROM_W2[[1, 2], 0] = 1.0  # u_y^2 + u_z^2
+_QUADRATIC_FROM_W2[[3, 0, 1], 1] = -0.5, 0.5, 0.5  # -u_x u_y
+_QUADRATIC_FROM_W2[[4, 0, 2], 2] = -0.5, 0.5, 0.5  # -u_x u_z
+# [5, 2]: w^2 -> (|y_raw|^2, |u|^2)
+_NORMS_FROM_W2 = np.zeros((5, 2))
+_NORMS_FROM_W2[[1, 2], 0] = 1.0
+_NORMS_FROM_W2[0:3, 1] = 1.0
+# [2, 12]: log(|y_raw|^2, |u|^2) -> log of the row scales of [x_raw | y_raw | u | u / (4 kf)]:
+# 1 / (|u| |y_raw|), 1 / |y_raw|, 1 / |u|, 1
+_LOG_SCALE = np.zeros((2, 12))
+_LOG_SCALE[:, 0:3] = -0.5
+_LOG_SCALE[0, 3:6] = -0.5
+_LOG_SCALE[1, 6:9] = -0.5
+# rows of the [N, 4, 3] matrix A = [x_t; y_t; z_t; u / (4 kf)] @ R (x_t, y_t, z_t: the target axes as
+# rows, so the first three rows are Rt^T R); flattened index of A[i, j]
+_A = lambda i, j: 3 * i + j
+# [12, 3]: rot_err = vee(Rt^T R - R^T Rt) = (A21 - A12, A02 - A20, A10 - A01) = A.reshape(N, 12) @ this
+_VEE = np.zeros((12, 3))
+for _axis, (_plus, _minus) in enumerate((((2, 1), (1, 2)), ((0, 2), (2, 0)), ((1, 0), (0, 1)))):
+    _VEE[_A(*_plus), _axis], _VEE[_A(*_minus), _axis] = 1.0, -1.0
+# [4, 4]: [torques | sqrt(collective)] -> rpm: the mixer's rpm offsets and the collective rpm
+_MIX = np.vstack([(PWM2RPM_SCALE * MIXER).T, np.ones((1, 4))])
 
 
-def _skew(x: np.ndarray) -> np.ndarray:
-    """[3] -> [3, 3] K with z @ K = z x x for row vectors z."""
-    return np.array([[0.0, -x[2], x[1]], [x[2], 0.0, -x[0]], [-x[1], x[0], 0.0]])
+def _heading(yaw: float) -> np.ndarray:
+    """[3, 3] Rz(yaw): with it, u_row @ Rz(yaw) is the vector in the frame turned by the target yaw."""
+    c, s = np.cos(yaw), np.sin(yaw)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
 class CascadedPID:
     """Position loop -> desired thrust and attitude; attitude loop -> torques; mixer -> rpm.
 
     One controller holds the integral and rate state of all N drones. ``dt`` is the control period.
-    Every operation works on all drones at once ([N, ...] arrays); the gains are applied as small
-    matrices so that each loop is a few NumPy calls whatever N is. ``attitude_gain_scale`` (scalar
-    or per axis) multiplies the attitude P, I and D gains; see ATTITUDE_GAIN_SCALE.
+    Every operation works on all drones at once ([N, ...] arrays), about 30 NumPy calls whatever N
+    is. At a few drones each call's fixed cost (~0.5-1 us, more on strided or broadcast operands) is
+    the whole cost, so the loops are few fused calls on contiguous arrays: gravity, the gain signs,
+    dt and the -pi of the rate wrap are folded into the gain matrices, whose input rows are filled
+    in place; the target attitude is built unnormalised from the thrust vector (its quadratic terms
+    from one square and one matmul) and its rows are scaled by exp(log |.|^2 @ L), one matmul for
+    three norms; one batched matmul gives Rt^T R (the rotation error) together with the collective
+    thrust along body z. ``attitude_gain_scale`` (scalar or per axis) multiplies the attitude P, I
+    and D gains; see ATTITUDE_GAIN_SCALE.
     """
 
     def __init__(self, n_drones: int, dt: float, attitude_gain_scale: np.ndarray | float = ATTITUDE_GAIN_SCALE):
-        self.n, self.dt = n_drones, float(dt)
+        n = self.n = n_drones
+        self.dt = float(dt)
         scale = np.broadcast_to(np.asarray(attitude_gain_scale, dtype=np.float64), (3,))
-        # thrust vector = [pos_err | pos_integral | vel - target_vel | 1] @ pos_gain: P, I, -D, m g
+        # position loop: u = [pos_err | pos_integral | vel - target_vel | 1] @ pos_gain: P, I, -D, m g
         self.pos_gain = np.vstack([np.diag(POS_P), np.diag(POS_I), np.diag(-POS_D), _GRAVITY[None]])
-        # torques = [att_integral | rot_err | rpy change] @ att_gain (I, -P, -D / dt)
-        self.att_gain = np.vstack([np.diag(ATT_I * scale), np.diag(-ATT_P * scale), np.diag(-ATT_D * scale / self.dt)])
-        self.mixer_rpm = (PWM2RPM_SCALE * MIXER).T  # [3, 4]: torques -> rpm offsets
-        self._heading_yaw, self._heading = None, None
+        self._pos_in = np.ones((n, 10))
+        # [pos_in | w^2]: times the target gains gives [x_raw | y_raw | u | u / (4 kf)] and the squared
+        # norms (|y_raw|^2, |u|^2) + _NORM_EPS (through the constant 1 of the position-loop row)
+        self._target_in = np.zeros((n, 15))
+        self._target_in[:, 9] = 1.0
+        self._gain_yaw, self._gains, self._heading_t = None, None, None
+        # attitude loop: torques = [att_integral | A (12) | rpy change + pi | 1] @ att_gain with the
+        # gains I, -P (through vee), -D / dt and the -pi of the wrap folded into the constant row;
+        # [att_integral | A] @ _att_step = att_integral - rot_err dt
+        d_rate = np.diag(-ATT_D * scale / self.dt)
+        self.att_gain = np.vstack([np.diag(ATT_I * scale), _VEE @ np.diag(-ATT_P * scale), d_rate,
+                                   -np.pi * d_rate.sum(axis=0, keepdims=True)])
+        self._att_step = np.vstack([np.eye(3), -self.dt * _VEE])
+        self._att_in = np.ones((n, 19))
+        self._rot_prod4 = self._att_in[:, 3:15].reshape(n, 4, 3)
+        self._collective = self._rot_prod4[:, 3, 2:3]  # [N, 1]: (u . body z) / (4 kf)
+        self._mix_in = np.zeros((n, 4))  # [torques | sqrt(collective)] @ _MIX = rpm
+        for view in (self._rot_prod4, self._collective):
+            assert view.base is not None  # views into the buffers, filled in place
         # constants at full [N, k] shape: NumPy is about twice as fast without broadcasting here
-        full = lambda x, k=3: np.ascontiguousarray(np.broadcast_to(x, (n_drones, k)), dtype=np.float64)
+        full = lambda x, k=3: np.ascontiguousarray(np.broadcast_to(x, (n, k)), dtype=np.float64)
         self._dt = full(self.dt)
         self._pos_i_lo, self._pos_i_hi = full(-POS_I_LIMIT), full(POS_I_LIMIT)
         self._att_i_lo, self._att_i_hi = full(-ATT_I_LIMIT), full(ATT_I_LIMIT)
         self._torque_lo, self._torque_hi = full(-TORQUE_LIMIT), full(TORQUE_LIMIT)
         self._pi, self._two_pi = full(np.pi), full(2 * np.pi)
+        self._zero1 = full(0.0, 1)
         self._rpm_lo, self._rpm_hi = full(MIN_RPM, 4), full(MAX_RPM, 4)
-        self._ones = np.ones(3)
-        # input rows of the two loops' gain matrices and the target axes, filled in place
-        self._pos_in = np.ones((n_drones, 10))
-        self._att_in = np.zeros((n_drones, 9))
-        self._axes = np.zeros((n_drones, 9))
+        self._yaw_rot = np.zeros((n, 3, 3))  # per-drone Rz(yaw) for array target yaws
+        self._yaw_rot[:, 2, 2] = 1.0
         self.reset()
 
     def reset(self) -> None:
         self.pos_integral = np.zeros((self.n, 3))
         self.att_integral = np.zeros((self.n, 3))
+        self._pos_in[:, 3:6] = 0.0
+        self._att_in[:, 0:3] = 0.0
         self.last_rpy_shifted: np.ndarray | None = None
         """[N, 3]: the previous call's rpy minus pi (None before the first call)."""
 
@@ -152,71 +200,93 @@ class CascadedPID:
         """Motor speeds that track ``target_pos`` (and ``target_vel``).
 
         pos, rpy, vel, target_pos, target_vel: [N, 3] (world frame); rot: [N, 3, 3] body-to-world;
-        target_yaw: [N] or scalar (radians). Returns rpm: [N, 4].
-
-        About 40 NumPy calls whatever N is (each costs ~1-2 us on these tiny arrays, which is what
-        this function's time is); constants are folded into the gain matrices where possible.
+        target_yaw: [N] or scalar (radians). Returns rpm: [N, 4] (a new array).
         """
-        n, dt, ones = self.n, self.dt, self._ones
-        # position loop: thrust vector = [pos_err | pos_integral | vel - target_vel | 1] @ pos_gain
+        # position loop: u = [pos_err | pos_integral | vel - target_vel | 1] @ pos_gain
+        loop_in = self._pos_in
         pos_err = target_pos - pos
-        integral = self.pos_integral + pos_err * dt
+        integral = self.pos_integral + pos_err * self._dt
         np.maximum(integral, self._pos_i_lo, out=integral)
         np.minimum(integral, self._pos_i_hi, out=integral)
         self.pos_integral = integral
-        loop_in = self._pos_in
         loop_in[:, 0:3] = pos_err
         loop_in[:, 3:6] = integral
         loop_in[:, 6:9] = vel if target_vel is None else vel - target_vel
-        thrust_vec = loop_in @ self.pos_gain
-        # desired attitude: body z along the thrust vector, body x as close to the target heading
-        # x_c = (cos yaw, sin yaw, 0) as possible: y_t ~ z_t x x_c, x_t ~ x_c - (x_c . z_t) z_t;
-        # |x_t| = |y_t| before normalising, so one norm serves both
-        z_t = thrust_vec / np.sqrt(np.maximum((thrust_vec * thrust_vec) @ ones, 1e-24))[:, None]
-        axes = self._axes  # [N, 9]: rows x_t, y_t, z_t of the target rotation (transposed)
+        # desired attitude in the frame turned by the target yaw (see _W_FROM_THRUST); the rotation
+        # error and the collective thrust are the same in it once R is turned with it
+        target_in = self._target_in
         if isinstance(target_yaw, (float, int)):
-            x_c, heading = self._heading_for(float(target_yaw))
-            proj = z_t @ heading  # [N, 4]: z_t x x_c, z_t . x_c
-            axes[:, 3:6] = proj[:, :3]
-            np.multiply(proj[:, 3:], z_t, out=axes[:, 0:3])
+            w_gain, target_gain = self._gains_for(float(target_yaw))
+            w = loop_in @ w_gain
+            if self._heading_t is not None:
+                rot = np.matmul(self._heading_t, rot)
         else:
-            x_c = np.stack([np.cos(target_yaw), np.sin(target_yaw), np.zeros(n)], axis=1)
-            axes[:, 3:6] = _cross(z_t, x_c)
-            np.multiply(((z_t * x_c) @ ones)[:, None], z_t, out=axes[:, 0:3])
-        np.subtract(x_c, axes[:, 0:3], out=axes[:, 0:3])
-        y_raw = axes[:, 3:6]
-        axes[:, 0:6] *= (1.0 / np.sqrt(np.maximum((y_raw * y_raw) @ ones, 1e-24)))[:, None]
-        axes[:, 6:9] = z_t
-        # attitude loop: rotation error vee(Rt^T R - R^T Rt), rate error from finite differences of
-        # rpy (wrapped to [-pi, pi)); torques = [att_integral | rot_err | rpy change] @ att_gain
+            rz = self._yaw_rot  # Rz(yaw) per drone
+            np.cos(target_yaw, out=rz[:, 0, 0])
+            np.sin(target_yaw, out=rz[:, 1, 0])
+            rz[:, 1, 1] = rz[:, 0, 0]
+            np.negative(rz[:, 1, 0], out=rz[:, 0, 1])
+            u = np.matmul((loop_in @ self.pos_gain)[:, None, :], rz)[:, 0, :]
+            w = u @ _W_FROM_THRUST
+            target_in[:, 0:3] = u  # in place of the position-loop row, with the gain of u itself
+            target_in[:, 3:9] = 0.0
+            target_gain = self._u_target_gain
+            rot = np.matmul(rz.transpose(0, 2, 1), rot)
+        if target_gain is not self._u_target_gain:
+            target_in[:, 0:10] = loop_in
+        np.square(w, out=target_in[:, 10:15])
+        target = target_in @ target_gain[0]  # [x_raw | y_raw | u | u / (4 kf)]
+        target *= np.exp(np.log(target_in @ target_gain[1]) @ _LOG_SCALE)
+        # attitude loop: A = [x_t; y_t; z_t; u / (4 kf)] @ R; rot_err = vee(A - A^T) (first 3 rows);
+        # rate error from finite differences of rpy wrapped to [-pi, pi)
         att_in = self._att_in
-        rot_err = np.matmul(axes.reshape(n, 3, 3), rot).reshape(n, 9) @ _VEE  # [N, 3]
-        att_in[:, 3:6] = rot_err
-        # last_rpy_shifted = last rpy - pi, so that rpy - it = change + pi
-        shifted = rpy - self._pi if self.last_rpy_shifted is None else self.last_rpy_shifted
-        np.subtract(np.remainder(rpy - shifted, self._two_pi), self._pi, out=att_in[:, 6:9])
-        self.last_rpy_shifted = rpy - self._pi
-        integral = self.att_integral - rot_err * dt
+        np.matmul(target.reshape(self.n, 4, 3), rot, out=self._rot_prod4)
+        integral = att_in[:, 0:15] @ self._att_step
         np.maximum(integral, self._att_i_lo, out=integral)
         np.minimum(integral, self._att_i_hi, out=integral)
         self.att_integral = integral
         att_in[:, 0:3] = integral
+        # last_rpy_shifted = last rpy - pi, so that rpy - it = change + pi
+        shifted = rpy - self._pi if self.last_rpy_shifted is None else self.last_rpy_shifted
+        att_in[:, 15:18] = np.remainder(rpy - shifted, self._two_pi)
+        self.last_rpy_shifted = rpy - self._pi
         torques = att_in @ self.att_gain
         np.maximum(torques, self._torque_lo, out=torques)
         np.minimum(torques, self._torque_hi, out=torques)
         # mixer; thrust and torque PWM are affine in rpm, so it is done in rpm directly; the
         # collective thrust is the thrust vector's body-z component
-        scalar_thrust = np.matmul(rot.transpose(0, 2, 1)[:, 2:3, :], thrust_vec[:, :, None]).reshape(n, 1)
-        rpm = torques @ self.mixer_rpm
-        rpm += np.sqrt(np.maximum(scalar_thrust, 0.0) * _RPM_FROM_THRUST)
+        mix_in = self._mix_in
+        mix_in[:, 0:3] = torques
+        mix_in[:, 3:4] = np.sqrt(np.maximum(self._collective, self._zero1))
+        rpm = mix_in @ _MIX
         np.maximum(rpm, self._rpm_lo, out=rpm)
         return np.minimum(rpm, self._rpm_hi, out=rpm)
 
-    def _heading_for(self, yaw: float) -> tuple[np.ndarray, np.ndarray]:
-        """(x_c [N, 3], H [3, 4]) for a scalar target yaw, with z @ H = (z x x_c, z . x_c); cached
-        for the last yaw."""
-        if self._heading_yaw != yaw:
-            x_c = np.array([np.cos(yaw), np.sin(yaw), 0.0])
-            heading = np.concatenate([_skew(x_c), x_c[:, None]], axis=1)
-            self._heading_yaw, self._heading = yaw, (np.tile(x_c, (self.n, 1)), heading)
-        return self._heading
+    @property
+    def _u_target_gain(self) -> tuple[np.ndarray, np.ndarray]:
+        """The target gains when rows 0:3 of the target input hold u itself (row 9 the constant 1)."""
+        if getattr(self, "_u_gain", None) is None:
+            self._u_gain = self._target_gain(np.vstack([np.eye(3), np.zeros((7, 3))]))
+        return self._u_gain
+
+    @staticmethod
+    def _target_gain(thrust_gain: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """[row (10) | w^2 (5)] -> [x_raw | y_raw | u | u / (4 kf)] ([15, 12]) and -> (|y_raw|^2, |u|^2)
+        + _NORM_EPS ([15, 2]), for u = row @ thrust_gain and row[9] = 1."""
+        gain = np.zeros((15, 12))
+        gain[0:10, 3:12] = thrust_gain @ _LINEAR_FROM_THRUST
+        gain[10:15] = _QUADRATIC_FROM_W2
+        norms = np.zeros((15, 2))
+        norms[9] = _NORM_EPS
+        norms[10:15] = _NORMS_FROM_W2
+        return gain, norms
+
+    def _gains_for(self, yaw: float) -> tuple[np.ndarray, tuple[np.ndarray, np.ndarray]]:
+        """([10, 5] position-loop row -> w, the target gains) for a scalar target yaw, with u in
+        the frame turned by it (also sets the [3, 3] turn of R); cached for the last yaw."""
+        if self._gain_yaw != yaw:
+            thrust_gain = self.pos_gain @ _heading(yaw) if yaw != 0.0 else self.pos_gain
+            self._gains = (thrust_gain @ _W_FROM_THRUST, self._target_gain(thrust_gain))
+            self._heading_t = _heading(yaw).T.copy() if yaw != 0.0 else None
+            self._gain_yaw = yaw
+        return self._gains
