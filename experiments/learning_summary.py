@@ -1,0 +1,71 @@
+"""Summarise learning runs: steps to reach a target evaluation return, final and best returns.
+
+    python experiments/learning_summary.py --target 1500 runs/exp/cheetah2x3-mappo-s* runs/exp/cheetah2x3-mat-s*
+    python experiments/learning_summary.py --baseline -78.4 runs/exp/lf-kin-pid-*
+
+Prints a markdown table (one row per run, then one per group of seeds: the run name without its
+``-s<seed>`` suffix) of the deterministic evaluations in each run's ``metrics.jsonl``
+(``ma2cl finetune --eval-every``). With ``--plot PNG`` also draws all runs' curves (``ma2cl plot``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import re
+from pathlib import Path
+
+import numpy as np
+
+from ma2cl.finetune.plot import PlotConfig, curve, plot
+
+
+def first_reach(steps: list[int], values: list[float], target: float) -> int | None:
+    return next((s for s, v in zip(steps, values) if v >= target), None)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("runs", type=Path, nargs="+", help="run directories of ma2cl finetune")
+    ap.add_argument("--target", type=float, default=None, help="report the first evaluation step at or above this")
+    ap.add_argument("--baseline", type=float, default=None, help="report final return minus this (e.g. zero action)")
+    ap.add_argument("--plot", type=Path, default=None, help="also write the curves to this PNG")
+    args = ap.parse_args()
+
+    head = ["run", "steps run", "final eval", "best eval"]
+    if args.target is not None:
+        head.append(f"first eval >= {args.target:g}")
+    if args.baseline is not None:
+        head.append(f"final - baseline ({args.baseline:g})")
+    lines = ["| " + " | ".join(head) + " |", "|" + " --- |" * len(head)]
+    groups: dict[str, list[tuple[list[int], list[float]]]] = {}
+
+    def row(name: str, run_steps: int, final: float, best: float, reach: str, final_sd: str = "") -> str:
+        cells = [name, f"{run_steps:,}", f"{final:.1f}{final_sd}", f"{best:.1f}"]
+        if args.target is not None:
+            cells.append(reach)
+        if args.baseline is not None:
+            cells.append(f"{final - args.baseline:+.1f}")
+        return "| " + " | ".join(cells) + " |"
+
+    for run in args.runs:
+        steps, values = curve(run, "eval/mean_return")
+        if not steps:
+            continue
+        groups.setdefault(re.sub(r"-s\d+$", "", run.name), []).append((steps, values))
+        reach = first_reach(steps, values, args.target) if args.target is not None else None
+        lines.append(row(run.name, steps[-1], values[-1], max(values), "not reached" if reach is None else f"{reach:,}"))
+    for name, curves in groups.items():
+        finals = np.array([v[-1] for _, v in curves])
+        reaches = [first_reach(s, v, args.target) for s, v in curves] if args.target is not None else []
+        reach = (f"{sum(r is not None for r in reaches)}/{len(curves)} seeds, latest {max(r for r in reaches if r is not None):,}"
+                 if any(r is not None for r in reaches) else "not reached")
+        lines.append(row(f"**{name}** ({len(curves)} seeds, mean)", min(s[-1] for s, _ in curves), float(finals.mean()),
+                         float(np.mean([max(v) for _, v in curves])), reach, f" (sd {finals.std(ddof=1):.1f})"
+                         if len(finals) > 1 else ""))
+    print("\n".join(lines))
+    if args.plot is not None:
+        plot(PlotConfig(runs=list(args.runs), out=args.plot, title="deterministic evaluation return"))
+
+
+if __name__ == "__main__":
+    main()
