@@ -11,6 +11,7 @@ real size is ``spec.obs_valid_size[i]``) or ``[N, H, W, C]`` uint8 for images.
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass, field
 from typing import Any, Literal
 
@@ -128,12 +129,18 @@ class TeamEnv:
             raise UserError(f"{spec.env_id}: actions have shape {a.shape}, "
                             f"expected ({spec.n_agents}, {spec.act_size})")
         a = a.astype(np.float32)  # a fresh copy: clipped in place below
-        # one reduction instead of an elementwise isfinite (a float64 sum of float32 values cannot
-        # overflow, so it is non-finite exactly when some entry is)
-        if not np.isfinite(a.sum(dtype=np.float64)):
+        consts = self.__dict__.get("_action_consts")
+        if consts is None or consts[1].shape != a.shape:
+            ones = np.ones(a.shape, dtype=np.float32)
+            consts = self._action_consts = (np.ones(a.size), ones, -ones)
+        # one dot product with float64 ones instead of an elementwise isfinite or a reduction (both
+        # cost several times more on these tiny arrays): a float64 sum of float32 values cannot
+        # overflow, so it is non-finite exactly when some entry is
+        if not math.isfinite(a.reshape(-1) @ consts[0]):
             bad = np.argwhere(~np.isfinite(a))[0]
             raise UserError(f"{spec.env_id}: action of agent {bad[0]} entry {bad[1]} is {a[tuple(bad)]}; "
                             f"actions must be finite numbers in [-1, 1]")
-        np.minimum(a, 1.0, out=a)  # (np.clip has a higher fixed cost on these tiny arrays)
-        np.maximum(a, -1.0, out=a)
+        # (np.clip has a higher fixed cost; array bounds are cheaper than scalars)
+        np.minimum(a, consts[1], out=a)
+        np.maximum(a, consts[2], out=a)
         return a

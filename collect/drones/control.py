@@ -154,11 +154,11 @@ class CascadedPID:
         scale = np.broadcast_to(np.asarray(attitude_gain_scale, dtype=np.float64), (3,))
         # position loop: u = [pos_err | pos_integral | vel - target_vel | 1] @ pos_gain: P, I, -D, m g
         self.pos_gain = np.vstack([np.diag(POS_P), np.diag(POS_I), np.diag(-POS_D), _GRAVITY[None]])
-        self._pos_in = np.ones((n, 10))
-        # [pos_in | w^2]: times the target gains gives [x_raw | y_raw | u | u / (4 kf)] and the squared
-        # norms (|y_raw|^2, |u|^2) + _NORM_EPS (through the constant 1 of the position-loop row)
+        # [position-loop row | w^2]: times the target gains gives [x_raw | y_raw | u | u / (4 kf)] and
+        # the squared norms (|y_raw|^2, |u|^2) + _NORM_EPS (through the row's constant 1)
         self._target_in = np.zeros((n, 15))
         self._target_in[:, 9] = 1.0
+        self._pos_in = self._target_in[:, 0:10]
         self._gain_yaw, self._gains, self._heading_t = None, None, None
         # attitude loop: torques = [att_integral | A (12) | rpy change + pi | 1] @ att_gain with the
         # gains I, -P (through vee), -D / dt and the -pi of the wrap folded into the constant row;
@@ -229,11 +229,9 @@ class CascadedPID:
             u = np.matmul((loop_in @ self.pos_gain)[:, None, :], rz)[:, 0, :]
             w = u @ _W_FROM_THRUST
             target_in[:, 0:3] = u  # in place of the position-loop row, with the gain of u itself
-            target_in[:, 3:9] = 0.0
+            target_in[:, 3:9] = 0.0  # (refilled by the next call)
             target_gain = self._u_target_gain
             rot = np.matmul(rz.transpose(0, 2, 1), rot)
-        if target_gain is not self._u_target_gain:
-            target_in[:, 0:10] = loop_in
         np.square(w, out=target_in[:, 10:15])
         target = target_in @ target_gain[0]  # [x_raw | y_raw | u | u / (4 kf)]
         target *= np.exp(np.log(target_in @ target_gain[1]) @ _LOG_SCALE)

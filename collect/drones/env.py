@@ -163,7 +163,7 @@ class DroneTeamEnv(TeamEnv):
         a = self.check_actions(actions)  # float32 [N, A], clipped to [-1, 1]
         self.world.step(self.action_to_rpm(a))
         self.t += 1
-        r, team = self.rewards(self.world.pos)
+        r, team = self.rewards.of_rows(self.world.state)
         return self._observe(team, r, truncated=self.t >= self.max_steps)
 
     def render(self) -> np.ndarray:

@@ -99,25 +99,57 @@ class DroneWorld:
         self.read_state()
 
     def read_state(self) -> None:
-        """Refresh ``state`` [N, 16] = pos, rpy, vel, ang_vel (world frame), quat (x, y, z, w), and
+        """Refresh ``state`` [N, 16] = pos, rpy, vel, ang_vel (world frame), quat (x, y, z, w), with
         the views pos, rpy, vel, ang_vel [N, 3], quat [N, 4]; ``rot`` [N, 3, 3] (body-to-world)
-        comes from PyBullet too when ``keep_rot`` is set, else it is computed when first used."""
-        c = self.cid
-        flat, mats = [], []  # one flat list -> one np.array: the cheapest conversion here
+        comes from PyBullet too when ``keep_rot`` is set, else it is computed when first used.
+
+        Two PyBullet getters per drone (what any loop needs), the Euler angles (and matrix) from
+        PyBullet's own conversions, and one np.array of one flat list (the cheapest conversion;
+        with ``keep_rot`` the matrix rides in the same array, ``state`` and ``rot`` being views)."""
+        c, keep_rot = self.cid, self.keep_rot
+        get_pose, get_vel, euler, matrix = (p.getBasePositionAndOrientation, p.getBaseVelocity,
+                                            p.getEulerFromQuaternion, p.getMatrixFromQuaternion)
+        flat = []
         for b in self.ids:
-            pos, quat = p.getBasePositionAndOrientation(b, physicsClientId=c)
-            vel, ang = p.getBaseVelocity(b, physicsClientId=c)
+            pos, quat = get_pose(b, physicsClientId=c)
+            vel, ang = get_vel(b, physicsClientId=c)
             flat += pos
-            flat += p.getEulerFromQuaternion(quat)
+            flat += euler(quat)
             flat += vel
             flat += ang
             flat += quat
-            if self.keep_rot:
-                mats += p.getMatrixFromQuaternion(quat)
-        self.state = state = np.array(flat).reshape(self.n, 16)
-        self.pos, self.rpy, self.vel, self.ang_vel = state[:, 0:3], state[:, 3:6], state[:, 6:9], state[:, 9:12]
-        self.quat = state[:, 12:16]
-        self._rot = np.array(mats).reshape(self.n, 3, 3) if self.keep_rot else None
+            if keep_rot:
+                flat += matrix(quat)
+        if keep_rot:
+            rows = np.array(flat).reshape(self.n, 25)
+            self.state, self._rot = rows[:, :16], rows[:, 16:].reshape(self.n, 3, 3)
+        else:
+            self.state, self._rot = np.array(flat).reshape(self.n, 16), None
+
+    @property
+    def pos(self) -> np.ndarray:
+        """[N, 3] world positions (a view of ``state``)."""
+        return self.state[:, 0:3]
+
+    @property
+    def rpy(self) -> np.ndarray:
+        """[N, 3] roll, pitch, yaw (a view of ``state``)."""
+        return self.state[:, 3:6]
+
+    @property
+    def vel(self) -> np.ndarray:
+        """[N, 3] world linear velocities (a view of ``state``)."""
+        return self.state[:, 6:9]
+
+    @property
+    def ang_vel(self) -> np.ndarray:
+        """[N, 3] world angular velocities (a view of ``state``)."""
+        return self.state[:, 9:12]
+
+    @property
+    def quat(self) -> np.ndarray:
+        """[N, 4] orientations (x, y, z, w) (a view of ``state``)."""
+        return self.state[:, 12:16]
 
     @property
     def rot(self) -> np.ndarray:

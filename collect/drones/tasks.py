@@ -26,42 +26,44 @@ TARGET = {"flock": np.array([0.0, 0.0, 1.0]), "leader_follower": np.array([0.0, 
 
 
 class RewardFunction:
-    """The individual rewards of one task and variant for N drones, as one quadratic form:
-    r = -(((M @ x - q) ** 2) @ S) with x the flattened positions [3N], M [3N, 3N] the weighted
-    differences each reward squares, q the weighted target, and S [3N, N] summing each drone's
-    three terms (plus a column for the team sum). Same numbers as ``individual_rewards``, in four
-    NumPy operations."""
+    """The individual rewards of one task and variant for N drones: per drone the weighted squared
+    differences of individual_rewards, as a precomputed list of terms (drone, partner drone or the
+    target, axis weights). Same numbers as ``individual_rewards`` (to rounding); evaluated on plain
+    floats, which at 2-8 drones costs less than any NumPy form (each NumPy call's fixed cost is about
+    what this whole loop costs)."""
 
     def __init__(self, task: str, variant: str, n: int):
-        weights = np.zeros((n, 3))  # per drone and axis: the weight of the squared difference
-        diff = np.zeros((n, n))  # row i: which positions drone i's difference combines
-        diff[0, 0] = 1.0
-        weights[0] = 1.0
-        for i in range(1, n):
-            diff[i, i] = 1.0
-            if task == "flock":
-                diff[i, i - 1] = -1.0
-                weights[i, 1 if variant == "paper" else 2] = 1.0
-            else:
-                diff[i, 0] = -1.0
-                if variant == "paper":
-                    weights[i] = 1.0 / n
-                else:
-                    weights[i, 2] = 1.0 / n
-        root = np.sqrt(weights).reshape(-1)  # [3N]
-        self.m = root[:, None] * np.kron(diff, np.eye(3))
-        q = np.zeros((n, 3))
-        q[0] = TARGET[task]
-        self.q = root * q.reshape(-1)
-        s = -np.kron(np.eye(n), np.ones((3, 1)))
-        self.s = np.concatenate([s, s.sum(axis=1, keepdims=True)], axis=1)  # last column: the team sum
         self.n = n
+        self.terms: list[tuple[int, int, tuple[tuple[int, float], ...]]] = []
+        """Per drone i: (i, j, ((axis, weight), ...)) for r_i = -sum weight (x_i[axis] - x_j[axis])^2,
+        j = -1 for the target p."""
+        self.target = TARGET[task].tolist()
+        self.terms.append((0, -1, ((0, 1.0), (1, 1.0), (2, 1.0))))
+        for i in range(1, n):
+            if task == "flock":
+                self.terms.append((i, i - 1, ((1 if variant == "paper" else 2, 1.0),)))
+            elif variant == "paper":
+                self.terms.append((i, 0, ((0, 1.0 / n), (1, 1.0 / n), (2, 1.0 / n))))
+            else:
+                self.terms.append((i, 0, ((2, 1.0 / n),)))
 
     def __call__(self, pos: np.ndarray) -> tuple[np.ndarray, float]:
         """pos: [N, 3] -> ([N] individual rewards (float64), team reward = their sum)."""
-        d = self.m @ pos.reshape(-1) - self.q
-        out = (d * d) @ self.s
-        return out[: self.n], float(out[self.n])
+        x = pos.tolist()
+        out = []
+        for i, j, axes in self.terms:
+            xi, xj = x[i], (self.target if j < 0 else x[j])
+            s = 0.0
+            for axis, weight in axes:
+                d = xi[axis] - xj[axis]
+                s += weight * (d * d)
+            out.append(-s)
+        return np.array(out), sum(out)
+
+    def of_rows(self, rows: np.ndarray) -> tuple[np.ndarray, float]:
+        """The same from per-drone rows [N, K] whose first three columns are the position (the
+        simulator's state)."""
+        return self(rows[:, 0:3])
 
 
 def individual_rewards(task: str, variant: str, pos: np.ndarray) -> np.ndarray:
