@@ -131,12 +131,14 @@ def test_vectorised_pid_equals_per_drone_reference():
                                    rtol=1e-12)
 
 
-def test_vectorised_pid_equals_per_drone_reference_with_target_yaw_and_velocity():
-    # the scalar-yaw path (yaw folded into the gains) and the per-drone-yaw path (velocity mode)
+@pytest.mark.parametrize("plain_floats", [False, True])
+def test_pid_equals_per_drone_reference_with_target_yaw_and_velocity(plain_floats):
+    # the scalar-yaw path (yaw folded into the gains) and the per-drone-yaw path (velocity mode), in
+    # the vectorised controller and in its plain-float path
     rng = np.random.default_rng(4)
     n, dt = 3, 1 / 48
     for scalar in (True, False):
-        pid = C.CascadedPID(n, dt)
+        pid = C.CascadedPID(n, dt, scalar=plain_floats)
         state = {"pi": np.zeros((n, 3)), "ai": np.zeros((n, 3)), "last": None}
         for _ in range(4):
             rpy = rng.uniform(-0.5, 0.5, (n, 3))
@@ -149,6 +151,28 @@ def test_vectorised_pid_equals_per_drone_reference_with_target_yaw_and_velocity(
                 _reference_pid(state, pos, rot, rpy, vel, target, dt, C.ATTITUDE_GAIN_SCALE, target_vel,
                                np.full(n, yaw) if scalar else yaw),
                 rtol=1e-12)
+
+
+@pytest.mark.parametrize("n", [2, 3, 5])
+def test_plain_float_pid_path_gives_the_vectorised_rpm(n):
+    # the plain-float path (default up to SCALAR_MAX_DRONES drones) against the vectorised one, on
+    # random states over several calls (integrals and rate memory), for all three target kinds
+    rng = np.random.default_rng(n)
+    assert C.CascadedPID(2, 1 / 48).scalar and not C.CascadedPID(C.SCALAR_MAX_DRONES + 1, 1 / 48).scalar
+    for kind in ("hold", "scalar_yaw", "velocity"):
+        fast, vectorised = C.CascadedPID(n, 1 / 48, scalar=True), C.CascadedPID(n, 1 / 48, scalar=False)
+        for _ in range(6):
+            rpy = rng.uniform([-0.8, -0.8, -3.1], [0.8, 0.8, 3.1], (n, 3))
+            rot = C.rpy_to_matrix(rpy)
+            pos, vel = rng.normal(size=(n, 3)), rng.normal(size=(n, 3))
+            target = pos + rng.uniform(-1.0, 1.0, (n, 3))
+            kwargs = {"hold": {}, "scalar_yaw": {"target_yaw": 0.7},
+                      "velocity": {"target_vel": rng.uniform(-0.3, 0.3, (n, 3)), "target_yaw": rpy[:, 2]}}[kind]
+            a, b = fast.rpm(pos, rot, rpy, vel, target, **kwargs), vectorised.rpm(pos, rot, rpy, vel, target, **kwargs)
+            np.testing.assert_allclose(a, b, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(fast.pos_integral, vectorised.pos_integral, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(fast.att_integral, vectorised.att_integral, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(fast.last_rpy_shifted, vectorised.last_rpy_shifted, rtol=0, atol=1e-15)
 
 
 def test_rotation_helpers_agree_with_pybullet():

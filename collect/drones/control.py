@@ -7,6 +7,8 @@ body to world coordinates, so its columns are the body axes in the world frame.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from ma2cl.collect.drones import vehicle as v
@@ -110,12 +112,12 @@ _QUADRATIC_FROM_W2[[4, 0, 2], 2] = -0.5, 0.5, 0.5  # -u_x u_z
 _NORMS_FROM_W2 = np.zeros((5, 2))
 _NORMS_FROM_W2[[1, 2], 0] = 1.0
 _NORMS_FROM_W2[0:3, 1] = 1.0
-# [2, 12]: log(|y_raw|^2, |u|^2) -> log of the row scales of [x_raw | y_raw | u | u / (4 kf)]:
-# 1 / (|u| |y_raw|), 1 / |y_raw|, 1 / |u|, 1
-_LOG_SCALE = np.zeros((2, 12))
-_LOG_SCALE[:, 0:3] = -0.5
-_LOG_SCALE[0, 3:6] = -0.5
-_LOG_SCALE[1, 6:9] = -0.5
+# [2, 14]: log(|y_raw|^2, |u|^2) -> log of the scales of [_, _ | x_raw | y_raw | u | u / (4 kf)]:
+# 1 / (|u| |y_raw|), 1 / |y_raw|, 1 / |u|, 1 (the first two columns, the norms, are not used afterwards)
+_LOG_SCALE = np.zeros((2, 14))
+_LOG_SCALE[:, 2:5] = -0.5
+_LOG_SCALE[0, 5:8] = -0.5
+_LOG_SCALE[1, 8:11] = -0.5
 # rows of the [N, 4, 3] matrix A = [x_t; y_t; z_t; u / (4 kf)] @ R (x_t, y_t, z_t: the target axes as
 # rows, so the first three rows are Rt^T R); flattened index of A[i, j]
 _A = lambda i, j: 3 * i + j
@@ -125,6 +127,13 @@ for _axis, (_plus, _minus) in enumerate((((2, 1), (1, 2)), ((0, 2), (2, 0)), ((1
     _VEE[_A(*_plus), _axis], _VEE[_A(*_minus), _axis] = 1.0, -1.0
 # [4, 4]: [torques | sqrt(collective)] -> rpm: the mixer's rpm offsets and the collective rpm
 _MIX = np.vstack([(PWM2RPM_SCALE * MIXER).T, np.ones((1, 4))])
+
+
+SCALAR_MAX_DRONES = 3
+"""Up to this many drones ``CascadedPID`` runs the same formulas on plain Python floats: the NumPy
+path costs ~30 calls whatever N is (about 30 us at 2 drones on our 2-core machine, their fixed
+cost), the float path ~7 us per drone (14 us at 2, 21 at 3, on par at 4). The vectorised path is
+the definition; a test checks that both give the same rpm (within 1e-9) on random states."""
 
 
 def _heading(yaw: float) -> np.ndarray:
@@ -148,10 +157,16 @@ class CascadedPID:
     and D gains; see ATTITUDE_GAIN_SCALE.
     """
 
-    def __init__(self, n_drones: int, dt: float, attitude_gain_scale: np.ndarray | float = ATTITUDE_GAIN_SCALE):
+    def __init__(self, n_drones: int, dt: float, attitude_gain_scale: np.ndarray | float = ATTITUDE_GAIN_SCALE,
+                 scalar: bool | None = None):
         n = self.n = n_drones
         self.dt = float(dt)
+        self.scalar = n <= SCALAR_MAX_DRONES if scalar is None else bool(scalar)
+        """Run the plain-float path (see SCALAR_MAX_DRONES); default: for up to that many drones."""
         scale = np.broadcast_to(np.asarray(attitude_gain_scale, dtype=np.float64), (3,))
+        self._scalar_gains = (POS_P.tolist(), POS_I.tolist(), POS_D.tolist(), POS_I_LIMIT.tolist(),
+                              (ATT_P * scale).tolist(), (ATT_I * scale).tolist(), (ATT_D * scale / self.dt).tolist(),
+                              ATT_I_LIMIT.tolist(), (PWM2RPM_SCALE * MIXER).tolist())
         # position loop: u = [pos_err | pos_integral | vel - target_vel | 1] @ pos_gain: P, I, -D, m g
         self.pos_gain = np.vstack([np.diag(POS_P), np.diag(POS_I), np.diag(-POS_D), _GRAVITY[None]])
         # [position-loop row | w^2]: times the target gains gives [x_raw | y_raw | u | u / (4 kf)] and
@@ -162,37 +177,57 @@ class CascadedPID:
         self._gain_yaw, self._gains, self._heading_t = None, None, None
         # attitude loop: torques = [att_integral | A (12) | rpy change + pi | 1] @ att_gain with the
         # gains I, -P (through vee), -D / dt and the -pi of the wrap folded into the constant row;
-        # [att_integral | A] @ _att_step = att_integral - rot_err dt
+        # [att_integral | A] @ _att_step = [att_integral - rot_err dt | collective thrust term]
         d_rate = np.diag(-ATT_D * scale / self.dt)
         self.att_gain = np.vstack([np.diag(ATT_I * scale), _VEE @ np.diag(-ATT_P * scale), d_rate,
                                    -np.pi * d_rate.sum(axis=0, keepdims=True)])
-        self._att_step = np.vstack([np.eye(3), -self.dt * _VEE])
+        self._att_step = np.zeros((15, 4))
+        self._att_step[:, 0:3] = np.vstack([np.eye(3), -self.dt * _VEE])
+        self._att_step[3 + _A(3, 2), 3] = 1.0
         self._att_in = np.ones((n, 19))
         self._rot_prod4 = self._att_in[:, 3:15].reshape(n, 4, 3)
-        self._collective = self._rot_prod4[:, 3, 2:3]  # [N, 1]: (u . body z) / (4 kf)
         self._mix_in = np.zeros((n, 4))  # [torques | sqrt(collective)] @ _MIX = rpm
-        for view in (self._rot_prod4, self._collective):
+        for view in (self._rot_prod4,):
             assert view.base is not None  # views into the buffers, filled in place
         # constants at full [N, k] shape: NumPy is about twice as fast without broadcasting here
         full = lambda x, k=3: np.ascontiguousarray(np.broadcast_to(x, (n, k)), dtype=np.float64)
         self._dt = full(self.dt)
         self._pos_i_lo, self._pos_i_hi = full(-POS_I_LIMIT), full(POS_I_LIMIT)
-        self._att_i_lo, self._att_i_hi = full(-ATT_I_LIMIT), full(ATT_I_LIMIT)
+        # attitude integral limits, and the collective thrust term (u . body z) / (4 kf) kept >= 0
+        self._att_step_lo = full(np.append(-ATT_I_LIMIT, 0.0), 4)
+        self._att_step_hi = full(np.append(ATT_I_LIMIT, np.inf), 4)
         self._torque_lo, self._torque_hi = full(-TORQUE_LIMIT), full(TORQUE_LIMIT)
         self._pi, self._two_pi = full(np.pi), full(2 * np.pi)
-        self._zero1 = full(0.0, 1)
         self._rpm_lo, self._rpm_hi = full(MIN_RPM, 4), full(MAX_RPM, 4)
         self._yaw_rot = np.zeros((n, 3, 3))  # per-drone Rz(yaw) for array target yaws
         self._yaw_rot[:, 2, 2] = 1.0
         self.reset()
 
     def reset(self) -> None:
-        self.pos_integral = np.zeros((self.n, 3))
-        self.att_integral = np.zeros((self.n, 3))
+        self._pos_integral = np.zeros((self.n, 3))
+        self._att_integral = np.zeros((self.n, 3))
         self._pos_in[:, 3:6] = 0.0
         self._att_in[:, 0:3] = 0.0
-        self.last_rpy_shifted: np.ndarray | None = None
+        self._shifted: np.ndarray | None = None
+        # the plain-float path's state: integrals per drone, last rpy (None before the first call)
+        self._lists = ([[0.0] * 3 for _ in range(self.n)], [[0.0] * 3 for _ in range(self.n)], None)
+
+    @property
+    def pos_integral(self) -> np.ndarray:
+        """[N, 3]: the position-loop integral."""
+        return np.array(self._lists[0]) if self.scalar else self._pos_integral
+
+    @property
+    def att_integral(self) -> np.ndarray:
+        """[N, 3]: the attitude-loop integral."""
+        return np.array(self._lists[1]) if self.scalar else self._att_integral
+
+    @property
+    def last_rpy_shifted(self) -> np.ndarray | None:
         """[N, 3]: the previous call's rpy minus pi (None before the first call)."""
+        if self.scalar:
+            return None if self._lists[2] is None else np.array(self._lists[2]) - np.pi
+        return self._shifted
 
     def rpm(self, pos: np.ndarray, rot: np.ndarray, rpy: np.ndarray, vel: np.ndarray,
             target_pos: np.ndarray, target_vel: np.ndarray | None = None,
@@ -202,13 +237,15 @@ class CascadedPID:
         pos, rpy, vel, target_pos, target_vel: [N, 3] (world frame); rot: [N, 3, 3] body-to-world;
         target_yaw: [N] or scalar (radians). Returns rpm: [N, 4] (a new array).
         """
+        if self.scalar:
+            return self._rpm_scalar(pos, rot, rpy, vel, target_pos, target_vel, target_yaw)
         # position loop: u = [pos_err | pos_integral | vel - target_vel | 1] @ pos_gain
         loop_in = self._pos_in
         pos_err = target_pos - pos
-        integral = self.pos_integral + pos_err * self._dt
+        integral = self._pos_integral + pos_err * self._dt
         np.maximum(integral, self._pos_i_lo, out=integral)
         np.minimum(integral, self._pos_i_hi, out=integral)
-        self.pos_integral = integral
+        self._pos_integral = integral
         loop_in[:, 0:3] = pos_err
         loop_in[:, 3:6] = integral
         loop_in[:, 6:9] = vel if target_vel is None else vel - target_vel
@@ -233,21 +270,21 @@ class CascadedPID:
             target_gain = self._u_target_gain
             rot = np.matmul(rz.transpose(0, 2, 1), rot)
         np.square(w, out=target_in[:, 10:15])
-        target = target_in @ target_gain[0]  # [x_raw | y_raw | u | u / (4 kf)]
-        target *= np.exp(np.log(target_in @ target_gain[1]) @ _LOG_SCALE)
+        target = target_in @ target_gain  # [|y_raw|^2, |u|^2 (+ eps) | x_raw | y_raw | u | u / (4 kf)]
+        target *= np.exp(np.log(target[:, 0:2]) @ _LOG_SCALE)
         # attitude loop: A = [x_t; y_t; z_t; u / (4 kf)] @ R; rot_err = vee(A - A^T) (first 3 rows);
         # rate error from finite differences of rpy wrapped to [-pi, pi)
         att_in = self._att_in
-        np.matmul(target.reshape(self.n, 4, 3), rot, out=self._rot_prod4)
-        integral = att_in[:, 0:15] @ self._att_step
-        np.maximum(integral, self._att_i_lo, out=integral)
-        np.minimum(integral, self._att_i_hi, out=integral)
-        self.att_integral = integral
-        att_in[:, 0:3] = integral
-        # last_rpy_shifted = last rpy - pi, so that rpy - it = change + pi
-        shifted = rpy - self._pi if self.last_rpy_shifted is None else self.last_rpy_shifted
+        np.matmul(target[:, 2:14].reshape(self.n, 4, 3), rot, out=self._rot_prod4)
+        step = att_in[:, 0:15] @ self._att_step  # [att_integral - rot_err dt | collective], clipped
+        np.maximum(step, self._att_step_lo, out=step)
+        np.minimum(step, self._att_step_hi, out=step)
+        self._att_integral = step[:, 0:3]
+        att_in[:, 0:3] = self._att_integral
+        # shifted = last rpy - pi, so that rpy - it = change + pi
+        shifted = rpy - self._pi if self._shifted is None else self._shifted
         att_in[:, 15:18] = np.remainder(rpy - shifted, self._two_pi)
-        self.last_rpy_shifted = rpy - self._pi
+        self._shifted = rpy - self._pi
         torques = att_in @ self.att_gain
         np.maximum(torques, self._torque_lo, out=torques)
         np.minimum(torques, self._torque_hi, out=torques)
@@ -255,31 +292,85 @@ class CascadedPID:
         # collective thrust is the thrust vector's body-z component
         mix_in = self._mix_in
         mix_in[:, 0:3] = torques
-        mix_in[:, 3:4] = np.sqrt(np.maximum(self._collective, self._zero1))
+        np.sqrt(step[:, 3:4], out=mix_in[:, 3:4])
         rpm = mix_in @ _MIX
         np.maximum(rpm, self._rpm_lo, out=rpm)
         return np.minimum(rpm, self._rpm_hi, out=rpm)
 
+    def _rpm_scalar(self, pos, rot, rpy, vel, target_pos, target_vel, target_yaw) -> np.ndarray:
+        """The same controller on plain Python floats, drone by drone (see SCALAR_MAX_DRONES): the
+        published formulas written out (target axes z_t = u / |u|, y_t ~ z_t x x_c, x_t = y_t x z_t;
+        rot_err = vee(Rt^T R - R^T Rt) from the six dot products it needs). Same rpm as the
+        vectorised path to rounding (tested)."""
+        n, dt = self.n, self.dt
+        pos_p, pos_i, pos_d, pos_lim, att_p, att_i, att_d, att_lim, mixer = self._scalar_gains
+        integrals, att_integrals, last = self._lists
+        P, R, E, V, T = pos.tolist(), rot.reshape(n, 9).tolist(), rpy.tolist(), vel.tolist(), target_pos.tolist()
+        TV = None if target_vel is None else target_vel.tolist()
+        if last is None:
+            last = E
+        yaws = [float(target_yaw)] * n if isinstance(target_yaw, (float, int)) else np.asarray(target_yaw).tolist()
+        weight, rpm_from_thrust, limit, lo, hi = v.WEIGHT, _RPM_FROM_THRUST, TORQUE_LIMIT, MIN_RPM, MAX_RPM
+        pi, two_pi, sqrt = math.pi, 2 * math.pi, math.sqrt
+        out = []
+        for i in range(n):
+            p, t, vi, integral, att_integral = P[i], T[i], V[i], integrals[i], att_integrals[i]
+            u = [0.0, 0.0, 0.0]  # thrust vector: P pos_err + I integral - D (vel - target_vel) + m g
+            for k in range(3):
+                err = t[k] - p[k]
+                x = integral[k] + err * dt
+                x = -pos_lim[k] if x < -pos_lim[k] else (pos_lim[k] if x > pos_lim[k] else x)
+                integral[k] = x
+                u[k] = pos_p[k] * err + pos_i[k] * x - pos_d[k] * (vi[k] if TV is None else vi[k] - TV[i][k])
+            ux, uy, uz = u[0], u[1], u[2] + weight
+            m = sqrt(max(ux * ux + uy * uy + uz * uz, _NORM_EPS))
+            zx, zy, zz = ux / m, uy / m, uz / m
+            cy, sy = math.cos(yaws[i]), math.sin(yaws[i])
+            yx, yy, yz = -zz * sy, zz * cy, zx * sy - zy * cy  # z_t x (cos yaw, sin yaw, 0)
+            ny = sqrt(max(yx * yx + yy * yy + yz * yz, _NORM_EPS))
+            yx, yy, yz = yx / ny, yy / ny, yz / ny
+            xx, xy, xz = yy * zz - yz * zy, yz * zx - yx * zz, yx * zy - yy * zx
+            r00, r01, r02, r10, r11, r12, r20, r21, r22 = R[i]  # columns: body axes in the world frame
+            errs = ((zx * r01 + zy * r11 + zz * r21) - (yx * r02 + yy * r12 + yz * r22),
+                    (xx * r02 + xy * r12 + xz * r22) - (zx * r00 + zy * r10 + zz * r20),
+                    (yx * r00 + yy * r10 + yz * r20) - (xx * r01 + xy * r11 + xz * r21))
+            collective = sqrt(max(ux * r02 + uy * r12 + uz * r22, 0.0) * rpm_from_thrust)
+            e, l = E[i], last[i]
+            torques = []
+            for k in range(3):
+                x = att_integral[k] - errs[k] * dt
+                x = -att_lim[k] if x < -att_lim[k] else (att_lim[k] if x > att_lim[k] else x)
+                att_integral[k] = x
+                change = (e[k] - l[k] + pi) % two_pi - pi
+                tk = att_i[k] * x - att_p[k] * errs[k] - att_d[k] * change
+                torques.append(-limit if tk < -limit else (limit if tk > limit else tk))
+            row = []
+            for m0, m1, m2 in mixer:
+                r = collective + m0 * torques[0] + m1 * torques[1] + m2 * torques[2]
+                row.append(lo if r < lo else (hi if r > hi else r))
+            out.append(row)
+        self._lists = (integrals, att_integrals, E)
+        return np.array(out)
+
     @property
-    def _u_target_gain(self) -> tuple[np.ndarray, np.ndarray]:
+    def _u_target_gain(self) -> np.ndarray:
         """The target gains when rows 0:3 of the target input hold u itself (row 9 the constant 1)."""
         if getattr(self, "_u_gain", None) is None:
             self._u_gain = self._target_gain(np.vstack([np.eye(3), np.zeros((7, 3))]))
         return self._u_gain
 
     @staticmethod
-    def _target_gain(thrust_gain: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """[row (10) | w^2 (5)] -> [x_raw | y_raw | u | u / (4 kf)] ([15, 12]) and -> (|y_raw|^2, |u|^2)
-        + _NORM_EPS ([15, 2]), for u = row @ thrust_gain and row[9] = 1."""
-        gain = np.zeros((15, 12))
-        gain[0:10, 3:12] = thrust_gain @ _LINEAR_FROM_THRUST
-        gain[10:15] = _QUADRATIC_FROM_W2
-        norms = np.zeros((15, 2))
-        norms[9] = _NORM_EPS
-        norms[10:15] = _NORMS_FROM_W2
-        return gain, norms
+    def _target_gain(thrust_gain: np.ndarray) -> np.ndarray:
+        """[15, 14]: [row (10) | w^2 (5)] -> [|y_raw|^2, |u|^2 (+ _NORM_EPS) | x_raw | y_raw | u |
+        u / (4 kf)], for u = row @ thrust_gain and row[9] = 1."""
+        gain = np.zeros((15, 14))
+        gain[9, 0:2] = _NORM_EPS
+        gain[10:15, 0:2] = _NORMS_FROM_W2
+        gain[0:10, 5:14] = thrust_gain @ _LINEAR_FROM_THRUST
+        gain[10:15, 2:14] = _QUADRATIC_FROM_W2
+        return gain
 
-    def _gains_for(self, yaw: float) -> tuple[np.ndarray, tuple[np.ndarray, np.ndarray]]:
+    def _gains_for(self, yaw: float) -> tuple[np.ndarray, np.ndarray]:
         """([10, 5] position-loop row -> w, the target gains) for a scalar target yaw, with u in
         the frame turned by it (also sets the [3, 3] turn of R); cached for the last yaw."""
         if self._gain_yaw != yaw:
