@@ -79,6 +79,21 @@ def test_wrench_equals_sum_of_per_propeller_forces(world):
         np.testing.assert_allclose(wrench[i], [0, 0, f.sum(), *torque], rtol=1e-12, atol=1e-15)
 
 
+def test_plain_float_base_wrench_equals_the_numpy_wrench(world):
+    rpm = np.random.default_rng(1).uniform(0, 22000, (2, 4))
+    np.testing.assert_allclose(world.base_wrench_lists(rpm.tolist()), world.wrench(rpm), rtol=1e-12, atol=1e-18)
+
+
+def test_rpm_step_on_plain_floats_matches_action_to_rpm():
+    # the rpm-mode step computes hover + scale a on floats; action_to_rpm is the NumPy form
+    env = make_env(EnvConfig("drones/flock", act="rpm", agents=3, episode_steps=10))
+    env.reset(0)
+    a = env.check_actions(np.random.default_rng(2).uniform(-1.5, 1.5, (3, 4)))
+    scale, hover = env._rpm_scale, v.HOVER_RPM
+    np.testing.assert_array_equal([[x * scale + hover for x in row] for row in a.tolist()], env.action_to_rpm(a))
+    env.close()
+
+
 def test_mixer_rows_turn_torque_commands_into_matching_body_torques(world):
     # a positive roll/pitch/yaw command through the mixer must give a positive body torque
     for axis in range(3):

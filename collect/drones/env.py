@@ -143,6 +143,10 @@ class DroneTeamEnv(TeamEnv):
         self._act_scale = _full({"rpm": RPM_ACTION_SCALE * v.HOVER_RPM, "pid": PID_ACTION_SCALE,
                                  "vel": SPEED_LIMIT}[cfg.act], n)[:, :1].repeat(act_size, axis=1)
         self._hover = _full(np.full(4, v.HOVER_RPM), n)
+        self._rpm_scale = RPM_ACTION_SCALE * v.HOVER_RPM
+        self._rpm_lists = cfg.act == "rpm" and not self.world.effects
+        """Step rpm actions as plain floats: the same rpm as action_to_rpm (hover + scale a, the same
+        float operations), without its NumPy calls, whose fixed cost is most of it at a few drones."""
         self.rng = np.random.default_rng(0)
         self.t = 0
 
@@ -161,7 +165,11 @@ class DroneTeamEnv(TeamEnv):
     def step(self, actions: np.ndarray) -> TeamStep:
         """actions: [N, 4] (rpm) or [N, 3] (pid, vel) in [-1, 1]."""
         a = self.check_actions(actions)  # float32 [N, A], clipped to [-1, 1]
-        self.world.step(self.action_to_rpm(a))
+        if self._rpm_lists:  # rpm actions, base model: rpm and wrench on plain floats (no NumPy calls)
+            scale, hover = self._rpm_scale, v.HOVER_RPM
+            self.world.step([[x * scale + hover for x in row] for row in a.tolist()])
+        else:
+            self.world.step(self.action_to_rpm(a))
         self.t += 1
         r, team = self.rewards.of_rows(self.world.state)
         return self._observe(team, r, truncated=self.t >= self.max_steps)

@@ -42,6 +42,8 @@ WRENCH_FROM_THRUST[:, 4] = -v.PROP_XY[:, 0]
 # [4, 6]: body wrench = rpm^2 @ this: thrust KF rpm^2 per propeller plus the yaw reaction torque.
 WRENCH_FROM_SQUARED_RPM = v.KF * WRENCH_FROM_THRUST
 WRENCH_FROM_SQUARED_RPM[:, 5] = v.KM * v.YAW_SIGN
+_WRENCH_ROWS = [[(j, c) for j, c in enumerate(col) if c != 0.0] for col in WRENCH_FROM_SQUARED_RPM.T.tolist()]
+"""Per wrench component, its (propeller, coefficient) terms: the base wrench on plain floats."""
 
 
 class DroneWorld:
@@ -192,11 +194,27 @@ class DroneWorld:
         beta = np.where(np.abs(beta) < 1e-6, 1e-6, beta)
         return -(above * alpha * np.exp(-0.5 * np.square(dxy / beta))).sum(axis=1)
 
-    def step(self, rpm: np.ndarray) -> None:
-        """One control period: ``substeps`` physics steps at constant rpm [N, 4], then read state."""
+    def base_wrench_lists(self, rpm: list[list[float]]) -> list[list[float]]:
+        """``wrench`` of the base model (no effects) on plain floats: rpm as N lists of 4 -> N lists
+        of 6. At a few drones this costs less than the two NumPy calls and the conversion of
+        ``wrench`` (same numbers to rounding; tested)."""
+        out = []
+        for r in rpm:
+            sq = [x * x for x in r]
+            out.append([sum([c * sq[j] for j, c in terms]) for terms in _WRENCH_ROWS])
+        return out
+
+    def step(self, rpm: np.ndarray | list[list[float]]) -> None:
+        """One control period: ``substeps`` physics steps at constant rpm ([N, 4], or N lists of 4
+        floats), then read state."""
         c, zero, frame = self.cid, self._zero, p.LINK_FRAME
         apply_force, apply_torque, step_simulation = p.applyExternalForce, p.applyExternalTorque, p.stepSimulation
         calls = None
+        if not self.effects:  # one wrench for all substeps
+            rows = self.base_wrench_lists(rpm if isinstance(rpm, list) else rpm.tolist())
+            calls = [(body, w[:3], w[3:]) for body, w in zip(self.ids, rows)]
+        elif isinstance(rpm, list):
+            rpm = np.array(rpm)
         for _ in range(self.substeps):
             if calls is None or self.effects:
                 calls = [(body, w[:3], w[3:]) for body, w in zip(self.ids, self.wrench(rpm).tolist())]
