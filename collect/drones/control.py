@@ -238,7 +238,7 @@ class CascadedPID:
         target_yaw: [N] or scalar (radians). Returns rpm: [N, 4] (a new array).
         """
         if self.scalar:
-            return self._rpm_scalar(pos, rot, rpy, vel, target_pos, target_vel, target_yaw)
+            return np.array(self._rpm_scalar(pos, rot, rpy, vel, target_pos, target_vel, target_yaw))
         # position loop: u = [pos_err | pos_integral | vel - target_vel | 1] @ pos_gain
         loop_in = self._pos_in
         pos_err = target_pos - pos
@@ -297,7 +297,15 @@ class CascadedPID:
         np.maximum(rpm, self._rpm_lo, out=rpm)
         return np.minimum(rpm, self._rpm_hi, out=rpm)
 
-    def _rpm_scalar(self, pos, rot, rpy, vel, target_pos, target_vel, target_yaw) -> np.ndarray:
+    def rpm_rows(self, pos: np.ndarray, rot: np.ndarray, rpy: np.ndarray, vel: np.ndarray,
+                 target_pos: np.ndarray, target_vel: np.ndarray | None = None,
+                 target_yaw: np.ndarray | float = 0.0) -> list[list[float]]:
+        """``rpm`` as N lists of 4 floats (what DroneWorld.step takes without converting)."""
+        if self.scalar:
+            return self._rpm_scalar(pos, rot, rpy, vel, target_pos, target_vel, target_yaw)
+        return self.rpm(pos, rot, rpy, vel, target_pos, target_vel, target_yaw).tolist()
+
+    def _rpm_scalar(self, pos, rot, rpy, vel, target_pos, target_vel, target_yaw) -> list[list[float]]:
         """The same controller on plain Python floats, drone by drone (see SCALAR_MAX_DRONES): the
         published formulas written out (target axes z_t = u / |u|, y_t ~ z_t x x_c, x_t = y_t x z_t;
         rot_err = vee(Rt^T R - R^T Rt) from the six dot products it needs). Same rpm as the
@@ -350,7 +358,7 @@ class CascadedPID:
                 row.append(lo if r < lo else (hi if r > hi else r))
             out.append(row)
         self._lists = (integrals, att_integrals, E)
-        return np.array(out)
+        return out
 
     @property
     def _u_target_gain(self) -> np.ndarray:

@@ -169,7 +169,7 @@ class DroneTeamEnv(TeamEnv):
             scale, hover = self._rpm_scale, v.HOVER_RPM
             self.world.step([[x * scale + hover for x in row] for row in a.tolist()])
         else:
-            self.world.step(self.action_to_rpm(a))
+            self.world.step(self.action_to_rpm(a, rows=True))
         self.t += 1
         r, team = self.rewards.of_rows(self.world.state)
         return self._observe(team, r, truncated=self.t >= self.max_steps)
@@ -182,15 +182,18 @@ class DroneTeamEnv(TeamEnv):
         self.world.close()
 
     # internals -------------------------------------------------------------------------------
-    def action_to_rpm(self, a: np.ndarray) -> np.ndarray:
-        """Clipped actions [N, A] -> motor speeds [N, 4] (runs the PID for pid/vel)."""
+    def action_to_rpm(self, a: np.ndarray, rows: bool = False) -> np.ndarray | list[list[float]]:
+        """Clipped actions [N, A] -> motor speeds [N, 4] (runs the PID for pid/vel); ``rows``: as N
+        lists of 4 floats (DroneWorld.step takes either; the PID's plain-float path makes lists)."""
         w = self.world
         scaled = a * self._act_scale  # rpm offsets, position offsets (m) or velocities (m/s)
         if self.cfg.act == "rpm":
-            return scaled + self._hover
+            return (scaled + self._hover).tolist() if rows else scaled + self._hover
+        pid = self.pid.rpm_rows if rows else self.pid.rpm
+        pos, rpy = w.pos, w.rpy
         if self.cfg.act == "pid":
-            return self.pid.rpm(w.pos, w.rot, w.rpy, w.vel, w.pos + scaled)
-        return self.pid.rpm(w.pos, w.rot, w.rpy, w.vel, w.pos, target_vel=scaled, target_yaw=w.rpy[:, 2])
+            return pid(pos, w.rot, rpy, w.vel, pos + scaled)
+        return pid(pos, w.rot, rpy, w.vel, pos, target_vel=scaled, target_yaw=rpy[:, 2])
 
     def _observe(self, reward: float, agent_rewards: np.ndarray, truncated: bool) -> TeamStep:
         w = self.world
