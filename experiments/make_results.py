@@ -1,6 +1,6 @@
 """Regenerate docs/results.md from the outputs of the committed scripts.
 
-    python experiments/make_results.py [--demo demo_out] [--studies runs/se_drones runs/se_cheetah runs/se_cheetah_mat]
+    python experiments/make_results.py [--demo demo_out] [--studies runs/se_drones runs/se_drones_mat runs/se_cheetah runs/se_cheetah_mat]
 
 Inputs (each produced by the command named in its section of the page):
 - ``DEMO/summary.json``          from ``make demo`` (``ma2cl demo``)
@@ -30,7 +30,7 @@ def main() -> None:
 
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--demo", type=Path, default=ROOT / "demo_out", help="a `ma2cl demo` output directory")
-    ap.add_argument("--studies", type=Path, nargs="+", default=[ROOT / "runs" / "se_drones", ROOT / "runs" / "se_cheetah", ROOT / "runs" / "se_cheetah_mat"],
+    ap.add_argument("--studies", type=Path, nargs="+", default=[ROOT / "runs" / s for s in ("se_drones", "se_drones_mat", "se_cheetah", "se_cheetah_mat")],
                     help="output directories of experiments/sample_efficiency.py")
     args = ap.parse_args()
     out = ["# Results", "",
@@ -72,9 +72,10 @@ def main() -> None:
             tag = env_id.replace("/", "_")
             png = study / f"curves_{tag}.png"
             if png.is_file():
+                name = f"curves_{study.name}_{tag}.png"          # studies may share an environment
                 (DOCS / "img").mkdir(exist_ok=True)
-                shutil.copy(png, DOCS / "img" / png.name)
-                out += ["", f"![{env_id} learning curves](img/{png.name})",
+                shutil.copy(png, DOCS / "img" / name)
+                out += ["", f"![{env_id} learning curves](img/{name})",
                         f"*Mean evaluation return and 95% t-interval over seeds ({env_id}); `{cmd}`.*"]
         out.append("")
 
