@@ -237,7 +237,13 @@ def bare_steps_per_s(cfg: EnvConfig, steps: int, seed: int = 0, cpu_time: bool =
     world = DroneWorld(cfg.agents, cfg.physics_hz, cfg.control_hz, cfg.ground_effect, cfg.drag, cfg.downwash)
     try:
         world.place(v.start_positions(cfg.agents))
-        wrenches = [(w[:3], w[3:]) for w in world.wrench(np.full((cfg.agents, 4), v.HOVER_RPM)).tolist()]
+        # the same (body, force, torque) list and bound PyBullet functions as DroneWorld.step, so that
+        # the two loops differ by the environment's own work only (module attribute lookups in
+        # the inner loop cost the bare loop about 7% at 8 drones)
+        calls = [(body, w[:3], w[3:]) for body, w in
+                 zip(world.ids, world.wrench(np.full((cfg.agents, 4), v.HOVER_RPM)).tolist())]
+        apply_force, apply_torque, step_simulation = p.applyExternalForce, p.applyExternalTorque, p.stepSimulation
+        get_pose, get_vel, frame = p.getBasePositionAndOrientation, p.getBaseVelocity, p.LINK_FRAME
         images = np.zeros((cfg.agents, IMAGE_H, IMAGE_W, 4), dtype=np.uint8)
         rgb, c, zero, bodies = cfg.obs == "rgb", world.cid, [0.0, 0.0, 0.0], world.ids
         clock = time.process_time if cpu_time else time.perf_counter
@@ -246,13 +252,13 @@ def bare_steps_per_s(cfg: EnvConfig, steps: int, seed: int = 0, cpu_time: bool =
             if t == 0:
                 start = clock()
             for _ in range(world.substeps):
-                for body, (force, torque) in zip(bodies, wrenches):
-                    p.applyExternalForce(body, -1, force, zero, p.LINK_FRAME, physicsClientId=c)
-                    p.applyExternalTorque(body, -1, torque, BODY_TORQUE_FLAG, physicsClientId=c)
-                p.stepSimulation(physicsClientId=c)
+                for body, force, torque in calls:
+                    apply_force(body, -1, force, zero, frame, physicsClientId=c)
+                    apply_torque(body, -1, torque, BODY_TORQUE_FLAG, physicsClientId=c)
+                step_simulation(physicsClientId=c)
             for body in bodies:
-                p.getBasePositionAndOrientation(body, physicsClientId=c)
-                p.getBaseVelocity(body, physicsClientId=c)
+                get_pose(body, physicsClientId=c)
+                get_vel(body, physicsClientId=c)
             if rgb and t % cfg.frame_every == 0:
                 world.read_state()
                 world.onboard_images(images, cfg.rgb_fourth)
