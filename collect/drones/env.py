@@ -240,8 +240,12 @@ def bare_steps_per_s(cfg: EnvConfig, steps: int, seed: int = 0, cpu_time: bool =
         # the same (body, force, torque) list and bound PyBullet functions as DroneWorld.step, so that
         # the two loops differ by the environment's own work only (module attribute lookups in
         # the inner loop cost the bare loop about 7% at 8 drones)
-        calls = [(body, w[:3], w[3:]) for body, w in
-                 zip(world.ids, world.wrench(np.full((cfg.agents, 4), v.HOVER_RPM)).tolist())]
+        # hover wrench as the environment computes it (without effects: on plain floats, which gives
+        # exactly zero torque at hover, where the NumPy form leaves ~1e-19 N m that sets the drones
+        # slowly turning and costs Bullet more work per step)
+        hover = np.full((cfg.agents, 4), v.HOVER_RPM)
+        rows = world.wrench(hover).tolist() if world.effects else world.base_wrench_lists(hover.tolist())
+        calls = [(body, w[:3], w[3:]) for body, w in zip(world.ids, rows)]
         apply_force, apply_torque, step_simulation = p.applyExternalForce, p.applyExternalTorque, p.stepSimulation
         get_pose, get_vel, frame = p.getBasePositionAndOrientation, p.getBaseVelocity, p.LINK_FRAME
         images = np.zeros((cfg.agents, IMAGE_H, IMAGE_W, 4), dtype=np.uint8)

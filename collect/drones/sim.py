@@ -201,7 +201,7 @@ class DroneWorld:
         out = []
         for r in rpm:
             sq = [x * x for x in r]
-            out.append([sum([c * sq[j] for j, c in terms]) for terms in _WRENCH_ROWS])
+            out.append([sum([c * sq[j] for j, c in terms], 0.0) for terms in _WRENCH_ROWS])
         return out
 
     def step(self, rpm: np.ndarray | list[list[float]]) -> None:
