@@ -74,6 +74,9 @@ class DroneWorld:
             p.changeVisualShape(body, -1, rgbaColor=DRONE_COLOURS[i % len(DRONE_COLOURS)], physicsClientId=c)
             # no numerical damping (Bullet's default 0.04): air drag is the optional `drag` effect
             p.changeDynamics(body, -1, linearDamping=0.0, angularDamping=0.0, physicsClientId=c)
+            # a flying drone is never put to sleep: Bullet deactivates bodies that stay (near) still for
+            # 2 s, which at an exact hover made stepping ~30% cheaper and benchmarks depend on it
+            p.changeDynamics(body, -1, activationState=p.ACTIVATION_STATE_DISABLE_SLEEPING, physicsClientId=c)
             self.ids.append(body)
         self._zero = [0.0, 0.0, 0.0]
         self._projection = p.computeProjectionMatrixFOV(CAMERA_FOV, IMAGE_W / IMAGE_H, v.ARM, CAMERA_FAR)
