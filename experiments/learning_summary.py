@@ -57,9 +57,9 @@ def main() -> None:
     for name, curves in groups.items():
         finals = np.array([v[-1] for _, v in curves])
         reaches = [first_reach(s, v, args.target) for s, v in curves] if args.target is not None else []
-        reach = (f"{sum(r is not None for r in reaches)}/{len(curves)} seeds, latest {max(r for r in reaches if r is not None):,}"
+        reach = (f"{sum(r is not None for r in reaches)} of {len(curves)}, latest {max(r for r in reaches if r is not None):,}"
                  if any(r is not None for r in reaches) else "not reached")
-        lines.append(row(f"**{name}** ({len(curves)} seeds, mean)", min(s[-1] for s, _ in curves), float(finals.mean()),
+        lines.append(row(f"**{name}** (mean of {len(curves)})", min(s[-1] for s, _ in curves), float(finals.mean()),
                          float(np.mean([max(v) for _, v in curves])), reach, f" (sd {finals.std(ddof=1):.1f})"
                          if len(finals) > 1 else ""))
     print("\n".join(lines))
