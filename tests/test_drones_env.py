@@ -211,3 +211,88 @@ def test_reward_function_matches_the_formulas(task, variant):
     expected = tasks.individual_rewards(task, variant, pos)
     np.testing.assert_allclose(rewards, expected, rtol=1e-12, atol=1e-14)
     assert team == pytest.approx(expected.sum(), rel=1e-12)
+
+
+@pytest.mark.parametrize("task", tasks.TASKS)
+@pytest.mark.parametrize("variant", tasks.REWARDS)
+def test_reward_function_on_the_flat_state_list_equals_the_array_form(task, variant):
+    rng = np.random.default_rng(3)
+    fn = tasks.RewardFunction(task, variant, 4)
+    for stride in (12, 3, 12):  # the offsets are remade when the stride changes
+        rows = rng.normal(size=(4, stride))
+        rewards, team = fn.of_flat(rows.reshape(-1).tolist(), stride)
+        ref, ref_team = fn(rows[:, :3])
+        np.testing.assert_array_equal(rewards, ref)
+        assert team == ref_team
+
+
+@pytest.mark.parametrize("act,agents", [("rpm", 2), ("pid", 2), ("pid", 3), ("rpm", 5)])
+def test_plain_float_step_paths_give_the_generic_paths_trajectory(act, agents):
+    # rpm and pid steps on the world's state lists against action_to_rpm on the arrays (check_actions,
+    # NumPy state): bit-identical observations, labels and rewards, clipped and float64 actions included
+    fast, ref = _env(act=act, agents=agents, episode_steps=30), _env(act=act, agents=agents, episode_steps=30)
+    assert fast._rpm_lists or fast._pid_lists or agents > 3
+    ref._rpm_lists = ref._pid_lists = False
+    rng = np.random.default_rng(4)
+    a, b = fast.reset(0), ref.reset(0)
+    for t in range(40):
+        act_t = rng.uniform(-1.2, 1.2, (agents, fast.spec.act_size))
+        act_t = act_t.astype(np.float32) if t % 2 else act_t
+        a, b = fast.step(act_t), ref.step(act_t)
+        assert a.obs.tobytes() == b.obs.tobytes() and a.global_state.tobytes() == b.global_state.tobytes()
+        assert list(a.labels) == list(b.labels)
+        for k in a.labels:
+            assert a.labels[k].dtype == b.labels[k].dtype and a.labels[k].shape == b.labels[k].shape
+            assert a.labels[k].tobytes() == b.labels[k].tobytes(), k
+        assert a.reward == b.reward and a.truncated == b.truncated and a.info["t"] == b.info["t"]
+        assert a.info["agent_rewards"].tobytes() == b.info["agent_rewards"].tobytes()
+        if a.truncated:
+            a, b = fast.reset(), ref.reset()
+    fast.close()
+    ref.close()
+
+
+def test_returned_steps_are_not_changed_by_later_steps():
+    env = _env(act="pid", agents=2)
+    first = env.step(np.full((2, 3), 0.5, np.float32))
+    kept = (first.obs.copy(), {k: v.copy() for k, v in first.labels.items()}, first.info["agent_rewards"].copy())
+    for _ in range(3):
+        env.step(np.full((2, 3), -0.5, np.float32))
+    np.testing.assert_array_equal(first.obs, kept[0])
+    np.testing.assert_array_equal(first.global_state, kept[0].reshape(-1))
+    for k, v in kept[1].items():
+        np.testing.assert_array_equal(first.labels[k], v)
+    np.testing.assert_array_equal(first.info["agent_rewards"], kept[2])
+    env.close()
+
+
+def test_action_rows_equal_check_actions_and_raise_the_same_errors():
+    env = _env(act="rpm", agents=2)
+    rng = np.random.default_rng(5)
+    for a in (rng.uniform(-1, 1, (2, 4)).astype(np.float32), rng.uniform(-2, 2, (2, 4)), np.ones((2, 4), np.int64),
+              np.array([[1.0, -1.0, 0.0, 2.0], [0.5, -3.0, 1.0, -1.0]], np.float32)):
+        assert env._action_rows(a) == env.check_actions(a).tolist()
+    for bad in (np.zeros((2, 3)), [[0.0] * 4] * 3, np.array([[0.0, np.nan, 0.0, 0.0], [0.0] * 4]),
+                np.array([[0.0] * 4, [np.inf, 0.0, 0.0, 0.0]], np.float32)):
+        with pytest.raises(UserError) as fast:
+            env._action_rows(bad)
+        with pytest.raises(UserError) as ref:
+            env.check_actions(bad)
+        assert str(fast.value) == str(ref.value)
+    env.close()
+
+
+def test_world_state_arrays_are_made_from_the_pybullet_state():
+    env = _env(act="pid", agents=3)
+    env.step(np.random.default_rng(6).uniform(-1, 1, (3, 3)))
+    w = env.world
+    for i, body in enumerate(w.ids):
+        pos, quat = p.getBasePositionAndOrientation(body, physicsClientId=w.cid)
+        vel, ang = p.getBaseVelocity(body, physicsClientId=w.cid)
+        row = [*pos, *p.getEulerFromQuaternion(quat), *vel, *ang, *quat]
+        assert w.state[i].tolist() == row and w.kin_list[12 * i:12 * i + 12] == row[:12]
+        assert w.quat[i].tolist() == list(quat)
+        assert w.rot[i].reshape(-1).tolist() == list(p.getMatrixFromQuaternion(quat))
+    np.testing.assert_array_equal(w.pos, w.state[:, 0:3])
+    np.testing.assert_array_equal(w.ang_vel, w.state[:, 9:12])
+    env.close()

@@ -210,7 +210,8 @@ class CascadedPID:
         self._att_in[:, 0:3] = 0.0
         self._shifted: np.ndarray | None = None
         # the plain-float path's state: integrals per drone, last rpy (None before the first call)
-        self._lists = ([[0.0] * 3 for _ in range(self.n)], [[0.0] * 3 for _ in range(self.n)], None)
+        # (flat states and their stride, see rpm_flat)
+        self._lists = ([[0.0] * 3 for _ in range(self.n)], [[0.0] * 3 for _ in range(self.n)], None, 0)
 
     @property
     def pos_integral(self) -> np.ndarray:
@@ -226,7 +227,8 @@ class CascadedPID:
     def last_rpy_shifted(self) -> np.ndarray | None:
         """[N, 3]: the previous call's rpy minus pi (None before the first call)."""
         if self.scalar:
-            return None if self._lists[2] is None else np.array(self._lists[2]) - np.pi
+            last, stride = self._lists[2:]
+            return None if last is None else np.array(last).reshape(self.n, stride)[:, 3:6] - np.pi
         return self._shifted
 
     def rpm(self, pos: np.ndarray, rot: np.ndarray, rpy: np.ndarray, vel: np.ndarray,
@@ -306,58 +308,91 @@ class CascadedPID:
         return self.rpm(pos, rot, rpy, vel, target_pos, target_vel, target_yaw).tolist()
 
     def _rpm_scalar(self, pos, rot, rpy, vel, target_pos, target_vel, target_yaw) -> list[list[float]]:
+        """The plain-float path from arrays (see rpm_flat)."""
+        n = self.n
+        flat = np.concatenate([pos, rpy, vel], axis=1).reshape(-1).tolist()
+        yaws = [float(target_yaw)] * n if isinstance(target_yaw, (float, int)) else np.asarray(target_yaw).tolist()
+        return self.rpm_flat(flat, 9, rot.reshape(n, 9).tolist(), target_pos.tolist(),
+                             None if target_vel is None else target_vel.tolist(), yaws)
+
+    def rpm_flat(self, state: list[float], stride: int, rot: list, target_pos: list[list[float]],
+                 target_vel: list[list[float]] | None = None, target_yaw: list[float] | None = None) -> list[list[float]]:
         """The same controller on plain Python floats, drone by drone (see SCALAR_MAX_DRONES): the
         published formulas written out (target axes z_t = u / |u|, y_t ~ z_t x x_c, x_t = y_t x z_t;
         rot_err = vee(Rt^T R - R^T Rt) from the six dot products it needs). Same rpm as the
-        vectorised path to rounding (tested)."""
+        vectorised path to rounding (tested).
+
+        state: flat, drone i's pos, rpy, vel at state[i * stride:][0:3], [3:6], [6:9] (the world's
+        ``kin_list`` with stride 12); rot: per drone the 9 entries of R row-major; target_pos and
+        target_vel (or None): per drone 3; target_yaw: per drone (None: all zero). Returns N lists
+        of 4 rpm. Updates the plain-float path's integrals and last attitude."""
         n, dt = self.n, self.dt
         pos_p, pos_i, pos_d, pos_lim, att_p, att_i, att_d, att_lim, mixer = self._scalar_gains
-        integrals, att_integrals, last = self._lists
-        P, R, E, V, T = pos.tolist(), rot.reshape(n, 9).tolist(), rpy.tolist(), vel.tolist(), target_pos.tolist()
-        TV = None if target_vel is None else target_vel.tolist()
+        # the loops over the three axes and four motors written out (same operations in the same order)
+        (pp0, pp1, pp2), (pi0, pi1, pi2), (pd0, pd1, pd2), (pl0, pl1, pl2) = pos_p, pos_i, pos_d, pos_lim
+        (ap0, ap1, ap2), (ai0, ai1, ai2), (ad0, ad1, ad2), (al0, al1, al2) = att_p, att_i, att_d, att_lim
+        (m00, m01, m02), (m10, m11, m12), (m20, m21, m22), (m30, m31, m32) = mixer
+        integrals, att_integrals, last, last_stride = self._lists
         if last is None:
-            last = E
-        yaws = [float(target_yaw)] * n if isinstance(target_yaw, (float, int)) else np.asarray(target_yaw).tolist()
+            last, last_stride = state, stride
+        TV = target_vel
+        yaws = [0.0] * n if target_yaw is None else target_yaw
         weight, rpm_from_thrust, limit, lo, hi = v.WEIGHT, _RPM_FROM_THRUST, TORQUE_LIMIT, MIN_RPM, MAX_RPM
-        pi, two_pi, sqrt = math.pi, 2 * math.pi, math.sqrt
+        pi, two_pi, sqrt, eps, cos, sin = math.pi, 2 * math.pi, math.sqrt, _NORM_EPS, math.cos, math.sin
         out = []
         for i in range(n):
-            p, t, vi, integral, att_integral = P[i], T[i], V[i], integrals[i], att_integrals[i]
-            u = [0.0, 0.0, 0.0]  # thrust vector: P pos_err + I integral - D (vel - target_vel) + m g
-            for k in range(3):
-                err = t[k] - p[k]
-                x = integral[k] + err * dt
-                x = -pos_lim[k] if x < -pos_lim[k] else (pos_lim[k] if x > pos_lim[k] else x)
-                integral[k] = x
-                u[k] = pos_p[k] * err + pos_i[k] * x - pos_d[k] * (vi[k] if TV is None else vi[k] - TV[i][k])
-            ux, uy, uz = u[0], u[1], u[2] + weight
-            m = sqrt(max(ux * ux + uy * uy + uz * uz, _NORM_EPS))
+            o, (t0, t1, t2), integral, att_integral = i * stride, target_pos[i], integrals[i], att_integrals[i]
+            # thrust vector: P pos_err + I integral - D (vel - target_vel) + m g
+            e0, e1, e2 = t0 - state[o], t1 - state[o + 1], t2 - state[o + 2]
+            x0, x1, x2 = integral[0] + e0 * dt, integral[1] + e1 * dt, integral[2] + e2 * dt
+            x0 = -pl0 if x0 < -pl0 else (pl0 if x0 > pl0 else x0)
+            x1 = -pl1 if x1 < -pl1 else (pl1 if x1 > pl1 else x1)
+            x2 = -pl2 if x2 < -pl2 else (pl2 if x2 > pl2 else x2)
+            integral[0], integral[1], integral[2] = x0, x1, x2
+            v0, v1, v2 = state[o + 6], state[o + 7], state[o + 8]
+            if TV is not None:
+                tv = TV[i]
+                v0, v1, v2 = v0 - tv[0], v1 - tv[1], v2 - tv[2]
+            ux = pp0 * e0 + pi0 * x0 - pd0 * v0
+            uy = pp1 * e1 + pi1 * x1 - pd1 * v1
+            uz = (pp2 * e2 + pi2 * x2 - pd2 * v2) + weight
+            m = ux * ux + uy * uy + uz * uz
+            m = sqrt(eps if eps > m else m)
             zx, zy, zz = ux / m, uy / m, uz / m
-            cy, sy = math.cos(yaws[i]), math.sin(yaws[i])
+            cy, sy = cos(yaws[i]), sin(yaws[i])
             yx, yy, yz = -zz * sy, zz * cy, zx * sy - zy * cy  # z_t x (cos yaw, sin yaw, 0)
-            ny = sqrt(max(yx * yx + yy * yy + yz * yz, _NORM_EPS))
+            ny = yx * yx + yy * yy + yz * yz
+            ny = sqrt(eps if eps > ny else ny)
             yx, yy, yz = yx / ny, yy / ny, yz / ny
             xx, xy, xz = yy * zz - yz * zy, yz * zx - yx * zz, yx * zy - yy * zx
-            r00, r01, r02, r10, r11, r12, r20, r21, r22 = R[i]  # columns: body axes in the world frame
-            errs = ((zx * r01 + zy * r11 + zz * r21) - (yx * r02 + yy * r12 + yz * r22),
-                    (xx * r02 + xy * r12 + xz * r22) - (zx * r00 + zy * r10 + zz * r20),
-                    (yx * r00 + yy * r10 + yz * r20) - (xx * r01 + xy * r11 + xz * r21))
-            collective = sqrt(max(ux * r02 + uy * r12 + uz * r22, 0.0) * rpm_from_thrust)
-            e, l = E[i], last[i]
-            torques = []
-            for k in range(3):
-                x = att_integral[k] - errs[k] * dt
-                x = -att_lim[k] if x < -att_lim[k] else (att_lim[k] if x > att_lim[k] else x)
-                att_integral[k] = x
-                change = (e[k] - l[k] + pi) % two_pi - pi
-                tk = att_i[k] * x - att_p[k] * errs[k] - att_d[k] * change
-                torques.append(-limit if tk < -limit else (limit if tk > limit else tk))
-            row = []
-            for m0, m1, m2 in mixer:
-                r = collective + m0 * torques[0] + m1 * torques[1] + m2 * torques[2]
-                row.append(lo if r < lo else (hi if r > hi else r))
-            out.append(row)
-        self._lists = (integrals, att_integrals, E)
+            r00, r01, r02, r10, r11, r12, r20, r21, r22 = rot[i]  # columns: body axes in the world frame
+            err0 = (zx * r01 + zy * r11 + zz * r21) - (yx * r02 + yy * r12 + yz * r22)
+            err1 = (xx * r02 + xy * r12 + xz * r22) - (zx * r00 + zy * r10 + zz * r20)
+            err2 = (yx * r00 + yy * r10 + yz * r20) - (xx * r01 + xy * r11 + xz * r21)
+            c = ux * r02 + uy * r12 + uz * r22
+            collective = sqrt((0.0 if 0.0 > c else c) * rpm_from_thrust)
+            e, l = o + 3, i * last_stride + 3
+            x0, x1, x2 = att_integral[0] - err0 * dt, att_integral[1] - err1 * dt, att_integral[2] - err2 * dt
+            x0 = -al0 if x0 < -al0 else (al0 if x0 > al0 else x0)
+            x1 = -al1 if x1 < -al1 else (al1 if x1 > al1 else x1)
+            x2 = -al2 if x2 < -al2 else (al2 if x2 > al2 else x2)
+            att_integral[0], att_integral[1], att_integral[2] = x0, x1, x2
+            c0 = (state[e] - last[l] + pi) % two_pi - pi
+            c1 = (state[e + 1] - last[l + 1] + pi) % two_pi - pi
+            c2 = (state[e + 2] - last[l + 2] + pi) % two_pi - pi
+            q0 = ai0 * x0 - ap0 * err0 - ad0 * c0
+            q1 = ai1 * x1 - ap1 * err1 - ad1 * c1
+            q2 = ai2 * x2 - ap2 * err2 - ad2 * c2
+            q0 = -limit if q0 < -limit else (limit if q0 > limit else q0)
+            q1 = -limit if q1 < -limit else (limit if q1 > limit else q1)
+            q2 = -limit if q2 < -limit else (limit if q2 > limit else q2)
+            r0 = collective + m00 * q0 + m01 * q1 + m02 * q2
+            r1 = collective + m10 * q0 + m11 * q1 + m12 * q2
+            r2 = collective + m20 * q0 + m21 * q1 + m22 * q2
+            r3 = collective + m30 * q0 + m31 * q1 + m32 * q2
+            out.append([lo if r0 < lo else (hi if r0 > hi else r0), lo if r1 < lo else (hi if r1 > hi else r1),
+                        lo if r2 < lo else (hi if r2 > hi else r2), lo if r3 < lo else (hi if r3 > hi else r3)])
+        self._lists = (integrals, att_integrals, state, stride)
         return out
 
     @property

@@ -45,6 +45,10 @@ OBS_SCALE = np.array([15.0, 15.0, 5.0, np.pi, np.pi, np.pi, 3.0, 3.0, 3.0, 10.0,
 OBS_LOW = -OBS_SCALE.copy()
 OBS_LOW[2] = 0.0
 OBS_SIZE = 12
+_FLOAT32 = np.dtype(np.float32)
+_LABEL_COLUMNS = tuple((slice(None), slice(a, a + 3)) for a in (0, 6, 3, 9))
+"""Indices of position, velocity, attitude, angular velocity in the [N, 12] state (premade: a
+slice built per step costs about as much as the indexing)."""
 RANDOM_INIT_MIN_SEPARATION = 0.25
 """m between any two drones' random start positions."""
 
@@ -129,13 +133,6 @@ class DroneTeamEnv(TeamEnv):
             labels={"position": (n, 3), "velocity": (n, 3), "attitude": (n, 3), "angular_velocity": (n, 3),
                     "teammates_rel_position": (n, n - 1, 3)},
             control_hz=float(cfg.control_hz), max_steps=self.max_steps, options=options)
-        # teammates_rel_position = (rel_matrix @ positions).reshape(N, N-1, 3): row (i, k) is x_j - x_i
-        # for the k-th teammate j of i in increasing index order
-        self.rel_matrix = np.zeros((n * (n - 1), n), dtype=np.float32)
-        for i in range(n):
-            for k, j in enumerate(j for j in range(n) if j != i):
-                self.rel_matrix[i * (n - 1) + k, j] = 1.0
-                self.rel_matrix[i * (n - 1) + k, i] = -1.0
         self.images = np.zeros((n, IMAGE_H, IMAGE_W, 4), dtype=np.uint8) if cfg.obs == "rgb" else None
         self.rewards = tasks.RewardFunction(self.task, cfg.reward, n)
         self._obs_scale = _full(OBS_INV_SCALE, n, np.float32)
@@ -147,6 +144,14 @@ class DroneTeamEnv(TeamEnv):
         self._rpm_lists = cfg.act == "rpm" and not self.world.effects
         """Step rpm actions as plain floats: the same rpm as action_to_rpm (hover + scale a, the same
         float operations), without its NumPy calls, whose fixed cost is most of it at a few drones."""
+        self._pid_lists = cfg.act == "pid" and self.pid.scalar and not self.world.effects
+        """Step pid actions on plain floats: target = pos + 0.1 a from the world's state lists into
+        the PID's plain-float path (the same float operations as action_to_rpm's)."""
+        self._act_shape = (n, act_size)
+        # teammates_rel_position = x_j - x_i from one gather of the [N, 12] float32 state: [2, N, N-1, 3]
+        # flat indices of x_j and of x_i per (i, k-th teammate j, axis)
+        self._rel_index = np.array([[[[(j if which == 0 else i) * OBS_SIZE + axis for axis in range(3)]
+                                     for j in range(n) if j != i] for i in range(n)] for which in (0, 1)])
         self.rng = np.random.default_rng(0)
         self.t = 0
 
@@ -164,15 +169,33 @@ class DroneTeamEnv(TeamEnv):
 
     def step(self, actions: np.ndarray) -> TeamStep:
         """actions: [N, 4] (rpm) or [N, 3] (pid, vel) in [-1, 1]."""
-        a = self.check_actions(actions)  # float32 [N, A], clipped to [-1, 1]
+        w = self.world
         if self._rpm_lists:  # rpm actions, base model: rpm and wrench on plain floats (no NumPy calls)
             scale, hover = self._rpm_scale, v.HOVER_RPM
-            self.world.step([[x * scale + hover for x in row] for row in a.tolist()])
+            w.step([[x * scale + hover for x in row] for row in self._action_rows(actions)])
+        elif self._pid_lists:  # the PID's plain-float path on the world's state lists
+            scale, kin = PID_ACTION_SCALE, w.kin_list
+            target = [[kin[12 * i + k] + x * scale for k, x in enumerate(row)]
+                      for i, row in enumerate(self._action_rows(actions))]
+            w.step(self.pid.rpm_flat(kin, 12, w.rot_rows, target))
         else:
-            self.world.step(self.action_to_rpm(a, rows=True))
+            w.step(self.action_to_rpm(self.check_actions(actions), rows=True))  # float32 [N, A] in [-1, 1]
         self.t += 1
-        r, team = self.rewards.of_rows(self.world.state)
+        r, team = self.rewards.of_flat(w.kin_list, 12)
         return self._observe(team, r, truncated=self.t >= self.max_steps)
+
+    def _action_rows(self, actions) -> list[list[float]]:
+        """check_actions(actions).tolist() (the same values and errors), without its NumPy calls
+        when the actions are a float array of the right shape already within [-1, 1]: what the
+        plain-float paths take."""
+        if type(actions) is np.ndarray and actions.shape == self._act_shape:
+            rows = (actions if actions.dtype is _FLOAT32 else actions.astype(np.float32)).tolist()
+            for row in rows:
+                for x in row:
+                    if not -1.0 <= x <= 1.0:  # out of range or NaN: clipped or refused there
+                        return self.check_actions(actions).tolist()
+            return rows
+        return self.check_actions(actions).tolist()
 
     def render(self) -> np.ndarray:
         """The chase view: [240, 320, 3] uint8."""
@@ -197,7 +220,8 @@ class DroneTeamEnv(TeamEnv):
 
     def _observe(self, reward: float, agent_rewards: np.ndarray, truncated: bool) -> TeamStep:
         w = self.world
-        raw = w.state[:, :OBS_SIZE].astype(np.float32)  # one copy; the labels are views of it
+        # one conversion (float64 -> float32 per value, as astype); the labels are views of it
+        raw = np.array(w.kin_list, dtype=np.float32).reshape(self.n, OBS_SIZE)
         kin = raw * self._obs_scale
         np.maximum(kin, self._obs_lo, out=kin)
         np.minimum(kin, self._obs_hi, out=kin)
@@ -207,15 +231,17 @@ class DroneTeamEnv(TeamEnv):
             if self.t % self.cfg.frame_every == 0:
                 w.onboard_images(self.images, self.cfg.rgb_fourth)
             obs = self.images.copy()
+        pos, vel, rpy, ang_vel = _LABEL_COLUMNS
+        mates = raw.take(self._rel_index)  # [x_j | x_i] per (i, k-th teammate j, axis)
         labels = {
-            "position": raw[:, 0:3],
-            "velocity": raw[:, 6:9],
-            "attitude": raw[:, 3:6],
-            "angular_velocity": raw[:, 9:12],
-            "teammates_rel_position": (self.rel_matrix @ raw[:, 0:3]).reshape(self.n, self.n - 1, 3),
+            "position": raw[pos],
+            "velocity": raw[vel],
+            "attitude": raw[rpy],
+            "angular_velocity": raw[ang_vel],
+            "teammates_rel_position": np.subtract(mates[0], mates[1]),
         }
-        return TeamStep(obs=obs, global_state=kin.reshape(-1), labels=labels, reward=reward,
-                        terminated=False, truncated=truncated, info={"agent_rewards": agent_rewards, "t": self.t})
+        return TeamStep(obs, kin.reshape(-1), labels, reward, False, truncated,
+                        {"agent_rewards": agent_rewards, "t": self.t})
 
 
 def make(cfg: EnvConfig) -> DroneTeamEnv:

@@ -44,6 +44,9 @@ WRENCH_FROM_SQUARED_RPM = v.KF * WRENCH_FROM_THRUST
 WRENCH_FROM_SQUARED_RPM[:, 5] = v.KM * v.YAW_SIGN
 _WRENCH_ROWS = [[(j, c) for j, c in enumerate(col) if c != 0.0] for col in WRENCH_FROM_SQUARED_RPM.T.tolist()]
 """Per wrench component, its (propeller, coefficient) terms: the base wrench on plain floats."""
+assert [[j for j, _ in terms] for terms in _WRENCH_ROWS] == [[], [], [0, 1, 2, 3], [0, 1, 2, 3], [0, 1, 2, 3], [0, 1, 2, 3]]
+_WRENCH_COEFFS = tuple(tuple(c for _, c in terms) for terms in _WRENCH_ROWS[2:])
+"""The coefficients of propellers 0-3 in force z and torque x, y, z (base_wrench_lists)."""
 
 
 class DroneWorld:
@@ -104,63 +107,77 @@ class DroneWorld:
         self.read_state()
 
     def read_state(self) -> None:
-        """Refresh ``state`` [N, 16] = pos, rpy, vel, ang_vel (world frame), quat (x, y, z, w), with
-        the views pos, rpy, vel, ang_vel [N, 3], quat [N, 4]; ``rot`` [N, 3, 3] (body-to-world)
-        comes from PyBullet too when ``keep_rot`` is set, else it is computed when first used.
+        """Refresh the drones' state from PyBullet: ``state`` [N, 16] = pos, rpy, vel, ang_vel (world
+        frame), quat (x, y, z, w), with the views pos, rpy, vel, ang_vel [N, 3], quat [N, 4]; ``rot``
+        [N, 3, 3] (body-to-world) comes from PyBullet too when ``keep_rot`` is set, else it is
+        computed when first used.
 
-        Two PyBullet getters per drone (what any loop needs), the Euler angles (and matrix) from
-        PyBullet's own conversions, and one np.array of one flat list (the cheapest conversion;
-        with ``keep_rot`` the matrix rides in the same array, ``state`` and ``rot`` being views)."""
+        Two PyBullet getters per drone (what any loop needs) and the Euler angles (and matrix) from
+        PyBullet's own conversions, kept as plain lists: ``kin_list`` (pos, rpy, vel, ang_vel: 12
+        floats per drone, flat), ``quat_list`` (4 per drone, flat) and ``rot_rows`` (per drone the 9
+        matrix entries, row-major, with ``keep_rot``). The arrays are made from them when first used
+        (one ``np.array`` each): the environment's plain-float paths need none of them."""
         c, keep_rot = self.cid, self.keep_rot
         get_pose, get_vel, euler, matrix = (p.getBasePositionAndOrientation, p.getBaseVelocity,
                                             p.getEulerFromQuaternion, p.getMatrixFromQuaternion)
-        flat = []
+        kin, quats, rots = [], [], []
         for b in self.ids:
             pos, quat = get_pose(b, physicsClientId=c)
             vel, ang = get_vel(b, physicsClientId=c)
-            flat += pos
-            flat += euler(quat)
-            flat += vel
-            flat += ang
-            flat += quat
+            kin += pos + euler(quat) + vel + ang  # (one tuple, one extend)
+            quats += quat
             if keep_rot:
-                flat += matrix(quat)
-        if keep_rot:
-            rows = np.array(flat).reshape(self.n, 25)
-            self.state, self._rot = rows[:, :16], rows[:, 16:].reshape(self.n, 3, 3)
-        else:
-            self.state, self._rot = np.array(flat).reshape(self.n, 16), None
+                rots.append(matrix(quat))
+        self.kin_list, self.quat_list, self.rot_rows = kin, quats, (rots if keep_rot else None)
+        self._kin = self._state = self._rot = self._quat = None
+
+    @property
+    def kin(self) -> np.ndarray:
+        """[N, 12] float64: pos, rpy, vel, ang_vel per drone (made from ``kin_list`` when first used)."""
+        if self._kin is None:
+            self._kin = np.array(self.kin_list).reshape(self.n, 12)
+        return self._kin
+
+    @property
+    def state(self) -> np.ndarray:
+        """[N, 16] float64: pos, rpy, vel, ang_vel, quat per drone (a new array per state)."""
+        if self._state is None:
+            self._state = np.concatenate([self.kin, self.quat], axis=1)
+        return self._state
 
     @property
     def pos(self) -> np.ndarray:
-        """[N, 3] world positions (a view of ``state``)."""
-        return self.state[:, 0:3]
+        """[N, 3] world positions (a view of ``kin``)."""
+        return self.kin[:, 0:3]
 
     @property
     def rpy(self) -> np.ndarray:
-        """[N, 3] roll, pitch, yaw (a view of ``state``)."""
-        return self.state[:, 3:6]
+        """[N, 3] roll, pitch, yaw (a view of ``kin``)."""
+        return self.kin[:, 3:6]
 
     @property
     def vel(self) -> np.ndarray:
-        """[N, 3] world linear velocities (a view of ``state``)."""
-        return self.state[:, 6:9]
+        """[N, 3] world linear velocities (a view of ``kin``)."""
+        return self.kin[:, 6:9]
 
     @property
     def ang_vel(self) -> np.ndarray:
-        """[N, 3] world angular velocities (a view of ``state``)."""
-        return self.state[:, 9:12]
+        """[N, 3] world angular velocities (a view of ``kin``)."""
+        return self.kin[:, 9:12]
 
     @property
     def quat(self) -> np.ndarray:
-        """[N, 4] orientations (x, y, z, w) (a view of ``state``)."""
-        return self.state[:, 12:16]
+        """[N, 4] orientations (x, y, z, w)."""
+        if self._quat is None:
+            self._quat = np.array(self.quat_list).reshape(self.n, 4)
+        return self._quat
 
     @property
     def rot(self) -> np.ndarray:
         """[N, 3, 3] body-to-world rotation matrices (columns: body axes in the world frame)."""
         if self._rot is None:
-            self._rot = quat_to_matrix(self.quat)
+            self._rot = (quat_to_matrix(self.quat) if self.rot_rows is None
+                         else np.array(self.rot_rows).reshape(self.n, 3, 3))
         return self._rot
 
     # forces and stepping ----------------------------------------------------------------------
@@ -200,11 +217,16 @@ class DroneWorld:
     def base_wrench_lists(self, rpm: list[list[float]]) -> list[list[float]]:
         """``wrench`` of the base model (no effects) on plain floats: rpm as N lists of 4 -> N lists
         of 6. At a few drones this costs less than the two NumPy calls and the conversion of
-        ``wrench`` (same numbers to rounding; tested)."""
+        ``wrench`` (same numbers to rounding; tested). Written out per component with its four
+        (coefficient, propeller) products summed by ``sum`` in propeller order (the terms of
+        _WRENCH_ROWS; force x and y are zero)."""
+        (f0, f1, f2, f3), (a0, a1, a2, a3), (b0, b1, b2, b3), (y0, y1, y2, y3) = _WRENCH_COEFFS
         out = []
-        for r in rpm:
-            sq = [x * x for x in r]
-            out.append([sum([c * sq[j] for j, c in terms], 0.0) for terms in _WRENCH_ROWS])
+        for r0, r1, r2, r3 in rpm:
+            s0, s1, s2, s3 = r0 * r0, r1 * r1, r2 * r2, r3 * r3
+            out.append([0.0, 0.0, sum((f0 * s0, f1 * s1, f2 * s2, f3 * s3), 0.0),
+                        sum((a0 * s0, a1 * s1, a2 * s2, a3 * s3), 0.0), sum((b0 * s0, b1 * s1, b2 * s2, b3 * s3), 0.0),
+                        sum((y0 * s0, y1 * s1, y2 * s2, y3 * s3), 0.0)])
         return out
 
     def step(self, rpm: np.ndarray | list[list[float]]) -> None:
@@ -215,7 +237,7 @@ class DroneWorld:
         calls = None
         if not self.effects:  # one wrench for all substeps
             rows = self.base_wrench_lists(rpm if isinstance(rpm, list) else rpm.tolist())
-            calls = [(body, w[:3], w[3:]) for body, w in zip(self.ids, rows)]
+            calls = [(body, [fx, fy, fz], [tx, ty, tz]) for body, (fx, fy, fz, tx, ty, tz) in zip(self.ids, rows)]
         elif isinstance(rpm, list):
             rpm = np.array(rpm)
         for _ in range(self.substeps):

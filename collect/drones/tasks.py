@@ -46,6 +46,7 @@ class RewardFunction:
                 self.terms.append((i, 0, ((0, 1.0 / n), (1, 1.0 / n), (2, 1.0 / n))))
             else:
                 self.terms.append((i, 0, ((2, 1.0 / n),)))
+        self._flat_stride, self._flat_terms = None, None
 
     def __call__(self, pos: np.ndarray) -> tuple[np.ndarray, float]:
         """pos: [N, 3] -> ([N] individual rewards (float64), team reward = their sum)."""
@@ -64,6 +65,22 @@ class RewardFunction:
         """The same from per-drone rows [N, K] whose first three columns are the position (the
         simulator's state)."""
         return self(rows[:, 0:3])
+
+    def of_flat(self, flat: list[float], stride: int) -> tuple[np.ndarray, float]:
+        """The same from a flat list with drone i's position at flat[i * stride:][0:3] (the
+        simulator's ``kin_list``, stride 12), without converting it."""
+        if self._flat_stride != stride:  # the terms with flat offsets (drone * stride + axis)
+            self._flat_terms = [tuple((i * stride + axis, -1 if j < 0 else j * stride + axis, self.target[axis], weight)
+                                      for axis, weight in axes) for i, j, axes in self.terms]
+            self._flat_stride = stride
+        out = []
+        for axes in self._flat_terms:
+            s = 0.0
+            for a, b, target, weight in axes:  # b < 0: the target point's coordinate
+                d = flat[a] - (target if b < 0 else flat[b])
+                s += weight * (d * d)
+            out.append(-s)
+        return np.array(out), sum(out)
 
 
 def individual_rewards(task: str, variant: str, pos: np.ndarray) -> np.ndarray:
