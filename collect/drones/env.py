@@ -182,7 +182,7 @@ class DroneTeamEnv(TeamEnv):
             w.step(self.action_to_rpm(self.check_actions(actions), rows=True))  # float32 [N, A] in [-1, 1]
         self.t += 1
         r, team = self.rewards.of_flat(w.kin_list, 12)
-        return self._observe(team, r, truncated=self.t >= self.max_steps)
+        return self._observe(team, r, self.t >= self.max_steps)
 
     def _action_rows(self, actions) -> list[list[float]]:
         """check_actions(actions).tolist() (the same values and errors), without its NumPy calls

@@ -217,17 +217,8 @@ class DroneWorld:
     def base_wrench_lists(self, rpm: list[list[float]]) -> list[list[float]]:
         """``wrench`` of the base model (no effects) on plain floats: rpm as N lists of 4 -> N lists
         of 6. At a few drones this costs less than the two NumPy calls and the conversion of
-        ``wrench`` (same numbers to rounding; tested). Written out per component with its four
-        (coefficient, propeller) products summed by ``sum`` in propeller order (the terms of
-        _WRENCH_ROWS; force x and y are zero)."""
-        (f0, f1, f2, f3), (a0, a1, a2, a3), (b0, b1, b2, b3), (y0, y1, y2, y3) = _WRENCH_COEFFS
-        out = []
-        for r0, r1, r2, r3 in rpm:
-            s0, s1, s2, s3 = r0 * r0, r1 * r1, r2 * r2, r3 * r3
-            out.append([0.0, 0.0, sum((f0 * s0, f1 * s1, f2 * s2, f3 * s3), 0.0),
-                        sum((a0 * s0, a1 * s1, a2 * s2, a3 * s3), 0.0), sum((b0 * s0, b1 * s1, b2 * s2, b3 * s3), 0.0),
-                        sum((y0 * s0, y1 * s1, y2 * s2, y3 * s3), 0.0)])
-        return out
+        ``wrench`` (same numbers to rounding; tested)."""
+        return [force + torque for _, force, torque in _base_wrench_calls(range(len(rpm)), rpm)]
 
     def step(self, rpm: np.ndarray | list[list[float]]) -> None:
         """One control period: ``substeps`` physics steps at constant rpm ([N, 4], or N lists of 4
@@ -236,8 +227,7 @@ class DroneWorld:
         apply_force, apply_torque, step_simulation = p.applyExternalForce, p.applyExternalTorque, p.stepSimulation
         calls = None
         if not self.effects:  # one wrench for all substeps
-            rows = self.base_wrench_lists(rpm if isinstance(rpm, list) else rpm.tolist())
-            calls = [(body, [fx, fy, fz], [tx, ty, tz]) for body, (fx, fy, fz, tx, ty, tz) in zip(self.ids, rows)]
+            calls = _base_wrench_calls(self.ids, rpm if isinstance(rpm, list) else rpm.tolist())
         elif isinstance(rpm, list):
             rpm = np.array(rpm)
         for _ in range(self.substeps):
@@ -290,6 +280,20 @@ class DroneWorld:
         if self.cid is not None and p.isConnected(self.cid):
             p.disconnect(self.cid)
         self.cid = None
+
+
+def _base_wrench_calls(bodies, rpm: list[list[float]]) -> list[tuple[int, list[float], list[float]]]:
+    """The base-model wrench on plain floats as (body, force, torque) per drone (what DroneWorld.step
+    passes to PyBullet): per component the four (coefficient, propeller) products of _WRENCH_ROWS
+    summed by ``sum`` in propeller order, written out; force x and y are zero."""
+    (f0, f1, f2, f3), (a0, a1, a2, a3), (b0, b1, b2, b3), (y0, y1, y2, y3) = _WRENCH_COEFFS
+    calls = []
+    for body, (r0, r1, r2, r3) in zip(bodies, rpm):
+        s0, s1, s2, s3 = r0 * r0, r1 * r1, r2 * r2, r3 * r3
+        calls.append((body, [0.0, 0.0, sum((f0 * s0, f1 * s1, f2 * s2, f3 * s3), 0.0)],
+                      [sum((a0 * s0, a1 * s1, a2 * s2, a3 * s3), 0.0), sum((b0 * s0, b1 * s1, b2 * s2, b3 * s3), 0.0),
+                       sum((y0 * s0, y1 * s1, y2 * s2, y3 * s3), 0.0)]))
+    return calls
 
 
 def depth_to_uint8(depth_buffer: np.ndarray) -> np.ndarray:
