@@ -84,6 +84,16 @@ def test_plain_float_base_wrench_equals_the_numpy_wrench(world):
     np.testing.assert_allclose(world.base_wrench_lists(rpm.tolist()), world.wrench(rpm), rtol=1e-12, atol=1e-18)
 
 
+def test_plain_float_base_wrench_is_exact_at_equal_rpm(world):
+    # equal motor speeds: exactly zero torque and exactly the per-propeller thrust sum (what the bare
+    # loop's hover wrench and the environment's zero rpm actions rely on)
+    from ma2cl.collect.drones.sim import WRENCH_FROM_SQUARED_RPM
+    for rpm in (v.HOVER_RPM, 12345.678, 21000.5):
+        row = world.base_wrench_lists([[rpm] * 4])[0]
+        assert row[:2] == [0.0, 0.0] and row[3:] == [0.0, 0.0, 0.0]
+        assert row[2] == sum([c * (rpm * rpm) for c in WRENCH_FROM_SQUARED_RPM[:, 2].tolist()], 0.0)
+
+
 def test_rpm_step_on_plain_floats_matches_action_to_rpm():
     # the rpm-mode step computes hover + scale a on floats; action_to_rpm is the NumPy form
     env = make_env(EnvConfig("drones/flock", act="rpm", agents=3, episode_steps=10))

@@ -42,11 +42,12 @@ WRENCH_FROM_THRUST[:, 4] = -v.PROP_XY[:, 0]
 # [4, 6]: body wrench = rpm^2 @ this: thrust KF rpm^2 per propeller plus the yaw reaction torque.
 WRENCH_FROM_SQUARED_RPM = v.KF * WRENCH_FROM_THRUST
 WRENCH_FROM_SQUARED_RPM[:, 5] = v.KM * v.YAW_SIGN
-_WRENCH_ROWS = [[(j, c) for j, c in enumerate(col) if c != 0.0] for col in WRENCH_FROM_SQUARED_RPM.T.tolist()]
-"""Per wrench component, its (propeller, coefficient) terms: the base wrench on plain floats."""
-assert [[j for j, _ in terms] for terms in _WRENCH_ROWS] == [[], [], [0, 1, 2, 3], [0, 1, 2, 3], [0, 1, 2, 3], [0, 1, 2, 3]]
-_WRENCH_COEFFS = tuple(tuple(c for _, c in terms) for terms in _WRENCH_ROWS[2:])
-"""The coefficients of propellers 0-3 in force z and torque x, y, z (base_wrench_lists)."""
+_WRENCH_SIGNS = ((1, 1, 1, 1), (1, 1, -1, -1), (-1, 1, 1, -1), (-1, 1, -1, 1))
+"""Signs of propellers 0-3 in force z and torque x, y, z (X configuration, motor order and spin
+directions of the cf2x); force x and y are zero. Checked against the matrix below."""
+_WRENCH_SCALES = tuple(float(abs(WRENCH_FROM_SQUARED_RPM[0, k])) for k in (2, 3, 4, 5))
+assert np.array_equal(WRENCH_FROM_SQUARED_RPM[:, :2], np.zeros((4, 2)))
+assert np.array_equal(WRENCH_FROM_SQUARED_RPM[:, 2:].T, np.array(_WRENCH_SIGNS) * np.array(_WRENCH_SCALES)[:, None])
 
 
 class DroneWorld:
@@ -284,15 +285,17 @@ class DroneWorld:
 
 def _base_wrench_calls(bodies, rpm: list[list[float]]) -> list[tuple[int, list[float], list[float]]]:
     """The base-model wrench on plain floats as (body, force, torque) per drone (what DroneWorld.step
-    passes to PyBullet): per component the four (coefficient, propeller) products of _WRENCH_ROWS
-    summed by ``sum`` in propeller order, written out; force x and y are zero."""
-    (f0, f1, f2, f3), (a0, a1, a2, a3), (b0, b1, b2, b3), (y0, y1, y2, y3) = _WRENCH_COEFFS
+    passes to PyBullet). Every component of WRENCH_FROM_SQUARED_RPM is one magnitude times signs
+    (_WRENCH_SIGNS), so each is that magnitude times a signed sum of squared rpm, from three pair
+    sums: equal to the matrix product to rounding, exactly zero torque at equal rpm, and the thrust
+    at equal rpm exactly 4 KF rpm^2 (as the per-propeller sum gives it)."""
+    kf, cx, cy, cz = _WRENCH_SCALES
     calls = []
     for body, (r0, r1, r2, r3) in zip(bodies, rpm):
         s0, s1, s2, s3 = r0 * r0, r1 * r1, r2 * r2, r3 * r3
-        calls.append((body, [0.0, 0.0, sum((f0 * s0, f1 * s1, f2 * s2, f3 * s3), 0.0)],
-                      [sum((a0 * s0, a1 * s1, a2 * s2, a3 * s3), 0.0), sum((b0 * s0, b1 * s1, b2 * s2, b3 * s3), 0.0),
-                       sum((y0 * s0, y1 * s1, y2 * s2, y3 * s3), 0.0)]))
+        p01, p23 = s0 + s1, s2 + s3
+        calls.append((body, [0.0, 0.0, kf * (p01 + p23)],
+                      [cx * (p01 - p23), cy * ((s1 + s2) - (s0 + s3)), cz * ((s1 + s3) - (s0 + s2))]))
     return calls
 
 
