@@ -226,21 +226,23 @@ class DroneWorld:
         floats), then read state."""
         c, zero, frame = self.cid, self._zero, p.LINK_FRAME
         apply_force, apply_torque, step_simulation = p.applyExternalForce, p.applyExternalTorque, p.stepSimulation
-        calls = None
-        if not self.effects:  # one wrench for all substeps
+        if not self.effects:  # one wrench for all substeps; the same loop as the bare benchmark loop
             calls = _base_wrench_calls(self.ids, rpm if isinstance(rpm, list) else rpm.tolist())
-        elif isinstance(rpm, list):
+            for _ in range(self.substeps):
+                for body, force, torque in calls:
+                    apply_force(body, -1, force, zero, frame, physicsClientId=c)
+                    apply_torque(body, -1, torque, BODY_TORQUE_FLAG, physicsClientId=c)
+                step_simulation(physicsClientId=c)
+            self.read_state()
+            return
+        if isinstance(rpm, list):
             rpm = np.array(rpm)
-        for _ in range(self.substeps):
-            if calls is None or self.effects:
-                calls = [(body, w[:3], w[3:]) for body, w in zip(self.ids, self.wrench(rpm).tolist())]
+        for _ in range(self.substeps):  # effects depend on the state: wrench and state every substep
+            calls = [(body, w[:3], w[3:]) for body, w in zip(self.ids, self.wrench(rpm).tolist())]
             for body, force, torque in calls:
                 apply_force(body, -1, force, zero, frame, physicsClientId=c)
                 apply_torque(body, -1, torque, BODY_TORQUE_FLAG, physicsClientId=c)
             step_simulation(physicsClientId=c)
-            if self.effects:
-                self.read_state()
-        if not self.effects:
             self.read_state()
 
     # cameras -------------------------------------------------------------------------------------
