@@ -126,7 +126,8 @@ def main() -> None:
                 values = np.stack([c[1][:n] for c in curves])  # [seeds, evals]
                 env_res[f"{algo}/{variant}"] = {
                     "steps": steps.tolist(), "mean": values.mean(0).tolist(),
-                    "ci95": [t_interval(values[:, i]) for i in range(n)], "final": values[:, -1].tolist()}
+                    "ci95": [t_interval(values[:, i]) for i in range(n)], "final": values[:, -1].tolist(),
+                    "curve_mean": values.mean(1).tolist()}                  # per seed: mean over evaluations
         for algo in args.algos:
             scratch = env_res.get(f"{algo}/scratch")
             if scratch is None:
@@ -137,7 +138,9 @@ def main() -> None:
                 r["steps_to_scratch_final"] = steps_to_reach(np.array(r["steps"]), np.array(r["mean"]), target)
         results["envs"][env_id] = env_res
         plot(env_id, env_res, out / f"curves_{tag}.png")
-    results["seconds"] = time.perf_counter() - t_start
+    previous = out / "results.json"           # a re-run (more seeds, new tables) adds to the earlier time
+    earlier = json.loads(previous.read_text()).get("seconds", 0.0) if previous.is_file() else 0.0
+    results["seconds"] = earlier + time.perf_counter() - t_start
     (out / "results.json").write_text(json.dumps(results, indent=2) + "\n")
     (out / "results.md").write_text(markdown(results))
     print(markdown(results))
@@ -172,12 +175,13 @@ def markdown(results: dict) -> str:
     lines = [f"Budget: {cfg['steps']} environment steps per run, seeds {cfg['seeds']}, "
              f"{cfg['run_envs']} environments in {cfg['workers']} worker processes, MA2CL pretraining {cfg['pretrain_steps']} steps.", ""]
     for env_id, env_res in results["envs"].items():
-        lines += [f"**{env_id}**", "", "| algorithm / variant | final return (mean +- 95% CI) | steps to reach scratch final |",
-                  "| --- | --- | --- |"]
+        lines += [f"**{env_id}**", "", "| algorithm / variant | final return (mean +- 95% CI) | "
+                  "mean over all evaluations (area under the curve, mean +- 95% CI) | steps to reach scratch final |",
+                  "| --- | --- | --- | --- |"]
         for key, r in env_res.items():
-            fin = np.array(r["final"])
+            fin, auc = np.array(r["final"]), np.array(r["curve_mean"])
             reach = r.get("steps_to_scratch_final")
-            lines.append(f"| {key} | {fin.mean():.1f} +- {t_interval(fin):.1f} | "
+            lines.append(f"| {key} | {fin.mean():.1f} +- {t_interval(fin):.1f} | {auc.mean():.1f} +- {t_interval(auc):.1f} | "
                          f"{'not reached' if reach is None else int(reach)} |")
         lines.append("")
     return "\n".join(lines)
