@@ -80,12 +80,14 @@ def main() -> None:
         out.append("")
 
     out += ["## What a larger machine or a GPU would add", "",
-            "These budgets are 0.2-1% of the paper's (10M environment steps, 5 seeds). The fine-tuning runs are "
-            "bound by environment stepping and per-op overhead on tiny tensors, so many CPU cores (the paper's "
-            "20-40 rollout workers) matter more than a GPU for KIN and MA-MuJoCo; a GPU would pay off for the RGB "
-            "path (the CNN encoder is 78-91% of each MA2CL update here, and `ma2cl pretrain` switches to bf16 "
-            "autocast and `torch.compile` on CUDA) and for MAT's attention updates at the paper's batch sizes. "
-            "The commands above scale unchanged: raise `--steps`, `--seeds` and `--workers`.", ""]
+            "These budgets are 0.4-1.5% of the paper's (10M environment steps, 5 seeds). With 20 environments "
+            "per run in 2 worker processes, the runs here are bound by the PPO updates (per-op overhead on tiny "
+            "tensors, see docs/finetune.md) and, in the aux variants, by the MA2CL loss on every minibatch (aux "
+            "runs trained at 170-410 steps/s against 280-2,000 without). A GPU would pay off for the RGB path (the "
+            "CNN encoder is 78-91% of each MA2CL update here, and `ma2cl pretrain` switches to bf16 autocast and "
+            "`torch.compile` on CUDA) and for the aux loss and MAT's attention at the paper's batch sizes; more "
+            "cores would carry the paper's 20-40 rollout workers. "
+            "The commands above scale unchanged: raise `--steps`, `--seeds`, `--run-envs` and `--workers`.", ""]
     out += ["## Probes", "",
             "The probe study (4-drone KIN and RGB datasets; MA2CL, MAJOR and CURL encoders against a random "
             "encoder and the raw observation) is in [probe.md](probe.md) with its commands (`bench/probe_study.sh`).", ""]
