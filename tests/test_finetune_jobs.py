@@ -164,3 +164,14 @@ def test_worker_processes_eval_cli_plot_and_behaviour_policy(tmp_path, capsys):
     np.testing.assert_array_equal(a, policy.act(step))          # deterministic
     with pytest.raises(UserError, match="n_agents"):
         load_policy(run, dataclasses.replace(team.spec, n_agents=3))
+
+
+def test_workers_resolve_to_at_most_one_per_environment():
+    from ma2cl.finetune.train import resolve
+
+    env = EnvConfig(env="mamujoco/HalfCheetah-2x3")
+    assert resolve(FinetuneConfig(env=env, envs=3, workers=8)).workers == 3
+    assert resolve(FinetuneConfig(env=env, envs=3, workers=0)).workers == 0
+    assert 1 <= resolve(FinetuneConfig(env=env, envs=3)).workers <= 3
+    with pytest.raises(UserError, match="--workers -1"):
+        resolve(FinetuneConfig(env=env, envs=3, workers=-1))
