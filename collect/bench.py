@@ -6,7 +6,9 @@ The environment is stepped with zero actions (drones: hover rpm, or hold positio
 so that it runs the same physics as the family's bare loop (``bare_steps_per_s`` in the family
 module: for drones the same bodies, forces and stepping at hover rpm with no environment logic).
 Episode resets are included in the environment's time. Environment and bare loop run
-alternately ``repeats`` times; the medians are reported, and ratio = env / bare. Families whose
+alternately ``repeats`` times; the medians of their rates are reported, and ratio = the median
+over repeats of env / bare of one repeat (a run and the bare run right after it see the same
+machine, which on a shared machine makes the ratio steadier than a ratio of medians). Families whose
 bare loop takes ``zero_actions`` / ``cpu_time`` keywords get them (zero actions always; CPU time
 with ``--cpu-time``).
 """
@@ -88,12 +90,12 @@ def bench_env(cfg: EnvBenchConfig) -> dict:
         "env": cfg.env.env, "obs": cfg.env.obs, "act": cfg.env.act, "agents": cfg.env.agents,
         "steps": cfg.steps, "repeats": cfg.repeats, "clock": "cpu" if cfg.cpu_time else "wall",
         "steps_per_s": round(steps_per_s, 1), "bare_steps_per_s": round(bare, 1),
-        "ratio": round(steps_per_s / bare, 3),
+        "ratio": round(statistics.median(e / b for e, b in zip(env_rates, bare_rates)), 3),
     }
     if cfg.json:
         print(json.dumps(result))
     else:
         print(f"{cfg.env.env}: {steps_per_s:.0f} steps/s, bare loop {bare:.0f} steps/s, "
-              f"ratio {steps_per_s / bare:.2f} (median of {cfg.repeats} x {cfg.steps} steps, "
+              f"ratio {result['ratio']:.2f} (median of {cfg.repeats} x {cfg.steps} steps, "
               f"{'CPU' if cfg.cpu_time else 'wall'} time)")
     return result

@@ -129,11 +129,14 @@ for _axis, (_plus, _minus) in enumerate((((2, 1), (1, 2)), ((0, 2), (2, 0)), ((1
 _MIX = np.vstack([(PWM2RPM_SCALE * MIXER).T, np.ones((1, 4))])
 
 
-SCALAR_MAX_DRONES = 3
-"""Up to this many drones ``CascadedPID`` runs the same formulas on plain Python floats: the NumPy
-path costs ~30 calls whatever N is (about 30 us at 2 drones on our 2-core machine, their fixed
-cost), the float path ~7 us per drone (14 us at 2, 21 at 3, on par at 4). The vectorised path is
-the definition; a test checks that both give the same rpm (within 1e-9) on random states."""
+SCALAR_MAX_DRONES = 16
+"""Up to this many drones ``CascadedPID`` runs the same formulas on plain Python floats. The NumPy
+path costs ~30 calls whatever N is (about 30 us at 2 drones in a microbenchmark), the float path
+~7 us per drone; but inside the environment step, between PyBullet calls, the NumPy calls cost
+about twice their microbenchmark time and the vectorised path also needs the state as arrays, so
+measured in place (whole environment steps, 2-16 drones) the float path is faster at every team
+size up to 16 (environment steps/s +12-35%). The vectorised path is the definition and runs for
+larger teams; a test checks that both give the same rpm (within 1e-9) on random states."""
 
 
 def _heading(yaw: float) -> np.ndarray:
