@@ -18,6 +18,7 @@ Per step (N agents, A = largest action size, D = common observation size):
 from __future__ import annotations
 
 import contextlib
+import io
 import math
 import os
 import tempfile
@@ -49,7 +50,9 @@ def ids() -> list[str]:
 
 
 def _import_mamujoco():
-    with warnings.catch_warnings():
+    # gymnasium_robotics prints a notice about its Adroit environments to stderr on import, once per
+    # process (every worker would repeat it); it does not concern MA-MuJoCo
+    with warnings.catch_warnings(), contextlib.redirect_stderr(io.StringIO()):
         warnings.simplefilter("ignore")
         from gymnasium_robotics import mamujoco_v1
         from gymnasium_robotics.envs.multiagent_mujoco import obsk
