@@ -91,6 +91,7 @@ def bench_env(cfg: EnvBenchConfig) -> dict:
         "steps": cfg.steps, "repeats": cfg.repeats, "clock": "cpu" if cfg.cpu_time else "wall",
         "steps_per_s": round(steps_per_s, 1), "bare_steps_per_s": round(bare, 1),
         "ratio": round(statistics.median(e / b for e, b in zip(env_rates, bare_rates)), 3),
+        "env_rates": [round(e, 1) for e in env_rates], "bare_rates": [round(b, 1) for b in bare_rates],
     }
     if cfg.json:
         print(json.dumps(result))

@@ -20,3 +20,14 @@ def test_bench_env_reports_env_and_bare_rates(capsys):
     assert printed == result
     assert result["steps_per_s"] > 0 and result["bare_steps_per_s"] > 0
     assert abs(result["ratio"] - result["steps_per_s"] / result["bare_steps_per_s"]) < 0.01
+
+
+def test_bench_env_ratio_is_the_median_of_the_per_repeat_ratios(capsys):
+    cfg = parse(EnvBenchConfig, ["drones/flock", "--act", "rpm", "--agents", "2", "--steps", "40",
+                                 "--repeats", "3", "--episode-steps", "25"], prog="ma2cl bench env")
+    result = bench_env(cfg)
+    env, bare = result["env_rates"], result["bare_rates"]
+    assert len(env) == len(bare) == 3
+    pairs = sorted(e / b for e, b in zip(env, bare))
+    assert abs(result["ratio"] - pairs[1]) < 2e-3
+    assert result["steps_per_s"] == sorted(env)[1] and result["bare_steps_per_s"] == sorted(bare)[1]
