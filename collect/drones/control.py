@@ -135,7 +135,7 @@ path costs ~30 calls whatever N is (about 30 us at 2 drones in a microbenchmark)
 ~7 us per drone; but inside the environment step, between PyBullet calls, the NumPy calls cost
 about twice their microbenchmark time and the vectorised path also needs the state as arrays, so
 measured in place (whole environment steps, 2-16 drones) the float path is faster at every team
-size up to 16 (environment steps/s +12-35%). The vectorised path is the definition and runs for
+size up to 16 (environment steps/s +8-34%). The vectorised path is the definition and runs for
 larger teams; a test checks that both give the same rpm (within 1e-9) on random states."""
 
 
