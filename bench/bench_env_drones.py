@@ -62,5 +62,6 @@ def main() -> None:
             print(f"| {n} | {obs} | {label} | {r['steps_per_s']:.0f} | {r['bare_steps_per_s']:.0f} | "
                   f"{r['ratio']:.2f} | {r['steps_per_s'] / 48:.1f} |", flush=True)
 
+
 if __name__ == "__main__":
     main()

@@ -8,9 +8,9 @@ module: for drones the same bodies, forces and stepping at hover rpm with no env
 Episode resets are included in the environment's time. Environment and bare loop run
 alternately ``repeats`` times; the medians of their rates are reported, and ratio = the median
 over repeats of env / bare of one repeat (a run and the bare run right after it see the same
-machine, which on a shared machine makes the ratio steadier than a ratio of medians). Families whose
-bare loop takes ``zero_actions`` / ``cpu_time`` keywords get them (zero actions always; CPU time
-with ``--cpu-time``).
+machine, which on a shared machine makes the ratio steadier than a ratio of medians). Families
+whose bare loop takes ``zero_actions`` / ``cpu_time`` keywords get them (zero actions always;
+CPU time with ``--cpu-time``).
 """
 
 from __future__ import annotations
