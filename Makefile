@@ -20,7 +20,7 @@ setup:
 	fi; \
 	$(PY) -m pip install -q --upgrade "pip>=25" wheel; \
 	$(PY) -m pip install -q -r requirements.lock; \
-	whl=$$(ls $(WHEELS)/pybullet-3.2.7-*cp312*.whl 2>/dev/null | head -n 1); \
+	whl=$$(ls $(WHEELS)/pybullet-3.2.7-*cp312*.whl 2>/dev/null | head -n 1 || true); \
 	if [ -z "$$whl" ]; then \
 	  echo "setup: building pybullet 3.2.7 from source with NumPy support (about 5 minutes, once)"; \
 	  mkdir -p $(WHEELS); \
