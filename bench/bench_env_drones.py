@@ -1,15 +1,14 @@
 """Drones environment speed next to the bare PyBullet loop: 2, 4, 8 drones x KIN/RGB x RPM/PID.
 
-    OMP_NUM_THREADS=1 python bench/bench_env_drones.py [--kin-steps 500] [--rgb-steps 50] [--repeats 15] [--cpu-time]
+    OMP_NUM_THREADS=1 python bench/bench_env_drones.py [--kin-steps 2000] [--rgb-steps 100] [--repeats 5] [--cpu-time]
 
-Prints a Markdown table (the one in docs/drones.md). Rates are the medians of ``repeats``
-alternating runs of the environment (zero actions, resets included) and the bare loop
-(``ma2cl.collect.drones.env.bare_steps_per_s``: same bodies, forces, stepping and, for RGB, the
-same camera images; no controller, observations or rewards); the ratio is the median of the
-per-repeat ratios (many short alternating runs: on a shared machine the speed drifts by tens of
-percent within a minute, and a run and the bare run right after it see the same machine). Real
-time = steps/s / 48 Hz. The rows ``pid (vectorised)`` force the NumPy controller at every team
-size (the environment runs the plain-float one up to ``control.SCALAR_MAX_DRONES`` drones).
+Prints a Markdown table (the one in docs/drones.md). Each cell is ``ma2cl bench env``: the
+environment (zero actions, resets included) and the bare loop (``ma2cl.collect.drones.env.BareLoop``:
+same bodies, forces, stepping and, for RGB, the same camera images; no controller, observations
+or rewards) run interleaved in one process, 25 steps of one then 25 of the other, each timed on
+its own; rates and ratio are medians over ``repeats`` such measurements. Real time = steps/s /
+48 Hz. The rows ``pid (vectorised)`` force the NumPy controller at every team size (the
+environment runs the plain-float one up to ``control.SCALAR_MAX_DRONES`` drones).
 """
 
 from __future__ import annotations
@@ -38,9 +37,9 @@ def vectorised_pid(enabled: bool):
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--kin-steps", type=int, default=500)
-    parser.add_argument("--rgb-steps", type=int, default=50)
-    parser.add_argument("--repeats", type=int, default=15)
+    parser.add_argument("--kin-steps", type=int, default=2000)
+    parser.add_argument("--rgb-steps", type=int, default=100)
+    parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--agents", type=int, nargs="+", default=[2, 4, 8])
     parser.add_argument("--cpu-time", action="store_true", help="time this process's CPU time (shared machines)")
     args = parser.parse_args()

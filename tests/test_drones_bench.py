@@ -31,3 +31,25 @@ def test_bench_env_ratio_is_the_median_of_the_per_repeat_ratios(capsys):
     pairs = sorted(e / b for e, b in zip(env, bare))
     assert abs(result["ratio"] - pairs[1]) < 2e-3
     assert result["steps_per_s"] == sorted(env)[1] and result["bare_steps_per_s"] == sorted(bare)[1]
+
+
+def test_interleaved_rates_alternate_blocks_and_time_each_loop_on_its_own():
+    from ma2cl.collect.bench import interleaved_rates
+
+    now = [0.0]
+    order = []
+
+    class Loop:
+        def __init__(self, name, cost):
+            self.name, self.cost, self.steps = name, cost, 0
+
+        def run(self, steps):
+            order.append((self.name, steps))
+            self.steps += steps
+            now[0] += self.cost * steps
+
+    a, b = Loop("a", 2.0), Loop("b", 0.5)
+    rate_a, rate_b = interleaved_rates(a, b, steps=10, block=4, clock=lambda: now[0])
+    assert order == [("a", 4), ("b", 4), ("a", 4), ("b", 4), ("a", 2), ("b", 2)]
+    assert a.steps == b.steps == 10
+    assert (rate_a, rate_b) == (0.5, 2.0)

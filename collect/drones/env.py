@@ -25,11 +25,12 @@ from __future__ import annotations
 import time
 
 import numpy as np
+import pybullet as p
 
 from ma2cl.collect.drones import tasks
 from ma2cl.collect.drones import vehicle as v
 from ma2cl.collect.drones.control import CascadedPID
-from ma2cl.collect.drones.sim import IMAGE_H, IMAGE_W, DroneWorld
+from ma2cl.collect.drones.sim import BODY_TORQUE_FLAG, IMAGE_H, IMAGE_W, DroneWorld
 from ma2cl.collect.env import TeamEnv, TeamSpec, TeamStep
 from ma2cl.collect.registry import EnvConfig
 from ma2cl.core.config import to_dict
@@ -248,40 +249,41 @@ def make(cfg: EnvConfig) -> DroneTeamEnv:
     return DroneTeamEnv(cfg)
 
 
-def bare_steps_per_s(cfg: EnvConfig, steps: int, seed: int = 0, cpu_time: bool = False) -> float:
-    """Control steps per second of a bare PyBullet loop over the same world: per physics step the
-    same two force calls per drone (the hover wrench) and ``stepSimulation``; per control step the
-    drones' states read as PyBullet returns them; for rgb the same camera images at the same rate.
-    No controller, NumPy state, observations, labels or rewards. The loop is deterministic; ``seed``
-    is accepted for the common benchmark interface. ``cpu_time`` measures this process's CPU time
-    instead of wall time (steadier on a shared machine)."""
-    import pybullet as p
+class BareLoop:
+    """A bare PyBullet loop over the same world as the environment: per physics step the same two
+    force calls per drone (the hover wrench) and ``stepSimulation``; per control step the drones'
+    states read as PyBullet returns them; for rgb the same camera images at the same rate. No
+    controller, NumPy state, observations, labels or rewards. ``run(steps)`` advances it (the
+    benchmark interleaves it with the environment); deterministic, so ``seed`` is accepted for the
+    common benchmark interface only."""
 
-    from ma2cl.collect.drones.sim import BODY_TORQUE_FLAG
-
-    check_config(cfg)
-    world = DroneWorld(cfg.agents, cfg.physics_hz, cfg.control_hz, cfg.ground_effect, cfg.drag, cfg.downwash)
-    try:
-        world.place(v.start_positions(cfg.agents))
-        # the same (body, force, torque) list and bound PyBullet functions as DroneWorld.step, so that
-        # the two loops differ by the environment's own work only (module attribute lookups in
-        # the inner loop cost the bare loop about 7% at 8 drones)
+    def __init__(self, cfg: EnvConfig, seed: int = 0):
+        check_config(cfg)
+        self.cfg = cfg
+        self.world = DroneWorld(cfg.agents, cfg.physics_hz, cfg.control_hz, cfg.ground_effect, cfg.drag,
+                                cfg.downwash)
+        self.world.place(v.start_positions(cfg.agents))
         # hover wrench as the environment computes it (without effects: on plain floats, which gives
         # exactly zero torque at hover, where the NumPy form leaves ~1e-19 N m that sets the drones
         # slowly turning and costs Bullet more work per step)
         hover = np.full((cfg.agents, 4), v.HOVER_RPM)
-        rows = world.wrench(hover).tolist() if world.effects else world.base_wrench_lists(hover.tolist())
-        calls = [(body, w[:3], w[3:]) for body, w in zip(world.ids, rows)]
+        w = self.world
+        rows = w.wrench(hover).tolist() if w.effects else w.base_wrench_lists(hover.tolist())
+        self.calls = [(body, r[:3], r[3:]) for body, r in zip(w.ids, rows)]
+        self.images = np.zeros((cfg.agents, IMAGE_H, IMAGE_W, 4), dtype=np.uint8)
+        self.t = 0
+
+    def run(self, steps: int) -> None:
+        """``steps`` control steps."""
+        # the same (body, force, torque) list and bound PyBullet functions as DroneWorld.step, so that
+        # the two loops differ by the environment's own work only (module attribute lookups in
+        # the inner loop cost the bare loop about 7% at 8 drones)
+        world, cfg, calls = self.world, self.cfg, self.calls
         apply_force, apply_torque, step_simulation = p.applyExternalForce, p.applyExternalTorque, p.stepSimulation
         get_pose, get_vel, frame = p.getBasePositionAndOrientation, p.getBaseVelocity, p.LINK_FRAME
-        images = np.zeros((cfg.agents, IMAGE_H, IMAGE_W, 4), dtype=np.uint8)
-        rgb, c, zero, bodies = cfg.obs == "rgb", world.cid, [0.0, 0.0, 0.0], world.ids
-        clock = time.process_time if cpu_time else time.perf_counter
-        start = None
-        for t in range(-5, steps):  # five untimed warm-up steps, as the environment benchmark has
-            if t == 0:
-                start = clock()
-            for _ in range(world.substeps):
+        rgb, c, zero, bodies, substeps = cfg.obs == "rgb", world.cid, [0.0, 0.0, 0.0], world.ids, world.substeps
+        for t in range(self.t, self.t + steps):
+            for _ in range(substeps):
                 for body, force, torque in calls:
                     apply_force(body, -1, force, zero, frame, physicsClientId=c)
                     apply_torque(body, -1, torque, BODY_TORQUE_FLAG, physicsClientId=c)
@@ -291,7 +293,9 @@ def bare_steps_per_s(cfg: EnvConfig, steps: int, seed: int = 0, cpu_time: bool =
                 get_vel(body, physicsClientId=c)
             if rgb and t % cfg.frame_every == 0:
                 world.read_state()
-                world.onboard_images(images, cfg.rgb_fourth)
-        return steps / (clock() - start)
-    finally:
-        world.close()
+                world.onboard_images(self.images, cfg.rgb_fourth)
+        self.t += steps
+
+    def close(self) -> None:
+        self.world.close()
+

@@ -402,26 +402,48 @@ def make(cfg) -> MaMuJoCoEnv:
                        episode_steps=cfg.episode_steps or DEFAULT_EPISODE_STEPS)
 
 
-def bare_steps_per_s(cfg, steps: int, seed: int, cpu_time: bool = False, zero_actions: bool = False) -> float:
-    """Steps/s of a raw Gymnasium-Robotics ``parallel_env`` loop with random actions (resets included).
+class BareLoop:
+    """A raw Gymnasium-Robotics ``parallel_env`` loop with random actions (or all actions held at
+    0 with ``zero_actions``, to match a loop that steps the adapter so), resetting when an episode
+    ends. ``run(steps)`` advances it (the benchmark interleaves it with the adapter)."""
 
-    ``cpu_time`` measures this process's CPU time instead of wall time (steadier on a shared machine);
-    ``zero_actions`` holds every action at 0 instead (to match a loop that steps the adapter so).
-    """
+    ACTION_CYCLE = 1000
+    """Random actions are drawn up front for this many steps and reused in turn."""
+
+    def __init__(self, cfg, seed: int = 0, zero_actions: bool = False):
+        layout = parse_id(cfg.env)
+        self.env = make_parallel_env(layout, cfg.agent_obsk)
+        rng = np.random.default_rng(seed)
+        agents = self.env.possible_agents
+        spaces = {a: self.env.action_space(a) for a in agents}
+        actions = {a: rng.uniform(spaces[a].low, spaces[a].high, size=(self.ACTION_CYCLE,) + spaces[a].shape)
+                   for a in agents}
+        if zero_actions:
+            actions = {a: np.zeros_like(x) for a, x in actions.items()}
+        self.actions = [{a: actions[a][t] for a in agents} for t in range(self.ACTION_CYCLE)]
+        self.env.reset(seed=seed)
+        self.t = 0
+
+    def run(self, steps: int) -> None:
+        env, actions, cycle = self.env, self.actions, self.ACTION_CYCLE
+        for t in range(self.t, self.t + steps):
+            _, _, terminations, truncations, _ = env.step(actions[t % cycle])
+            if any(terminations.values()) or any(truncations.values()):
+                env.reset()
+        self.t += steps
+
+    def close(self) -> None:
+        self.env.close()
+
+
+def bare_steps_per_s(cfg, steps: int, seed: int, cpu_time: bool = False, zero_actions: bool = False) -> float:
+    """Steps/s of ``BareLoop`` run alone for ``steps`` steps (resets included). ``cpu_time``
+    measures this process's CPU time instead of wall time (steadier on a shared machine)."""
     clock = time.process_time if cpu_time else time.perf_counter
-    layout = parse_id(cfg.env)
-    env = make_parallel_env(layout, cfg.agent_obsk)
-    rng = np.random.default_rng(seed)
-    actions = {a: rng.uniform(env.action_space(a).low, env.action_space(a).high,
-                              size=(steps,) + env.action_space(a).shape) for a in env.possible_agents}
-    if zero_actions:
-        actions = {a: np.zeros_like(v) for a, v in actions.items()}
-    env.reset(seed=seed)
-    start = clock()
-    for t in range(steps):
-        _, _, terminations, truncations, _ = env.step({a: actions[a][t] for a in env.possible_agents})
-        if any(terminations.values()) or any(truncations.values()):
-            env.reset()
-    elapsed = clock() - start
-    env.close()
-    return steps / elapsed
+    loop = BareLoop(cfg, seed, zero_actions)
+    try:
+        start = clock()
+        loop.run(steps)
+        return steps / (clock() - start)
+    finally:
+        loop.close()
