@@ -103,15 +103,17 @@ def _worker(cfg: CollectConfig, shard: Path, indices: list[int], events) -> None
         env = make_env(cfg.env)
         policy = make_policy(cfg.policy, env.spec, cfg.noise, cfg.deterministic)
         t0 = time.perf_counter()
-        steps = 0
+        steps, stepping = 0, 0.0
         with ShardWriter(shard, env.spec) as writer:
             for e in indices:
+                t1 = time.perf_counter()
                 ep = run_episode(env, policy, episode_seed(cfg.seed, e))
+                stepping += time.perf_counter() - t1
                 writer.append(ep, e)
                 steps += ep.length
                 events.put(("episode", e, ep.length, ep.episode_return))
         env.close()
-        events.put(("done", shard.name, steps, time.perf_counter() - t0))
+        events.put(("done", shard.name, steps, time.perf_counter() - t0, stepping))
     except KeyboardInterrupt:
         pass
     except BaseException as e:  # the parent raises it
@@ -216,7 +218,7 @@ def collect(cfg: CollectConfig) -> dict:
                                     f"return {msg[3]:.3g}")
             elif msg[0] == "done":
                 finished += 1
-                workers.append({"shard": msg[1], "steps": msg[2], "seconds": msg[3]})
+                workers.append({"shard": msg[1], "steps": msg[2], "seconds": msg[3], "stepping_seconds": msg[4]})
             elif msg[0] == "error":
                 raise msg[2]
     finally:
@@ -234,7 +236,12 @@ def collect(cfg: CollectConfig) -> dict:
 
 @dataclass
 class CollectBenchConfig:
-    """Collection steps/s (with writing) next to stepping the same env and policy alone; 1 vs 2 workers."""
+    """Collection steps/s (with writing) next to the environment's own stepping speed; 1 vs 2 workers.
+
+    The stepping speed is measured inside the same one-worker collection: the time the worker spends
+    rolling out episodes (environment, policy, episode arrays), without writing them. Both rates
+    come from the same episodes in the same process, so machine drift between two separate runs
+    (tens of percent within a minute on a shared machine) does not enter the ratio."""
 
     env: Annotated[EnvConfig, tyro.conf.OmitArgPrefixes] = field(default_factory=EnvConfig)
     """Environment and its options."""
@@ -248,23 +255,11 @@ class CollectBenchConfig:
     """Write the JSON result here too (default: only print it)."""
 
 
-def _step_only(cfg: CollectBenchConfig) -> tuple[int, float]:
-    env = make_env(cfg.env)
-    policy = make_policy(cfg.policy, env.spec)
-    t0 = time.perf_counter()
-    steps = sum(run_episode(env, policy, episode_seed(cfg.seed, e)).length for e in range(cfg.episodes))
-    seconds = time.perf_counter() - t0
-    env.close()
-    return steps, seconds
-
-
 def bench_collect(cfg: CollectBenchConfig) -> dict:
     """JSON: stepping-only steps/s, collection steps/s with 1 and 2 workers, and the ratios."""
     import json
 
-    step_steps, step_s = _step_only(cfg)
-    result = {"env": cfg.env.env, "policy": cfg.policy, "cpu_count": os.cpu_count(),
-              "step_only_steps_per_s": step_steps / step_s}
+    result = {"env": cfg.env.env, "policy": cfg.policy, "cpu_count": os.cpu_count()}
     with tempfile.TemporaryDirectory() as tmp:
         for workers in (1, 2):
             run = collect(CollectConfig(env=cfg.env, policy=cfg.policy, episodes=cfg.episodes * workers,
@@ -274,6 +269,8 @@ def bench_collect(cfg: CollectBenchConfig) -> dict:
             span = max(w["seconds"] for w in run["workers"])
             result[f"collect_{workers}w_steps_per_s"] = run["steps"] / span
             result[f"collect_{workers}w_wall_steps_per_s"] = run["steps_per_s"]
+            if workers == 1:  # the same worker's time in the rollouts alone (env, policy, episode arrays)
+                result["step_only_steps_per_s"] = run["steps"] / run["workers"][0]["stepping_seconds"]
     result["ratio_collect_to_step_only"] = result["collect_1w_steps_per_s"] / result["step_only_steps_per_s"]
     result["ratio_2w_to_1w"] = result["collect_2w_steps_per_s"] / result["collect_1w_steps_per_s"]
     text = json.dumps(result, indent=2)

@@ -82,6 +82,10 @@ def _json_default(v):
     raise TypeError(f"not JSON serialisable: {type(v).__name__}")
 
 
+_EPISODE_ROW = {"index": np.int64, "seed": np.int64, "start": np.int64, "length": np.int64, "return": np.float64}
+"""The per-episode index of a shard: one row per episode."""
+
+
 class ShardWriter:
     """Appends finished episodes to one shard file; each append is committed (visible) on return.
 
@@ -118,8 +122,7 @@ class ShardWriter:
                 else:
                     kw = dict(chunks=(state_chunk_steps(shape, dtype), *shape))
                 f.create_dataset(f"steps/{name}", shape=(0, *shape), maxshape=(None, *shape), dtype=dtype, **kw)
-            for name, dtype in (("index", np.int64), ("seed", np.int64), ("start", np.int64),
-                                ("length", np.int64), ("return", np.float64)):
+            for name, dtype in _EPISODE_ROW.items():
                 f.create_dataset(f"episodes/{name}", shape=(0,), maxshape=(None,), dtype=dtype, chunks=(1024,))
             obs_shape, obs_dtype = layout["obs"]
             if image:
@@ -133,6 +136,10 @@ class ShardWriter:
         os.replace(tmp, self.path)
         self._f = h5py.File(self.path, "a", libver=LIBVER)
         self._f.swmr_mode = True
+        # the datasets by name, looked up once (a lookup per append costs as much as the writes)
+        self._steps = {name: self._f[f"steps/{name}"] for name in layout}
+        self._episodes = {name: self._f[f"episodes/{name}"] for name in _EPISODE_ROW}
+        self._final_obs, self._committed = self._f["episodes/final_obs"], self._f["committed"]
 
     def append(self, ep: Episode, index: int) -> None:
         """Write one finished episode and commit it; ``index`` = its collection index."""
@@ -143,19 +150,19 @@ class ShardWriter:
         f = self._f
         t0, length, e = self.n_steps, ep.length, self.n_episodes
         for name, a in arrays.items():
-            d = f[f"steps/{name}"]
+            d = self._steps[name]
             d.resize(t0 + length, axis=0)
-            d[t0:t0 + length] = a
+            d.write_direct(np.ascontiguousarray(a, dtype=d.dtype), dest_sel=np.s_[t0:t0 + length])
         row = {"index": index, "seed": int(ep.seed), "start": t0, "length": length, "return": ep.episode_return}
         for name, v in row.items():
-            d = f[f"episodes/{name}"]
+            d = self._episodes[name]
             d.resize(e + 1, axis=0)
             d[e] = v
-        d = f["episodes/final_obs"]
+        d = self._final_obs
         d.resize(e + 1, axis=0)
         d[e] = final_obs
         f.flush()                                   # data and index row reach the file first
-        f["committed"][...] = np.array([e + 1, t0 + length], np.int64)
+        self._committed[...] = np.array([e + 1, t0 + length], np.int64)
         f.flush()                                   # then the commit makes them visible
         self.n_episodes, self.n_steps = e + 1, t0 + length
 
