@@ -30,6 +30,8 @@ def _cfg(out, **kw):
 def test_collect_matches_the_env_and_is_independent_of_workers(tmp_path):
     one = collect(_cfg(tmp_path / "one", episodes=4, workers=1, seed=5))
     assert one["episodes"] == 4 and one["steps"] == 120
+    (worker,) = one["workers"]  # the rollouts' share of the worker's time (what bench collect compares)
+    assert worker["steps"] == 120 and 0 < worker["stepping_seconds"] < worker["seconds"]
     collect(_cfg(tmp_path / "two", episodes=4, workers=2, seed=5))
     a, b = open_dataset(tmp_path / "one"), open_dataset(tmp_path / "two")
     assert len(b.shards) == 2 and len(a.shards) == 1
