@@ -22,8 +22,6 @@ Labels (float32, world frame, SI units): position, velocity, attitude (rpy), ang
 
 from __future__ import annotations
 
-import time
-
 import numpy as np
 import pybullet as p
 
@@ -298,4 +296,3 @@ class BareLoop:
 
     def close(self) -> None:
         self.world.close()
-
