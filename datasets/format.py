@@ -28,6 +28,8 @@ STEP_FIELDS = ("obs", "actions", "reward", "terminated", "truncated", "global_st
 """Per-step fields besides ``labels/<name>``; each is stored as ``steps/<field>`` in a shard."""
 EPISODE_FIELDS = ("index", "seed", "start", "length", "return", "final_obs")
 """Per-episode rows, stored as ``episodes/<field>``; ``start`` is local to the shard."""
+EPISODE_COLUMNS = {"index": np.int64, "seed": np.int64, "start": np.int64, "length": np.int64, "return": np.float64}
+"""The scalar ones among EPISODE_FIELDS (all but ``final_obs``) and their dtypes."""
 
 STATE_CHUNK_BYTES = 256 * 1024
 """Target chunk size of state-like step data (see bench/bench_datasets.py for the measurement)."""

@@ -19,8 +19,8 @@ import torch
 
 from ma2cl.collect.env import TeamSpec
 from ma2cl.core.errors import UserError
-from ma2cl.datasets.format import (FORMAT_NAME, MANIFEST, SCHEMA_VERSION, SHARD_GLOB, SPLITS, STEP_FIELDS,
-                                   split_of_seeds, step_layout)
+from ma2cl.datasets.format import (EPISODE_COLUMNS, FORMAT_NAME, MANIFEST, SCHEMA_VERSION, SHARD_GLOB, SPLITS,
+                                   STEP_FIELDS, split_of_seeds, step_layout)
 
 SplitName = Literal["train", "val", "test", "all"]
 
@@ -185,7 +185,7 @@ class TrajectoryDataset:
                                 f"to another dataset")
             try:
                 n_ep, n_steps = (int(v) for v in f["committed"][:2])
-                cols = {c: f[f"episodes/{c}"] for c in ("index", "seed", "start", "length", "return")}
+                cols = {c: f[f"episodes/{c}"] for c in EPISODE_COLUMNS}
                 steps = {name: f[f"steps/{name}"] for name in self._step_names()}
                 final = f["episodes/final_obs"]
             except KeyError as e:

@@ -25,8 +25,8 @@ import numpy as np
 
 from ma2cl.collect.env import TeamSpec
 from ma2cl.core.errors import UserError
-from ma2cl.datasets.format import (FORMAT_NAME, MANIFEST, SCHEMA_VERSION, Episode, check_episode, label_dtype,
-                                   state_chunk_steps, step_layout)
+from ma2cl.datasets.format import (EPISODE_COLUMNS, FORMAT_NAME, MANIFEST, SCHEMA_VERSION, Episode, check_episode,
+                                   label_dtype, state_chunk_steps, step_layout)
 
 LIBVER = ("v110", "v114")
 """SWMR needs the v110 file format; capping at v114 keeps shards readable by HDF5 1.14 tools."""
@@ -82,10 +82,6 @@ def _json_default(v):
     raise TypeError(f"not JSON serialisable: {type(v).__name__}")
 
 
-_EPISODE_ROW = {"index": np.int64, "seed": np.int64, "start": np.int64, "length": np.int64, "return": np.float64}
-"""The per-episode index of a shard: one row per episode."""
-
-
 class ShardWriter:
     """Appends finished episodes to one shard file; each append is committed (visible) on return.
 
@@ -122,7 +118,7 @@ class ShardWriter:
                 else:
                     kw = dict(chunks=(state_chunk_steps(shape, dtype), *shape))
                 f.create_dataset(f"steps/{name}", shape=(0, *shape), maxshape=(None, *shape), dtype=dtype, **kw)
-            for name, dtype in _EPISODE_ROW.items():
+            for name, dtype in EPISODE_COLUMNS.items():
                 f.create_dataset(f"episodes/{name}", shape=(0,), maxshape=(None,), dtype=dtype, chunks=(1024,))
             obs_shape, obs_dtype = layout["obs"]
             if image:
@@ -138,7 +134,7 @@ class ShardWriter:
         self._f.swmr_mode = True
         # the datasets by name, looked up once (a lookup per append costs as much as the writes)
         self._steps = {name: self._f[f"steps/{name}"] for name in layout}
-        self._episodes = {name: self._f[f"episodes/{name}"] for name in _EPISODE_ROW}
+        self._episodes = {name: self._f[f"episodes/{name}"] for name in EPISODE_COLUMNS}
         self._final_obs, self._committed = self._f["episodes/final_obs"], self._f["committed"]
 
     def append(self, ep: Episode, index: int) -> None:

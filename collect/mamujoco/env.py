@@ -416,10 +416,9 @@ class BareLoop:
         rng = np.random.default_rng(seed)
         agents = self.env.possible_agents
         spaces = {a: self.env.action_space(a) for a in agents}
-        actions = {a: rng.uniform(spaces[a].low, spaces[a].high, size=(self.ACTION_CYCLE,) + spaces[a].shape)
-                   for a in agents}
-        if zero_actions:
-            actions = {a: np.zeros_like(x) for a, x in actions.items()}
+        size = {a: (self.ACTION_CYCLE,) + spaces[a].shape for a in agents}
+        actions = {a: np.zeros(size[a], spaces[a].dtype) if zero_actions
+                   else rng.uniform(spaces[a].low, spaces[a].high, size=size[a]) for a in agents}
         self.actions = [{a: actions[a][t] for a in agents} for t in range(self.ACTION_CYCLE)]
         self.env.reset(seed=seed)
         self.t = 0
