@@ -9,7 +9,7 @@ PYBULLET := pybullet==3.2.7
 STAMP := $(VENV)/.ma2cl-setup
 SETUP_KEY = $(shell cat requirements.lock pyproject.toml | sha256sum | cut -c1-16)
 
-.PHONY: setup test demo bench clean-venv
+.PHONY: setup test lint demo bench clean-venv
 
 setup:
 	@if [ -f $(STAMP) ] && [ "$$(cat $(STAMP))" = "$(SETUP_KEY)" ]; then echo "setup: up to date ($(VENV))"; exit 0; fi; \
@@ -33,8 +33,17 @@ setup:
 	$(PY) -c "import pybullet as p; assert p.isNumpyEnabled() == 1, 'pybullet built without NumPy'"; \
 	echo "$(SETUP_KEY)" > $(STAMP); echo "setup: done ($(VENV))"
 
-test: setup
+test: setup lint
 	$(PY) -m pytest
+
+# ruff (lint and format check) on everything; mypy on the library folders, which it reads as the
+# package `ma2cl` through a link (the repository root is the package).
+LIBRARY := core collect datasets pretrain finetune bench
+lint: setup
+	$(PY) -m ruff check .
+	$(PY) -m ruff format --check .
+	@mkdir -p $(VENV)/mypy-path && ln -sfn "$(CURDIR)" $(VENV)/mypy-path/ma2cl
+	MYPYPATH=$(VENV)/mypy-path $(PY) -m mypy $(foreach d,$(LIBRARY),-p ma2cl.$(d))
 
 demo: setup
 	$(VENV)/bin/ma2cl demo

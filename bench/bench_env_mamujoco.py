@@ -18,11 +18,12 @@ import time
 
 import numpy as np
 
-from ma2cl.collect.mamujoco.env import bare_steps_per_s, ids, make
-from ma2cl.collect.registry import EnvConfig
+from ma2cl.bench.env import bare_steps_per_s
+from ma2cl.collect.mamujoco.env import ids, make
+from ma2cl.collect.registry import EnvConfig, EnvOptions
 
 
-def adapter_steps_per_s(cfg: EnvConfig, steps: int, seed: int, cpu_time: bool = False) -> float:
+def adapter_steps_per_s(cfg: EnvOptions, steps: int, seed: int, cpu_time: bool = False) -> float:
     clock = time.process_time if cpu_time else time.perf_counter
     env = make(cfg)
     spec = env.spec

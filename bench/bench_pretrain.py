@@ -10,8 +10,8 @@ from __future__ import annotations
 
 import sys
 
+from ma2cl.bench.pretrain import PretrainBenchConfig, bench_pretrain
 from ma2cl.core.config import parse
-from ma2cl.pretrain.bench import PretrainBenchConfig, bench_pretrain
 
 
 def table(result: dict) -> str:

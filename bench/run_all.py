@@ -57,15 +57,17 @@ def main() -> None:
     ap.add_argument("--out", type=Path, default=ROOT / "docs" / "throughput.md", help="Markdown file to write")
     args = ap.parse_args()
     q = args.quick
-    rows: list[tuple[str, str, str, str, str]] = []  # stage, what, rate, baseline, ratio, command
+    rows: list[tuple[str, str, str, str, str, str]] = []  # stage, what, rate, baseline, ratio, command
 
     def add(stage, what, rate, base_name, base, ratio, cmd):
-        rows.append((stage, what, f"{rate:,.0f}", f"{base_name} {base:,.0f}", f"{ratio:.2f}x", "ma2cl " + shlex.join(cmd)))
+        rows.append((stage, what, f"{rate:,.0f}", f"{base_name} {base:,.0f}", f"{ratio:.2f}x",
+                     "ma2cl " + shlex.join(cmd)))
 
     steps = "500" if q else "2000"
     for env in (["drones/flock", "--obs", "kin", "--act", "rpm"], ["drones/flock", "--obs", "kin", "--act", "pid"],
                 ["drones/flock", "--obs", "rgb", "--act", "pid"]):
-        cmd = ["bench", "env", *env, "--agents", "4", "--steps", "200" if "rgb" in env else steps, "--cpu-time", "--json"]
+        env_steps = "200" if "rgb" in env else steps
+        cmd = ["bench", "env", *env, "--agents", "4", "--steps", env_steps, "--cpu-time", "--json"]
         r = run(cmd)
         add("env", " ".join(env), r["steps_per_s"], "bare PyBullet", r["bare_steps_per_s"], r["ratio"], cmd)
     cmd = ["bench", "env", "mamujoco/HalfCheetah-6x1", "--steps", "2000" if q else "5000", "--cpu-time", "--json"]
@@ -84,7 +86,8 @@ def main() -> None:
         for name, env in (("state", ["drones/flock", "--obs", "kin"]), ("image", ["drones/flock", "--obs", "rgb"])):
             data = Path(tmp) / name
             subprocess.run([MA2CL, "collect", *env, "--policy", "scripted", "--episodes", "4", "--episode-steps", "120",
-                            "--workers", "2", "--out", str(data), "--no-progress"], check=True, capture_output=True, cwd=ROOT)
+                            "--workers", "2", "--out", str(data), "--no-progress"],
+                           check=True, capture_output=True, cwd=ROOT)
             cmd = ["bench", "sample", str(data), "--seconds", "1" if q else "3"]
             r = run(cmd)
             cmd[2] = f"<{name} dataset>"

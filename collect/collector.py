@@ -1,54 +1,70 @@
-"""``ma2cl collect``: roll out a behaviour policy in W worker processes, one dataset shard each.
+"""``ma2cl collect``: roll out a behaviour policy in W worker processes, one dataset shard each
+(``--workers 0``: in this process, into one shard; e.g. for an environment family registered in a
+notebook or a test, which worker processes cannot import).
 
-Episode ``e`` (0..episodes-1) always gets seed :func:`episode_seed` (seed, e); worker w of W
-collects episodes ``todo[w::W]``. A killed collection keeps every committed episode (see
-``ma2cl.datasets.writer``); ``--resume`` collects only the missing episode indices, into new
-shards, so no episode or seed is ever stored twice.
+Episode ``e`` (0..episodes-1) always gets seed ``collection_episode_seed(seed, e)``
+(``ma2cl.core.seeds``); worker w of W collects episodes ``todo[w::W]``. A killed collection keeps
+every committed episode (see ``ma2cl.datasets.writer``); ``--resume`` collects only the missing
+episode indices, into new shards, so no episode or seed is ever stored twice.
+
+One job writes a dataset at a time: the collecting process locks ``--out``
+(``ma2cl.datasets.writer.DatasetLock``) and shares the lock with its workers, and the workers end
+as soon as the collecting process is gone (however it ended, kill -9 included), so a ``--resume``
+can never run beside orphaned workers and store an index twice. Faults end the job with one line
+(``ma2cl.core.errors.UserError``): an unusable ``--out``, the OS refusing a write (disk full,
+permissions; what was committed is kept, and says so), a worker that died.
 """
 
 from __future__ import annotations
 
 import datetime
+import errno
 import multiprocessing as mp
 import os
 import queue
 import re
-import tempfile
+import signal
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from collections.abc import Callable
 from typing import Annotated
 
 import numpy as np
 import tyro
 
-from ma2cl.collect.env import TeamSpec
-from ma2cl.collect.policies import make_policy
-from ma2cl.collect.registry import EnvConfig, make_env
+from ma2cl.collect.drones.options import DronesOptions
+from ma2cl.collect.policies import BehaviourPolicy, make_policy
+from ma2cl.collect.registry import EnvOptions, make_env, options_from_json
+from ma2cl.core.env import TeamEnv, TeamSpec
 from ma2cl.core.config import to_dict
 from ma2cl.core.errors import UserError
+from ma2cl.core.seeds import collection_episode_seed
 from ma2cl.core.progress import progress
 from ma2cl.datasets.format import MANIFEST, Episode
-from ma2cl.datasets.writer import ShardWriter, shard_name, write_manifest
+from ma2cl.datasets.writer import LOCK_FILE, DatasetLock, ShardWriter, shard_name, write_manifest
 
 RESUME_IGNORED = ("episodes", "workers", "resume", "progress", "out")
 """Options that may change on --resume; everything else must match the dataset's collector config."""
+RUN_MARKERS = ("config.json", "checkpoints", "metrics.jsonl")
+"""Entries of the run directory of a training job (``ma2cl.core.runs``): --out is never one."""
 
 
 @dataclass
 class CollectConfig:
     """Collect joint multi-agent trajectories into a dataset directory (one HDF5 shard per worker)."""
 
-    env: Annotated[EnvConfig, tyro.conf.OmitArgPrefixes] = field(default_factory=EnvConfig)
-    """Environment and its options."""
+    env: Annotated[EnvOptions, tyro.conf.OmitArgPrefixes] = field(default_factory=DronesOptions)
+    """Environment and its options (those of its family)."""
     policy: str = "random"
     """Behaviour policy: random, zero, scripted (drones) or the directory of a trained fine-tune run."""
     episodes: int = 100
     """Number of episodes the dataset should hold (with --resume: the total to reach)."""
     workers: int = 1
-    """Worker processes; each writes its own shard."""
+    """Worker processes; each writes its own shard (0 = collect in this process, one shard)."""
     seed: int = 0
-    """Base seed: episode e gets seed (seed * 1000003 + e) mod 2^31."""
+    """Base seed: episode e gets seed (seed * COLLECTION_EPISODE_STRIDE + e) mod 2^31 (``ma2cl.core.seeds``)."""
     out: Path = Path("data/dataset")
     """Dataset directory to create (or to continue with --resume)."""
     resume: bool = False
@@ -61,16 +77,11 @@ class CollectConfig:
     """Show a progress bar (a log line every 10 s off a terminal)."""
 
 
-def episode_seed(seed: int, index: int) -> int:
-    """The seed of episode ``index``: distinct for every index below 2^31 given ``seed``."""
-    return int((int(seed) * 1000003 + int(index)) % 2**31)
-
-
-def run_episode(env, policy, seed: int) -> Episode:
+def run_episode(env: TeamEnv, policy: BehaviourPolicy, seed: int) -> Episode:
     """Roll out one episode of ``policy`` in ``env`` from ``env.reset(seed)``."""
     spec: TeamSpec = env.spec
     step = env.reset(seed)
-    policy.begin(seed, step)
+    policy.reset(step, seed)
     obs, actions, rewards, term, trunc, gs = [], [], [], [], [], []
     labels: dict[str, list] = {k: [] for k in spec.labels}
     limit = 10 * max(spec.max_steps, 1)
@@ -97,41 +108,109 @@ def run_episode(env, policy, seed: int) -> Episode:
                    labels={k: np.stack(v) for k, v in labels.items()}, final_obs=step.obs, seed=int(seed))
 
 
-def _worker(cfg: CollectConfig, shard: Path, indices: list[int], events) -> None:
-    os.environ.setdefault("OMP_NUM_THREADS", "1")
-    try:
-        env = make_env(cfg.env)
+def collect_shard(env: TeamEnv, policy: BehaviourPolicy, writer, indices: list[int], seed: int,
+                  on_episode: Callable[[int, Episode], None] | None = None) -> int:
+    """Roll out episode ``e`` for each ``e`` in ``indices`` (seed ``collection_episode_seed(seed, e)``)
+    and append it to ``writer`` (a ``ShardWriter`` or anything with its ``append(episode, index)``);
+    ``on_episode(e, episode)`` runs after each append. Returns the number of steps. This is what
+    each worker process runs."""
+    steps = 0
+    for e in indices:
+        ep = run_episode(env, policy, collection_episode_seed(seed, e))
+        writer.append(ep, e)
+        steps += ep.length
+        if on_episode is not None:
+            on_episode(e, ep)
+    return steps
+
+
+class _ShardWriteFailed(Exception):
+    """The OS refused a write to a shard (disk full, permissions): (shard name, errno or None, reason)."""
+
+    def __init__(self, shard: str, code: int | None, reason: str):
+        super().__init__(shard, code, reason)
+        self.shard, self.code, self.reason = shard, code, reason
+
+
+class _WorkerDied(Exception):
+    """A worker process ended without reporting: (shard name, exit code)."""
+
+    def __init__(self, shard: str, exitcode: int):
+        super().__init__(shard, exitcode)
+        self.shard, self.exitcode = shard, exitcode
+
+
+def _write_shard(cfg: CollectConfig, shard: Path, indices: list[int],
+                 on_episode: Callable[[int, Episode], None]) -> tuple[int, float]:
+    """Collect episodes ``indices`` into the new shard ``shard`` (what each worker runs; --workers 0:
+    this process): (steps, seconds, environment creation excluded). An OSError while writing (disk
+    full, permissions) is raised as _ShardWriteFailed."""
+    with make_env(cfg.env) as env:
         policy = make_policy(cfg.policy, env.spec, cfg.noise, cfg.deterministic)
         t0 = time.perf_counter()
-        steps, stepping = 0, 0.0
-        with ShardWriter(shard, env.spec) as writer:
-            for e in indices:
-                t1 = time.perf_counter()
-                ep = run_episode(env, policy, episode_seed(cfg.seed, e))
-                stepping += time.perf_counter() - t1
-                writer.append(ep, e)
-                steps += ep.length
-                events.put(("episode", e, ep.length, ep.episode_return))
-        env.close()
-        events.put(("done", shard.name, steps, time.perf_counter() - t0, stepping))
+        try:
+            with ShardWriter(shard, env.spec) as writer:
+                steps = collect_shard(env, policy, writer, indices, cfg.seed, on_episode)
+        except OSError as e:
+            raise _ShardWriteFailed(shard.name, e.errno, _os_reason(e)) from None
+    return steps, time.perf_counter() - t0
+
+
+def _exit_with_parent(lifeline) -> None:
+    """In a worker: end this process as soon as the collecting process is gone, however it ended.
+
+    ``lifeline`` is the read end of a pipe whose write end only the collecting process holds; a
+    thread blocks on it (no cost to the collection) and sees end-of-file when that process dies,
+    then ends this one at once (what it committed is kept, as after kill -9). A forkserver worker's
+    parent is the server process, which outlives the collecting process while workers run, so
+    neither ``os.getppid()`` nor Linux's PR_SET_PDEATHSIG would notice."""
+    def wait() -> None:
+        try:
+            lifeline.recv_bytes()
+        except (EOFError, OSError):
+            pass
+        os._exit(1)
+
+    threading.Thread(target=wait, name="collect-lifeline", daemon=True).start()
+
+
+def _worker(cfg: CollectConfig, shard: Path, indices: list[int], events, lifeline, lock: DatasetLock) -> None:
+    """A worker process: collect ``indices`` into ``shard``, reporting each episode to ``events``.
+    ``lock`` is the collecting process's lock on --out, held by this process too until it exits."""
+    _exit_with_parent(lifeline)
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    try:
+        steps, seconds = _write_shard(cfg, shard, indices,
+                                      lambda e, ep: events.put(("episode", e, ep.length, ep.episode_return)))
+        events.put(("done", shard.name, steps, seconds))
     except KeyboardInterrupt:
         pass
     except BaseException as e:  # the parent raises it
-        events.put(("error", shard.name, e if isinstance(e, UserError) else RuntimeError(f"{type(e).__name__}: {e}")))
+        known = isinstance(e, (UserError, _ShardWriteFailed))
+        events.put(("error", shard.name, e if known else RuntimeError(f"{type(e).__name__}: {e}")))
 
 
-def _existing(cfg: CollectConfig, spec: TeamSpec) -> tuple[set[int], int]:
-    """On --resume: (committed episode indices, next attempt number); validates the dataset."""
-    from ma2cl.core.runs import read_json
+def _family_options(saved: dict, key: str, source: str) -> dict:
+    """``saved`` with its environment options ``saved[key]`` as its family's options (datasets
+    collected when options were shared by all families hold every family's fields)."""
+    if not isinstance(saved.get(key), dict):
+        return saved
+    return {**saved, key: to_dict(options_from_json(saved[key], source))}
+
+
+def _existing(cfg: CollectConfig, spec: TeamSpec) -> tuple[set[int], int, int]:
+    """On --resume: (committed episode indices, next attempt number, steps held); validates the dataset."""
+    from ma2cl.core.jsonio import read_json
     from ma2cl.datasets.reader import open_dataset
 
     ds = open_dataset(cfg.out)
     manifest = read_json(cfg.out / MANIFEST)
-    if ds.spec.to_json() != spec.to_json():
-        diff = [k for k, v in spec.to_json().items() if ds.spec.to_json().get(k) != v]
+    saved_spec = _family_options(ds.spec.to_json(), "options", f"{cfg.out / MANIFEST}: spec")
+    if saved_spec != spec.to_json():
+        diff = [k for k, v in spec.to_json().items() if saved_spec.get(k) != v]
         raise UserError(f"--resume: {cfg.out / MANIFEST} was collected with another environment (field(s) {diff} "
                         f"differ); resume with the same environment options")
-    saved = manifest.get("meta", {}).get("collector", {})
+    saved = _family_options(manifest.get("meta", {}).get("collector", {}), "env", f"{cfg.out / MANIFEST}: collector")
     now = to_dict(cfg)
     diff = [k for k in now if k not in RESUME_IGNORED and k in saved and saved[k] != now[k]]
     if diff:
@@ -146,135 +225,221 @@ def _existing(cfg: CollectConfig, spec: TeamSpec) -> tuple[set[int], int]:
     if extra:
         raise UserError(f"--episodes {cfg.episodes}: {cfg.out} already holds episode index {extra[0]} "
                         f"({len(done)} episodes); ask for at least {max(done) + 1}")
-    return done, (max(attempts) + 1 if attempts else 0)
+    return done, (max(attempts) + 1 if attempts else 0), ds.n_steps
 
 
 def collect(cfg: CollectConfig) -> dict:
-    """Collect ``cfg.episodes`` episodes into ``cfg.out``; return {episodes, steps, seconds, steps_per_s}."""
+    """Collect ``cfg.episodes`` episodes into ``cfg.out``; return {episodes, steps, seconds, steps_per_s,
+    workers}. Ends by printing one line: where the dataset is and how many episodes and steps it holds."""
+    out = _check_request(cfg)
+    spec, policy = _probe(cfg)
+    with _lock_output(out) as lock:
+        _check_out(cfg, out)   # again, under the lock: another job may have written there meanwhile
+        done, attempt, steps_held = _start_attempt(cfg, out, spec, policy)
+        todo = [e for e in range(cfg.episodes) if e not in done]
+        if not todo:
+            print(f"collect: {out} already holds all {cfg.episodes} episodes")
+            return {"episodes": 0, "steps": 0, "seconds": 0.0, "steps_per_s": 0.0, "workers": []}
+        tally = _Tally(progress(total=cfg.episodes, desc="collect", unit="ep", initial=len(done),
+                                enabled=cfg.progress))
+        try:
+            if cfg.workers == 0:
+                _collect_here(cfg, out / shard_name(attempt, 0), todo, tally)
+            else:
+                _collect_in_workers(cfg, [out / shard_name(attempt, w) for w in range(min(cfg.workers, len(todo)))],
+                                    todo, tally, lock)
+        except (_ShardWriteFailed, _WorkerDied) as e:
+            raise UserError(_failure_message(out, e)) from None
+        finally:
+            tally.bar.close()
+    seconds = time.perf_counter() - tally.t0
+    print(f"collect: {out}: {len(done) + tally.episodes} episodes, {steps_held + tally.steps} steps "
+          f"({tally.episodes} episodes collected now)")
+    return {"episodes": tally.episodes, "steps": tally.steps, "seconds": seconds,
+            "steps_per_s": tally.steps / max(seconds, 1e-9), "workers": tally.workers}
+
+
+def _start_attempt(cfg: CollectConfig, out: Path, spec: TeamSpec,
+                   policy: BehaviourPolicy) -> tuple[set[int], int, int]:
+    """Record this attempt in the manifest (written here on a first collection; checked against the
+    dataset on --resume): (the episode indices already held, the attempt number, the steps held)."""
+    from ma2cl.core.jsonio import read_json
+
+    started = datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds")
+    attempt_meta = {"started": started, "workers": cfg.workers, "episodes": cfg.episodes}
+    try:
+        if not cfg.resume:
+            write_manifest(out, spec, {"policy": policy.describe(), "collector": to_dict(cfg),
+                                       "attempts": [{"attempt": 0, **attempt_meta}]})
+            return set(), 0, 0
+        done, attempt, steps_held = _existing(cfg, spec)
+        manifest = read_json(out / MANIFEST)
+        meta = manifest["meta"]
+        meta.setdefault("attempts", []).append({"attempt": attempt, **attempt_meta})
+        meta["collector"] = to_dict(cfg)
+        write_manifest(out, spec, meta, created=manifest.get("created"))
+        return done, attempt, steps_held
+    except OSError as e:
+        raise UserError(f"--out {out}: cannot write there ({_os_reason(e)}); nothing new was collected") from None
+
+
+def _committed(out: Path) -> int | None:
+    """How many episodes the dataset in ``out`` holds now (None if it cannot be read)."""
+    from ma2cl.datasets.reader import open_dataset
+
+    try:
+        ds = open_dataset(out)
+        n = ds.n_episodes
+        ds.close()
+        return n
+    except Exception:  # only for the message of a failure already being reported
+        return None
+
+
+def _failure_message(out: Path, e: _ShardWriteFailed | _WorkerDied) -> str:
+    """One line for a collection that failed midway: what happened, and that committed episodes are kept."""
+    n = _committed(out)
+    kept = f"the {n} episodes committed so far are kept" if n is not None else "the episodes committed so far are kept"
+    rerun = "run the same command with --resume to collect the rest"
+    if isinstance(e, _WorkerDied):
+        code = e.exitcode
+        how = f"exit code {code}" if code >= 0 else f"killed by signal {-code}"
+        if -code in {int(sig) for sig in signal.Signals}:
+            how = f"killed by {signal.Signals(-code).name}"
+        hint = ", e.g. out of memory" if code == -signal.SIGKILL else ""
+        return f"collect: the worker writing {out / e.shard} died ({how}{hint}); {kept}: {rerun}"
+    if e.code == errno.ENOSPC or "No space left" in e.reason:
+        return f"--out {out}: disk full while writing {e.shard} ({e.reason}); {kept}: free space, then {rerun}"
+    return f"--out {out}: writing {e.shard} failed ({e.reason}); {kept}: fix that, then {rerun}"
+
+
+def _os_reason(e: OSError) -> str:
+    """The OS's reason in an OSError ('Permission denied'), also inside h5py's longer messages."""
+    text = e.strerror or str(e)
+    found = re.search(r"error message = '([^']*)'", text)
+    return found.group(1) if found else text
+
+
+def _check_request(cfg: CollectConfig) -> Path:
+    """Check the counts and the output directory (``_check_out``); returns the output directory."""
     if cfg.episodes < 1:
         raise UserError(f"--episodes {cfg.episodes}: expected at least 1")
-    if cfg.workers < 1:
-        raise UserError(f"--workers {cfg.workers}: expected at least 1")
+    if cfg.workers < 0:
+        raise UserError(f"--workers {cfg.workers}: expected at least 1 (or 0: in this process)")
     out = Path(cfg.out)
-    has_dataset = (out / MANIFEST).exists()
+    _check_out(cfg, out)
+    return out
+
+
+def _check_out(cfg: CollectConfig, out: Path) -> None:
+    """--out is a dataset directory with --resume; else a new or empty directory (never a file, the
+    run directory of a training job or a directory holding anything else)."""
+    try:
+        is_file = out.exists() and not out.is_dir()
+        entries = sorted(p.name for p in out.iterdir() if p.name != LOCK_FILE) if out.is_dir() else []
+    except OSError as e:
+        raise UserError(f"--out {out}: cannot be read ({_os_reason(e)})") from None
+    if is_file:
+        raise UserError(f"--out {out}: is a file; expected a directory (a new or empty one, or a dataset "
+                        f"with --resume)")
+    has_dataset = MANIFEST in entries
+    run_entries = [name for name in RUN_MARKERS if name in entries]
+    if run_entries and not has_dataset:
+        raise UserError(f"--out {out}: is the run directory of a training job (it has {run_entries[0]}); "
+                        f"collect into a new or empty directory")
     if cfg.resume and not has_dataset:
         raise UserError(f"--resume: {out / MANIFEST} not found (nothing to resume; drop --resume to start)")
-    if not cfg.resume and (has_dataset or (out.exists() and any(out.glob("shard-*.h5")))):
+    if not cfg.resume and (has_dataset or any(re.fullmatch(r"shard-.*\.h5", name) for name in entries)):
         raise UserError(f"--out {out}: already holds a dataset; pass --resume to continue it or choose another "
                         f"directory")
+    if not cfg.resume and entries:
+        more = f" and {len(entries) - 1} more" if len(entries) > 1 else ""
+        raise UserError(f"--out {out}: is not empty and holds no dataset (it has {entries[0]}{more}); collect "
+                        f"into a new or empty directory")
+
+
+def _lock_output(out: Path) -> DatasetLock:
+    """--out, created if needed, locked for this job (UserError naming another holder, or what the OS refused)."""
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        return DatasetLock(out, job="collect").acquire()
+    except OSError as e:
+        raise UserError(f"--out {out}: cannot write there ({_os_reason(e)})") from None
+
+
+def _probe(cfg: CollectConfig) -> tuple[TeamSpec, BehaviourPolicy]:
+    """The environment's spec and the policy, built once here so that bad options fail early."""
     env = make_env(cfg.env)
     spec = env.spec
+    env.close()
     if spec.options.get("obs_norm"):
         raise UserError("--obs-norm: datasets store raw observations (normalise at training time); "
                         "collect with --no-obs-norm")
-    policy = make_policy(cfg.policy, spec, cfg.noise, cfg.deterministic)   # fail early on a bad policy
-    env.close()
-    started = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
-    if cfg.resume:
-        done, attempt = _existing(cfg, spec)
-        from ma2cl.core.runs import read_json
+    return spec, make_policy(cfg.policy, spec, cfg.noise, cfg.deterministic)
 
-        manifest = read_json(out / MANIFEST)
-        meta = manifest["meta"]
-        meta.setdefault("attempts", []).append({"attempt": attempt, "started": started, "workers": cfg.workers,
-                                                "episodes": cfg.episodes})
-        meta["collector"] = to_dict(cfg)
-        write_manifest(out, spec, meta, created=manifest.get("created"))
-    else:
-        done, attempt = set(), 0
-        write_manifest(out, spec, {"policy": policy.describe(), "collector": to_dict(cfg),
-                                   "attempts": [{"attempt": 0, "started": started, "workers": cfg.workers,
-                                                 "episodes": cfg.episodes}]})
-    todo = [e for e in range(cfg.episodes) if e not in done]
-    if not todo:
-        print(f"collect: {out} already holds all {cfg.episodes} episodes")
-        return {"episodes": 0, "steps": 0, "seconds": 0.0, "steps_per_s": 0.0, "workers": []}
-    n_workers = min(cfg.workers, len(todo))
+
+class _Tally:
+    """Progress of a collection: counts, the bar and each finished shard's numbers."""
+
+    def __init__(self, bar):
+        self.bar, self.t0 = bar, time.perf_counter()
+        self.steps, self.episodes, self.workers = 0, 0, []
+
+    def episode(self, length: int, episode_return: float) -> None:
+        self.episodes += 1
+        self.steps += length
+        self.bar.update(1)
+        self.bar.set_postfix_str(f"{self.steps / max(time.perf_counter() - self.t0, 1e-9):.0f} steps/s, "
+                                 f"return {episode_return:.3g}")
+
+    def shard_done(self, shard: str, steps: int, seconds: float) -> None:
+        self.workers.append({"shard": shard, "steps": steps, "seconds": seconds})
+
+
+def _collect_here(cfg: CollectConfig, shard: Path, todo: list[int], tally: _Tally) -> None:
+    """--workers 0: every episode in this process, into one shard."""
+    steps, seconds = _write_shard(cfg, shard, todo, lambda e, ep: tally.episode(ep.length, ep.episode_return))
+    tally.shard_done(shard.name, steps, seconds)
+
+
+def _collect_in_workers(cfg: CollectConfig, shards: list[Path], todo: list[int], tally: _Tally,
+                        lock: DatasetLock) -> None:
+    """One worker process per shard; worker w collects ``todo[w::W]``. The workers share ``lock`` and end
+    when this process ends: they hold the read end of a pipe whose write end only this process has."""
     ctx = mp.get_context("forkserver")
     events = ctx.Queue()
+    lifeline, keep_alive = ctx.Pipe(duplex=False)
     procs = []
-    for w in range(n_workers):
-        p = ctx.Process(target=_worker, args=(cfg, out / shard_name(attempt, w), todo[w::n_workers], events),
-                        daemon=True)
+    for w, shard in enumerate(shards):
+        p = ctx.Process(target=_worker, args=(cfg, shard, todo[w::len(shards)], events, lifeline, lock), daemon=True)
         p.start()
         procs.append(p)
-    t0 = time.perf_counter()
-    steps, episodes, finished, workers = 0, 0, 0, []
-    bar = progress(total=cfg.episodes, desc="collect", unit="ep", initial=len(done), enabled=cfg.progress)
+    lifeline.close()
+    tally.t0 = time.perf_counter()   # throughput from here, as the workers start up
+    finished = 0
     try:
-        while finished < n_workers:
+        while finished < len(procs):
             try:
                 msg = events.get(timeout=1.0)
             except queue.Empty:
-                dead = [p for p in procs if not p.is_alive() and p.exitcode not in (0, None)]
+                dead = [w for w, p in enumerate(procs) if not p.is_alive() and p.exitcode not in (0, None)]
                 if dead:
-                    raise RuntimeError(f"collect: a worker died (exit code {dead[0].exitcode})")
+                    raise _WorkerDied(shards[dead[0]].name, procs[dead[0]].exitcode) from None
                 continue
             if msg[0] == "episode":
-                episodes += 1
-                steps += msg[2]
-                bar.update(1)
-                bar.set_postfix_str(f"{steps / max(time.perf_counter() - t0, 1e-9):.0f} steps/s, "
-                                    f"return {msg[3]:.3g}")
+                tally.episode(msg[2], msg[3])
             elif msg[0] == "done":
                 finished += 1
-                workers.append({"shard": msg[1], "steps": msg[2], "seconds": msg[3], "stepping_seconds": msg[4]})
+                tally.shard_done(*msg[1:])
             elif msg[0] == "error":
                 raise msg[2]
     finally:
-        bar.close()
         for p in procs:
-            if p.is_alive() and finished < n_workers:
+            if p.is_alive() and finished < len(procs):
                 p.terminate()
+        for p in procs:
             p.join(timeout=10)
-    seconds = time.perf_counter() - t0
-    return {"episodes": episodes, "steps": steps, "seconds": seconds, "steps_per_s": steps / max(seconds, 1e-9),
-            "workers": workers}
-
-
-# ----------------------------------------------------------------------------- benchmark
-
-@dataclass
-class CollectBenchConfig:
-    """Collection steps/s (with writing) next to the environment's own stepping speed; 1 vs 2 workers.
-
-    The stepping speed is measured inside the same one-worker collection: the time the worker spends
-    rolling out episodes (environment, policy, episode arrays), without writing them. Both rates
-    come from the same episodes in the same process, so machine drift between two separate runs
-    (tens of percent within a minute on a shared machine) does not enter the ratio."""
-
-    env: Annotated[EnvConfig, tyro.conf.OmitArgPrefixes] = field(default_factory=EnvConfig)
-    """Environment and its options."""
-    policy: str = "random"
-    """Behaviour policy (as for collect)."""
-    episodes: int = 8
-    """Episodes per measurement (the 2-worker run collects twice as many)."""
-    seed: int = 0
-    """Base seed."""
-    out: Path | None = None
-    """Write the JSON result here too (default: only print it)."""
-
-
-def bench_collect(cfg: CollectBenchConfig) -> dict:
-    """JSON: stepping-only steps/s, collection steps/s with 1 and 2 workers, and the ratios."""
-    import json
-
-    result = {"env": cfg.env.env, "policy": cfg.policy, "cpu_count": os.cpu_count()}
-    with tempfile.TemporaryDirectory() as tmp:
-        for workers in (1, 2):
-            run = collect(CollectConfig(env=cfg.env, policy=cfg.policy, episodes=cfg.episodes * workers,
-                                        workers=workers, seed=cfg.seed, out=Path(tmp) / f"w{workers}",
-                                        progress=False))
-            # throughput inside the workers (their start-up, i.e. imports and env creation, excluded)
-            span = max(w["seconds"] for w in run["workers"])
-            result[f"collect_{workers}w_steps_per_s"] = run["steps"] / span
-            result[f"collect_{workers}w_wall_steps_per_s"] = run["steps_per_s"]
-            if workers == 1:  # the same worker's time in the rollouts alone (env, policy, episode arrays)
-                result["step_only_steps_per_s"] = run["steps"] / run["workers"][0]["stepping_seconds"]
-    result["ratio_collect_to_step_only"] = result["collect_1w_steps_per_s"] / result["step_only_steps_per_s"]
-    result["ratio_2w_to_1w"] = result["collect_2w_steps_per_s"] / result["collect_1w_steps_per_s"]
-    text = json.dumps(result, indent=2)
-    print(text)
-    if cfg.out is not None:
-        Path(cfg.out).write_text(text + "\n")
-    return result
+            if p.is_alive():   # it would keep the lock on --out
+                p.kill()
+                p.join()
+        keep_alive.close()

@@ -1,23 +1,51 @@
-"""Behaviour policies for collection: random, zero, scripted (drones), or a trained fine-tune run.
+"""Behaviour policies for collection: random, zero, scripted (drones), or a trained run.
 
-Every policy is driven the same way, once per episode and once per step::
+Every policy is a ``BehaviourPolicy``, driven once per episode and once per step::
 
-    policy.begin(seed, first_step)     # seed: the episode's seed (so an episode does not depend
+    policy.reset(first_step, seed)     # seed: the episode's seed (so an episode does not depend
     actions = policy.act(step)         #   on which worker collects it); actions [N, A] or [N]
 
 ``describe()`` is what a dataset records as its behaviour policy.
+
+``--policy NAME`` is looked up in ``POLICIES`` (``register_policy`` adds to it); ``--policy DIR``
+is a trained run, loaded by the loader registered under the entry-point group
+``ma2cl.behaviour_policies`` with the name ``run`` (fine-tuning's, declared in pyproject.toml), so
+collection imports no training code.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from importlib.metadata import entry_points
 from pathlib import Path
+from typing import Protocol, runtime_checkable
 
 import numpy as np
 
-from ma2cl.collect.env import TeamSpec, TeamStep
+from ma2cl.core.env import TeamSpec, TeamStep
 from ma2cl.core.errors import UserError
 
-BUILTIN = ("random", "zero", "scripted")
+LOADER_GROUP = "ma2cl.behaviour_policies"
+"""Entry-point group of run loaders: name ``run`` -> ``loader(run_dir, spec, deterministic)``."""
+
+
+@runtime_checkable
+class BehaviourPolicy(Protocol):
+    """What the collector drives: ``reset`` at the start of each episode, ``act`` every step."""
+
+    def reset(self, step: TeamStep, seed: int | None = None) -> None:
+        """Start of an episode: ``step`` is its first step, ``seed`` the episode's seed (reseeds the
+        policy's randomness; None continues it)."""
+
+    def act(self, step: TeamStep) -> np.ndarray:
+        """Actions for ``step``: [N, A] float32 in [-1, 1] (or [N] int64 discrete)."""
+
+    def describe(self) -> dict:
+        """JSON-able description, stored in the dataset manifest (``name`` first)."""
+
+
+PolicyBuilder = Callable[[TeamSpec, float, bool], BehaviourPolicy]
+"""builder(spec, noise, deterministic) -> a policy for environments of ``spec``."""
 
 
 class RandomPolicy:
@@ -27,8 +55,9 @@ class RandomPolicy:
         self.spec = spec
         self.rng = np.random.default_rng(0)
 
-    def begin(self, seed: int, step: TeamStep) -> None:
-        self.rng = np.random.default_rng([int(seed), 0x5EED])
+    def reset(self, step: TeamStep, seed: int | None = None) -> None:
+        if seed is not None:
+            self.rng = np.random.default_rng([int(seed), 0x5EED])
 
     def act(self, step: TeamStep) -> np.ndarray:
         n = self.spec.n_agents
@@ -46,7 +75,7 @@ class ZeroPolicy:
     def __init__(self, spec: TeamSpec):
         self.spec = spec
 
-    def begin(self, seed: int, step: TeamStep) -> None:
+    def reset(self, step: TeamStep, seed: int | None = None) -> None:
         pass
 
     def act(self, step: TeamStep) -> np.ndarray:
@@ -59,67 +88,46 @@ class ZeroPolicy:
         return {"name": "zero"}
 
 
-class ScriptedBehaviour:
+def _scripted(spec: TeamSpec, noise: float, deterministic: bool) -> BehaviourPolicy:
     """The drones' scripted formation flight (``ma2cl.collect.drones.policy.ScriptedPolicy``)."""
+    if not spec.env_id.startswith("drones/"):
+        raise UserError(f"--policy scripted: no scripted policy for '{spec.env_id}' (it exists for drones/...; "
+                        f"use --policy random, zero or a trained run directory)")
+    from ma2cl.collect.drones.policy import ScriptedPolicy
 
-    def __init__(self, spec: TeamSpec, noise: float):
-        if not spec.env_id.startswith("drones/"):
-            raise UserError(f"--policy scripted: no scripted policy for '{spec.env_id}' (it exists for drones/...; "
-                            f"use --policy random, zero or a trained run directory)")
-        try:
-            from ma2cl.collect.drones.policy import ScriptedPolicy
-        except ModuleNotFoundError as e:
-            raise UserError(f"--policy scripted: the drones scripted policy is not available ({e})") from None
-        self._cls, self.spec, self.noise = ScriptedPolicy, spec, float(noise)
-        self._policy = ScriptedPolicy(spec, self.noise, 0)   # validates spec and noise now
-
-    def begin(self, seed: int, step: TeamStep) -> None:
-        self._policy = self._cls(self.spec, self.noise, int(seed))
-        self._policy.reset(step)
-
-    def act(self, step: TeamStep) -> np.ndarray:
-        return self._policy.act(step)
-
-    def describe(self) -> dict:
-        return {"name": "scripted", "noise": self.noise}
+    return ScriptedPolicy(spec, noise, 0)
 
 
-class RunPolicy:
-    """A trained fine-tuning run (its last checkpoint); torch's generator is seeded per episode."""
-
-    def __init__(self, run_dir: Path, spec: TeamSpec, deterministic: bool):
-        try:
-            from ma2cl.finetune.policy import load_policy
-        except ModuleNotFoundError as e:
-            raise UserError(f"--policy {run_dir}: trained policies are not available in this version ({e})") from None
-        import torch
-
-        torch.set_num_threads(1)
-        self._torch = torch
-        self.run_dir, self.deterministic = Path(run_dir), deterministic
-        self._policy = load_policy(self.run_dir, spec, deterministic=deterministic)
-
-    def begin(self, seed: int, step: TeamStep) -> None:
-        self._torch.manual_seed(int(seed))
-        self._policy.reset(step)
-
-    def act(self, step: TeamStep) -> np.ndarray:
-        return self._policy.act(step)
-
-    def describe(self) -> dict:
-        return {"name": "run", "run_dir": str(self.run_dir.resolve()), "deterministic": self.deterministic}
+POLICIES: dict[str, PolicyBuilder] = {
+    "random": lambda spec, noise, deterministic: RandomPolicy(spec),
+    "zero": lambda spec, noise, deterministic: ZeroPolicy(spec),
+    "scripted": _scripted,
+}
+"""``--policy`` name -> builder."""
 
 
-def make_policy(name: str, spec: TeamSpec, noise: float = 0.3, deterministic: bool = False):
-    """``name``: random, zero, scripted, or the directory of a trained ``ma2cl finetune`` run."""
-    if name == "random":
-        return RandomPolicy(spec)
-    if name == "zero":
-        return ZeroPolicy(spec)
-    if name == "scripted":
-        return ScriptedBehaviour(spec, noise)
+def register_policy(name: str, builder: PolicyBuilder) -> None:
+    """Make ``--policy name`` build ``builder(spec, noise, deterministic)``."""
+    if not name or Path(name).name != name:
+        raise ValueError(f"policy name {name!r}: expected a plain name (a path means a trained run)")
+    POLICIES[name] = builder
+
+
+def run_loader() -> Callable[[Path, TeamSpec, bool], BehaviourPolicy]:
+    """The loader of trained runs (entry point ``run`` of group ``ma2cl.behaviour_policies``)."""
+    found = entry_points(group=LOADER_GROUP, name="run")
+    if not found:
+        raise UserError(f"--policy RUN_DIR: no loader of trained runs is installed (entry point 'run' of group "
+                        f"'{LOADER_GROUP}'; reinstall ma2cl with 'make setup')")
+    return next(iter(found)).load()
+
+
+def make_policy(name: str, spec: TeamSpec, noise: float = 0.3, deterministic: bool = False) -> BehaviourPolicy:
+    """``name``: a name in ``POLICIES`` (random, zero, scripted) or the directory of a trained run."""
+    if name in POLICIES:
+        return POLICIES[name](spec, noise, deterministic)
     path = Path(name)
     if not path.is_dir():
-        raise UserError(f"--policy {name}: expected random, zero, scripted or the directory of a trained run "
+        raise UserError(f"--policy {name}: expected {', '.join(POLICIES)} or the directory of a trained run "
                         f"(written by 'ma2cl finetune')")
-    return RunPolicy(path, spec, deterministic)
+    return run_loader()(path, spec, deterministic)

@@ -14,13 +14,14 @@ from __future__ import annotations
 import multiprocessing as mp
 import os
 import signal
+from collections.abc import Callable
 from dataclasses import dataclass, fields
-from typing import Callable
 
 import numpy as np
 
-from ma2cl.collect.env import TeamSpec, TeamStep
-from ma2cl.collect.registry import EnvConfig, make_env
+from ma2cl.collect.registry import EnvOptions, make_env
+from ma2cl.core.env import TeamSpec, TeamStep
+from ma2cl.core.seeds import EpisodeSeeds
 
 
 @dataclass
@@ -46,21 +47,6 @@ class TeamBatch:
         return self.terminated | self.truncated
 
 
-class _DefaultSeeds:
-    """Picklable (worker processes receive it): seed of env k's j-th episode from ``base_seed``."""
-
-    def __init__(self, base_seed: int):
-        self.base_seed = base_seed
-
-    def __call__(self, k: int, j: int) -> int:
-        return int(np.random.SeedSequence([self.base_seed, k, j]).generate_state(1)[0] & 0x7FFFFFFF)
-
-
-def default_seed_fn(base_seed: int) -> Callable[[int, int], int]:
-    """Seed of environment k's j-th episode: distinct for every (k, j), derived from ``base_seed``."""
-    return _DefaultSeeds(base_seed)
-
-
 def _alive(pid: int) -> bool:
     try:
         os.kill(pid, 0)
@@ -74,7 +60,7 @@ def _alive(pid: int) -> bool:
 class _AutoReset:
     """One env plus its episode bookkeeping; used in workers and in-process alike."""
 
-    def __init__(self, cfg: EnvConfig, k: int, seed_fn: Callable[[int, int], int]):
+    def __init__(self, cfg: EnvOptions, k: int, seed_fn: Callable[[int, int], int]):
         self.env = make_env(cfg)
         self.k, self.seed_fn, self.episode = k, seed_fn, 0
         self.ret, self.length = 0.0, 0
@@ -103,7 +89,7 @@ def _pack(step: TeamStep, final_obs, final_gs, ret, length) -> tuple:
             final_obs, final_gs, ret, length)
 
 
-def _worker(conn, cfg: EnvConfig, ks: list[int], seed_fn, parent_pid: int) -> None:
+def _worker(conn, cfg: EnvOptions, ks: list[int], seed_fn, parent_pid: int) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent handles Ctrl-C and closes us
     envs: list[_AutoReset] = []
     try:
@@ -129,25 +115,26 @@ def _worker(conn, cfg: EnvConfig, ks: list[int], seed_fn, parent_pid: int) -> No
         except Exception:
             pass
     finally:
-        for e in envs:
-            e.env.close()
+        for auto in envs:
+            auto.env.close()
 
 
 def default_workers(n_envs: int) -> int:
     """One worker process per CPU core this process may use, at most one per environment."""
-    return max(1, min(n_envs, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1))
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+    return max(1, min(n_envs, cores))
 
 
 class VecTeamEnv:
     """K copies of one environment in ``workers`` processes (0 = stepped in this process; unset = one
     per CPU core, at most K). Worker p holds environments ``slices[p]``."""
 
-    def __init__(self, cfg: EnvConfig, n_envs: int, seed: int = 0, workers: int | None = None,
+    def __init__(self, cfg: EnvOptions, n_envs: int, seed: int = 0, workers: int | None = None,
                  seed_fn: Callable[[int, int], int] | None = None):
         if n_envs < 1:
             raise ValueError(f"n_envs {n_envs}: expected at least 1")
         self.n_envs = n_envs
-        self.seed_fn = seed_fn or default_seed_fn(seed)
+        self.seed_fn = seed_fn or EpisodeSeeds(seed)
         self._procs, self._conns, self._local = [], [], []
         n_workers = default_workers(n_envs) if workers is None else min(int(workers), n_envs)
         if n_workers < 0:
@@ -181,7 +168,7 @@ class VecTeamEnv:
         if self._local:
             if cmd == "reset":
                 return _stack([e.reset() for e in self._local])
-            return _stack([e.step(a) for e, a in zip(self._local, actions)])
+            return _stack([e.step(a) for e, a in zip(self._local, actions)])  # type: ignore[arg-type]
         for c, ks in zip(self._conns, self.slices):
             c.send((cmd, None if actions is None else actions[ks[0]:ks[-1] + 1]))
         return _concat([self._recv(c) for c in self._conns])

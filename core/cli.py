@@ -9,7 +9,7 @@ from __future__ import annotations
 import importlib
 import sys
 
-from ma2cl.core.errors import NotAvailableError, UserError
+from ma2cl.core.errors import UserError
 
 # name -> (module, config class, function, one-line help)
 JOBS: dict[str, tuple[str, str, str, str]] = {
@@ -31,15 +31,15 @@ JOBS: dict[str, tuple[str, str, str, str]] = {
 }
 
 BENCHES: dict[str, tuple[str, str, str, str]] = {
-    "env": ("ma2cl.collect.bench", "EnvBenchConfig", "bench_env",
+    "env": ("ma2cl.bench.env", "EnvBenchConfig", "bench_env",
             "Environment steps/s next to a bare simulator loop."),
-    "collect": ("ma2cl.collect.collector", "CollectBenchConfig", "bench_collect",
+    "collect": ("ma2cl.bench.collect", "CollectBenchConfig", "bench_collect",
                 "Collection (with writing) steps/s next to stepping alone; 1 vs 2 workers."),
-    "sample": ("ma2cl.datasets.bench", "SampleBenchConfig", "bench_sample",
+    "sample": ("ma2cl.bench.sample", "SampleBenchConfig", "bench_sample",
                "Window sampling rate next to NumPy fancy indexing over the same arrays."),
-    "pretrain": ("ma2cl.pretrain.bench", "PretrainBenchConfig", "bench_pretrain",
+    "pretrain": ("ma2cl.bench.pretrain", "PretrainBenchConfig", "bench_pretrain",
                  "Pretraining update throughput; objective overhead over the encoder alone."),
-    "finetune": ("ma2cl.finetune.bench", "FinetuneBenchConfig", "bench_finetune",
+    "finetune": ("ma2cl.bench.finetune", "FinetuneBenchConfig", "bench_finetune",
                  "Fine-tuning steps/s next to the raw environment with the same workers."),
 }
 
@@ -55,12 +55,7 @@ def _run(table: dict, name: str, args: list[str], prog: str):
     from ma2cl.core.config import parse
 
     module_name, cls_name, fn_name, help_line = table[name]
-    try:
-        module = importlib.import_module(module_name)
-    except ModuleNotFoundError as e:
-        if e.name and (e.name == module_name or module_name.startswith(e.name + ".")):
-            raise NotAvailableError(f"'{prog}' is not available in this version of ma2cl yet") from None
-        raise
+    module = importlib.import_module(module_name)
     cfg = parse(getattr(module, cls_name), args, prog=prog, description=help_line)
     return getattr(module, fn_name)(cfg)
 

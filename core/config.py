@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import Any, TypeVar
 
 from ma2cl.core.errors import UserError
+from ma2cl.core.jsonio import write_json
 
 T = TypeVar("T")
 
@@ -37,24 +38,29 @@ def to_dict(cfg: Any) -> Any:
 
 
 def save_json(cfg: Any, path: Path) -> None:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(json.dumps(to_dict(cfg), indent=2, sort_keys=False) + "\n")
-    tmp.replace(path)
+    """Write a config dataclass to ``path`` as JSON (atomically)."""
+    write_json(path, to_dict(cfg))
 
 
 def from_dict(cls: type[T], data: dict, source: str = "config") -> T:
-    """Build ``cls`` from a JSON dict, checking field names and nested dataclasses."""
+    """Build ``cls`` from a JSON dict, checking field names and nested dataclasses.
+
+    A config whose field types depend on one of its values (the pretraining objective's options)
+    has a classmethod ``resolve_config(data, source) -> (cls, data)``: the class to build and the
+    data in the current layout (configs saved by older versions)."""
     if not isinstance(data, dict):
         raise UserError(f"{source}: expected a JSON object for {cls.__name__}, got {type(data).__name__}")
+    resolve = getattr(cls, "resolve_config", None)
+    if resolve is not None:
+        cls, data = resolve(data, source)
     hints = typing.get_type_hints(cls)
-    names = {f.name for f in dataclasses.fields(cls)}
+    fields = dataclasses.fields(typing.cast(Any, cls))
+    names = {f.name for f in fields}
     unknown = sorted(set(data) - names)
     if unknown:
         raise UserError(f"{source}: unknown field(s) {unknown} for {cls.__name__}; expected some of {sorted(names)}")
     kwargs = {}
-    for f in dataclasses.fields(cls):
+    for f in fields:
         if f.name not in data:
             continue
         kwargs[f.name] = _convert(hints[f.name], data[f.name], f"{source}: field '{f.name}'")
@@ -66,16 +72,29 @@ def _convert(tp: Any, value: Any, where: str) -> Any:
     if origin is typing.Annotated:
         return _convert(typing.get_args(tp)[0], value, where)
     if dataclasses.is_dataclass(tp):
-        return from_dict(tp, value, where)
+        return from_dict(typing.cast(Any, tp), value, where)
     if origin in (typing.Union, types.UnionType):
         if value is None:
             return None
         args = [a for a in typing.get_args(tp) if a is not type(None)]
         return _convert(args[0], value, where) if len(args) == 1 else value
     if tp is Path:
-        return Path(value)
+        return Path(_checked(value, str, where))
     if origin is tuple:
-        return tuple(value)
+        return tuple(_checked(value, (list, tuple), where))
+    return _checked(value, tp, where) if tp in _TYPE_NAMES else value
+
+
+_TYPE_NAMES: dict[Any, str] = {bool: "true or false", int: "an integer", float: "a number", str: "a string",
+                               (list, tuple): "a list"}
+
+
+def _checked(value: Any, tp: Any, where: str) -> Any:
+    """``value`` if it has JSON type ``tp`` (a bool is not a number; an integer is a float), else a UserError."""
+    ok = isinstance(value, (int, float) if tp is float else tp) and not (tp in (int, float) and isinstance(value, bool))
+    if not ok:
+        shown = repr(value) if len(repr(value)) <= 40 else repr(value)[:37] + "..."
+        raise UserError(f"{where}: expected {_TYPE_NAMES[tp]}, got {shown} ({type(value).__name__})")
     return value
 
 
@@ -85,13 +104,20 @@ def load_json(cls: type[T], path: Path) -> T:
         raise UserError(f"{CONFIG_FLAG} {path}: file not found (expected a config.json written by a ma2cl job)")
     try:
         data = json.loads(path.read_text())
-    except json.JSONDecodeError as e:
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
         raise UserError(f"{CONFIG_FLAG} {path}: not valid JSON ({e})") from None
     return from_dict(cls, data, str(path))
 
 
 def parse(cls: type[T], args: list[str], prog: str, description: str | None = None) -> T:
-    """Parse ``args`` into ``cls``; ``--config PATH`` anywhere loads defaults from a saved JSON."""
+    """Parse ``args`` into ``cls``; ``--config PATH`` anywhere loads defaults from a saved JSON.
+
+    A field whose dataclass type has a ``for_command_line(args, current, job_flags)`` class method
+    (the environment options, ``ma2cl.collect.options.EnvOptions``) is polymorphic: that method
+    picks the instance (and so the class, e.g. the options of the family of the environment id in
+    ``args``) that tyro parses the field into, so ``--help`` shows that class's options. A config
+    class with a class method ``resolve_cli(args, default) -> (cls, default)`` picks the whole class
+    to parse into (``ma2cl pretrain``: ``--objective`` types ``loss`` as that objective's options)."""
     import tyro
 
     args = list(args)
@@ -102,6 +128,74 @@ def parse(cls: type[T], args: list[str], prog: str, description: str | None = No
             raise UserError(f"{CONFIG_FLAG} needs a path to a config.json")
         default = load_json(cls, Path(args[i + 1]))
         del args[i : i + 2]
+    resolve = getattr(cls, "resolve_cli", None)
+    if resolve is not None:  # the class depends on a flag (ma2cl pretrain: --objective picks the --loss.* options)
+        cls, default = resolve(args, default)
     doc = (description or (cls.__doc__ or "")).strip()
     doc += f"\n\nLoad every value from a saved run with {CONFIG_FLAG} RUN/config.json; flags override it."
-    return tyro.cli(cls, args=args, prog=prog, description=doc, default=default)
+    name = _polymorphic_field(cls)
+    if name is not None:
+        current = getattr(default, name) if default is not None else _field_default(cls, name)
+        chosen = type(current).for_command_line(args, current, command_line_flags(cls))
+        if default is None:  # required fields stay required
+            default = cls(**{f.name: tyro.MISSING for f in dataclasses.fields(typing.cast(Any, cls))
+                             if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING})
+        default = dataclasses.replace(typing.cast(Any, default), **{name: chosen})
+        doc += f"\nThe environment options shown are those of ENV's family ('{prog} ENV --help' for another's)."
+    cfg = typing.cast(T, tyro.cli(cls, args=args, prog=prog, description=doc, default=default))
+    check_finite(cfg)
+    return cfg
+
+
+def check_finite(cfg: Any, prefix: str = "--") -> None:
+    """UserError naming the flag of the first float field of ``cfg`` (nested too) holding NaN or inf
+    (``--lr nan``), unless its default is itself not finite."""
+    import math
+
+    import tyro
+
+    hints = typing.get_type_hints(type(cfg), include_extras=True)
+    for f in dataclasses.fields(cfg):
+        value, tp = getattr(cfg, f.name), hints[f.name]
+        marks = tp.__metadata__ if typing.get_origin(tp) is typing.Annotated else ()
+        flag = prefix + f.name.replace("_", "-")
+        if dataclasses.is_dataclass(value):
+            check_finite(value, prefix if tyro.conf.OmitArgPrefixes in marks else flag + ".")
+        elif isinstance(value, float) and not math.isfinite(value) and not (
+                isinstance(f.default, float) and not math.isfinite(f.default)):
+            raise UserError(f"{flag} {value}: expected a finite number")
+
+
+def _polymorphic_field(cls: type) -> str | None:
+    """The name of the field of ``cls`` whose type chooses its class from the command line, if any."""
+    hints = typing.get_type_hints(cls)
+    for f in dataclasses.fields(cls):
+        if dataclasses.is_dataclass(hints[f.name]) and hasattr(hints[f.name], "for_command_line"):
+            return f.name
+    return None
+
+
+def _field_default(cls: type, name: str) -> Any:
+    f = next(f for f in dataclasses.fields(cls) if f.name == name)
+    return f.default_factory() if f.default_factory is not dataclasses.MISSING else f.default
+
+
+def command_line_flags(cls: type) -> dict[str, tuple[str, bool]]:
+    """The command-line flags of a dataclass's own plain fields, without prefix (positional fields
+    have none): ``--flag`` name -> (field name, whether the flag takes a value)."""
+    import tyro
+
+    hints = typing.get_type_hints(cls, include_extras=True)
+    out: dict[str, tuple[str, bool]] = {}
+    for f in dataclasses.fields(cls):
+        tp, marks = hints[f.name], typing.cast(tuple[Any, ...], ())
+        if typing.get_origin(tp) is typing.Annotated:
+            tp, marks = typing.get_args(tp)[0], tp.__metadata__
+        name = f.name.replace("_", "-")
+        if any(m is tyro.conf.Positional for m in marks):
+            continue
+        if tp is bool:
+            out[name] = out["no-" + name] = (f.name, False)
+        elif not dataclasses.is_dataclass(tp):
+            out[name] = (f.name, True)
+    return out

@@ -16,7 +16,7 @@ from pathlib import Path
 
 from ma2cl.core.config import parse, to_dict
 from ma2cl.core.errors import UserError
-from ma2cl.core.runs import write_json
+from ma2cl.core.jsonio import write_json
 
 MARKER = ".ma2cl-demo"
 
@@ -69,7 +69,9 @@ def demo(cfg: DemoConfig) -> dict:
     (out / MARKER).write_text("written by ma2cl demo\n")
     data, pre, probe_dir, ft = out / "data", out / "pretrain", out / "probe", out / "finetune"
     seed = ["--seed", str(cfg.seed)]
-    env = [cfg.env, "--obs", "kin", "--act", "pid", "--agents", "4", "--episode-steps", str(cfg.episode_steps)]
+    env = [cfg.env, "--episode-steps", str(cfg.episode_steps)]
+    if cfg.env.startswith("drones/"):  # the drones options of the default (other families have their own)
+        env[1:1] = ["--obs", "kin", "--act", "pid", "--agents", "4"]
     log: list = []
     t0 = time.perf_counter()
 

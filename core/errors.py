@@ -6,7 +6,3 @@ class UserError(Exception):
 
     The message must name what is wrong (file, field or flag) and what was expected.
     """
-
-
-class NotAvailableError(UserError):
-    """A capability that this version of the toolkit does not provide."""

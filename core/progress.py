@@ -49,8 +49,9 @@ class _LogLines:
         self.close()
 
 
-def progress(total: int | None, desc: str, unit: str = "it", initial: int = 0, every_s: float = 10.0,
-             enabled: bool = True):
+def progress(
+    total: int | None, desc: str, unit: str = "it", initial: int = 0, every_s: float = 10.0, enabled: bool = True
+):
     """A progress bar with rate and ETA; degrades to a log line every ``every_s`` s off a terminal."""
     if not enabled:
         return _LogLines(total, desc, unit, every_s=float("inf"), initial=initial)

@@ -17,6 +17,7 @@ Nothing is ever unpickled: tensors are safetensors, everything else JSON.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import os
@@ -29,46 +30,19 @@ import numpy as np
 import torch
 from safetensors.torch import load_file, save_file
 
-from ma2cl.core.config import save_json, to_dict
+from ma2cl.core.config import from_dict, save_json, to_dict
 from ma2cl.core.errors import UserError
+from ma2cl.core.jsonio import read_json, write_json
 from ma2cl.core.seeding import rng_state, set_rng_state
 
 CHECKPOINTS = "checkpoints"
+DATASET_MANIFEST = "manifest.json"
+"""What marks a dataset directory (``ma2cl.datasets.format.MANIFEST``): a run never writes into one."""
 LAST = "last"
 
 
-def _json_default(v: Any) -> Any:
-    if isinstance(v, (np.integer,)):
-        return int(v)
-    if isinstance(v, (np.floating,)):
-        return float(v)
-    if isinstance(v, np.ndarray):
-        return v.tolist()
-    if torch.is_tensor(v):
-        return v.tolist()
-    if isinstance(v, Path):
-        return str(v)
-    raise TypeError(f"not JSON serialisable: {type(v).__name__}")
-
-
-def write_json(path: Path, data: Any) -> None:
-    path = Path(path)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(data, indent=2, default=_json_default) + "\n")
-    tmp.replace(path)
-
-
-def read_json(path: Path) -> Any:
-    path = Path(path)
-    if not path.is_file():
-        raise UserError(f"{path}: file not found")
-    try:
-        return json.loads(path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise UserError(f"{path}: not valid JSON ({e})") from None
-
-
 # ----------------------------------------------------------------------------- optimiser state
+
 
 def optimizer_state_to_files(state: dict) -> tuple[dict[str, torch.Tensor], dict]:
     """Split ``optimizer.state_dict()`` into tensors (safetensors) and JSON metadata."""
@@ -89,13 +63,12 @@ def optimizer_state_to_files(state: dict) -> tuple[dict[str, torch.Tensor], dict
 def optimizer_state_from_files(tensors: dict[str, torch.Tensor], meta: dict) -> dict:
     state = {}
     for pid, entries in meta["state"].items():
-        state[int(pid)] = {
-            name: tensors[e["tensor"]] if "tensor" in e else e["value"] for name, e in entries.items()
-        }
+        state[int(pid)] = {name: tensors[e["tensor"]] if "tensor" in e else e["value"] for name, e in entries.items()}
     return {"state": state, "param_groups": meta["param_groups"]}
 
 
 # ----------------------------------------------------------------------------- checkpoints
+
 
 @dataclass
 class Checkpoint:
@@ -109,8 +82,9 @@ class Checkpoint:
     module_meta: dict[str, dict] | None = None
 
 
-def save_checkpoint(run: Path, ckpt: Checkpoint, np_rng: np.random.Generator | None = None,
-                    keep: int | None = None) -> Path:
+def save_checkpoint(
+    run: Path, ckpt: Checkpoint, np_rng: np.random.Generator | None = None, keep: int | None = None
+) -> Path:
     """Write ``RUN/checkpoints/<step>`` atomically and point ``last`` at it."""
     root = Path(run) / CHECKPOINTS
     root.mkdir(parents=True, exist_ok=True)
@@ -169,16 +143,31 @@ def resolve_checkpoint(path: Path) -> Path:
     raise UserError(f"{path}: no checkpoint found (expected a run directory with {CHECKPOINTS}/{LAST})")
 
 
+def read_tensors(path: Path) -> dict[str, torch.Tensor]:
+    """The tensors of a safetensors file; a UserError names the file when it is missing or not valid."""
+    path = Path(path)
+    if not path.is_file():
+        raise UserError(f"{path}: file not found")
+    try:
+        return load_file(str(path))
+    except Exception as e:  # safetensors raises its own error type (and OSError) for garbled or truncated files
+        reason = str(e).splitlines()[0] if str(e) else type(e).__name__
+        raise UserError(
+            f"{path}: not a valid safetensors file ({reason}); the checkpoint is damaged or was not written by ma2cl"
+        ) from None
+
+
 def load_module(ckpt_dir: Path, name: str, module: torch.nn.Module, strict: bool = True) -> None:
     f = Path(ckpt_dir) / f"{name}.safetensors"
     if not f.is_file():
         raise UserError(f"{f}: weights file not found (checkpoint has no module '{name}')")
-    sd = load_file(str(f))
+    sd = read_tensors(f)
     try:
         module.load_state_dict(sd, strict=strict)
     except RuntimeError as e:
-        raise UserError(f"{f}: weights do not fit the model: {str(e).splitlines()[0]} "
-                        f"(expected the same architecture and sizes)") from None
+        raise UserError(
+            f"{f}: weights do not fit the model: {str(e).splitlines()[0]} (expected the same architecture and sizes)"
+        ) from None
 
 
 def load_checkpoint(ckpt_dir: Path, ckpt: Checkpoint, np_rng: np.random.Generator | None = None) -> dict:
@@ -188,37 +177,54 @@ def load_checkpoint(ckpt_dir: Path, ckpt: Checkpoint, np_rng: np.random.Generato
         load_module(ckpt_dir, name, module)
     ts = ckpt_dir / "training_state"
     for name, opt in ckpt.optimizers.items():
-        tensors = load_file(str(ts / f"optimizer_{name}.safetensors"))
+        tensors = read_tensors(ts / f"optimizer_{name}.safetensors")
         opt.load_state_dict(optimizer_state_from_files(tensors, read_json(ts / f"optimizer_{name}.json")))
     for name, sched in ckpt.schedulers.items():
         sched.load_state_dict(read_json(ts / f"scheduler_{name}.json"))
-    set_rng_state(read_json(ts / "rng.json"), load_file(str(ts / "rng.safetensors")), np_rng)
+    set_rng_state(read_json(ts / "rng.json"), read_tensors(ts / "rng.safetensors"), np_rng)
     return read_json(ts / "state.json")
 
 
 # ----------------------------------------------------------------------------- run directory
 
+
 class RunDir:
     """A job's output directory: config, metrics (JSONL + TensorBoard), checkpoints."""
 
-    def __init__(self, path: Path, config: Any, resume: bool = False, tensorboard: bool = True,
-                 ignore_on_resume: tuple[str, ...] = ("resume", "steps", "out")):
+    def __init__(
+        self,
+        path: Path,
+        config: Any,
+        resume: bool = False,
+        tensorboard: bool = True,
+        ignore_on_resume: tuple[str, ...] = ("resume", "steps", "out"),
+    ):
         self.path = Path(path)
         self.resume = resume
         cfg_file = self.path / "config.json"
+        if (self.path / DATASET_MANIFEST).exists():
+            raise UserError(
+                f"--out {self.path}: is a dataset directory (it has {DATASET_MANIFEST}); "
+                f"write the run into another directory"
+            )
         if resume:
             if not cfg_file.is_file():
                 raise UserError(f"--resume: {cfg_file} not found (nothing to resume; drop --resume to start)")
             saved = read_json(cfg_file)
+            if dataclasses.is_dataclass(config):  # may be saved in an older layout: compare in the current one
+                saved = to_dict(from_dict(type(config), saved, str(cfg_file)))
             now = to_dict(config)
             diff = [k for k in now if k not in ignore_on_resume and saved.get(k) != now[k]]
             if diff:
-                raise UserError(f"--resume: {cfg_file} differs from this command in {diff}; "
-                                f"resume with the same options (or --config {cfg_file})")
+                raise UserError(
+                    f"--resume: {cfg_file} differs from this command in {diff}; "
+                    f"resume with the same options (or --config {cfg_file})"
+                )
         elif self.path.exists() and any(self.path.iterdir()):
             if (self.path / CHECKPOINTS).exists() or cfg_file.exists():
-                raise UserError(f"--out {self.path}: already holds a run; pass --resume to continue it "
-                                f"or choose another directory")
+                raise UserError(
+                    f"--out {self.path}: already holds a run; pass --resume to continue it or choose another directory"
+                )
         self.path.mkdir(parents=True, exist_ok=True)
         save_json(config, cfg_file)
         self._metrics = open(self.path / "metrics.jsonl", "a")
@@ -228,26 +234,35 @@ class RunDir:
 
             self._tb = SummaryWriter(str(self.path / "tb"))
 
-    def log(self, step: int, **metrics: float) -> None:
-        row = {"step": int(step)}
+    def log(self, step: int, **metrics: float | str) -> None:
+        """One row of ``metrics.jsonl`` (and TensorBoard); a NaN or infinite value is written as ``null``,
+        since bare ``NaN`` is not JSON."""
+        row: dict[str, float | str | None] = {"step": int(step)}
         for k, v in metrics.items():
-            v = float(v) if not isinstance(v, str) else v
-            row[k] = v
-            if self._tb is not None and isinstance(v, float) and math.isfinite(v):
-                self._tb.add_scalar(k, v, step)
-        self._metrics.write(json.dumps(row) + "\n")
+            value = v if isinstance(v, str) else float(v)
+            finite = isinstance(value, str) or math.isfinite(value)
+            row[k] = value if finite else None
+            if self._tb is not None and isinstance(value, float) and finite:
+                self._tb.add_scalar(k, value, step)
+        self._metrics.write(json.dumps(row, allow_nan=False) + "\n")
         self._metrics.flush()
 
     def last_checkpoint(self) -> Path | None:
         return last_checkpoint(self.path)
 
     def truncate_metrics(self, step: int) -> None:
-        """On resume: drop metric rows logged after the checkpoint being resumed."""
+        """On resume: drop metric rows logged after the checkpoint being resumed, in ``metrics.jsonl`` and in
+        TensorBoard (a new event file whose ``purge_step`` makes TensorBoard discard the later events)."""
         self._metrics.close()
         f = self.path / "metrics.jsonl"
         rows = [ln for ln in f.read_text().splitlines() if ln.strip() and json.loads(ln)["step"] <= step]
         f.write_text("".join(r + "\n" for r in rows))
         self._metrics = open(f, "a")
+        if self._tb is not None:
+            from torch.utils.tensorboard import SummaryWriter
+
+            self._tb.close()
+            self._tb = SummaryWriter(str(self.path / "tb"), purge_step=step + 1)
 
     def close(self) -> None:
         self._metrics.close()

@@ -47,5 +47,5 @@ def set_rng_state(meta: dict, tensors: dict[str, torch.Tensor], np_rng: np.rando
 
 
 def _np_legacy_state() -> list:
-    kind, keys, pos, has_gauss, cached = np.random.get_state()
-    return [kind, keys.tolist(), int(pos), int(has_gauss), float(cached)]
+    kind, keys, pos, has_gauss, cached = np.random.get_state(legacy=True)
+    return [kind, np.asarray(keys).tolist(), int(pos), int(has_gauss), float(cached)]

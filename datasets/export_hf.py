@@ -18,17 +18,18 @@ the LeRobot export (:mod:`ma2cl.datasets.export_lerobot`).
 from __future__ import annotations
 
 import json
+import shutil
+from collections.abc import Iterable, Iterator
 from pathlib import Path
-from typing import Iterable, Iterator
 
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from ma2cl.collect.env import TeamSpec
+from ma2cl.core.env import TeamSpec
 from ma2cl.core.errors import UserError
+from ma2cl.core.jsonio import read_json, write_json
 from ma2cl.core.progress import progress
-from ma2cl.core.runs import read_json
 from ma2cl.datasets.format import Episode, split_of_seeds
 from ma2cl.datasets.reader import TrajectoryDataset, open_dataset
 from ma2cl.datasets.writer import ShardWriter, package_versions, shard_name, write_manifest
@@ -59,8 +60,10 @@ def hf_feature(shape: tuple[int, ...], dtype: np.dtype):
         return datasets.List(datasets.Value(name), length=int(shape[0]))
     arrays = {2: datasets.Array2D, 3: datasets.Array3D, 4: datasets.Array4D, 5: datasets.Array5D}
     if len(shape) not in arrays:
-        raise UserError(f"a field of per-step shape {shape} has {len(shape)} dimensions; Hugging Face datasets "
-                        f"arrays have at most 5")
+        raise UserError(
+            f"a field of per-step shape {shape} has {len(shape)} dimensions; Hugging Face datasets "
+            f"arrays have at most 5"
+        )
     return arrays[len(shape)](shape=tuple(int(s) for s in shape), dtype=name)
 
 
@@ -90,14 +93,19 @@ def from_arrow(col, shape: tuple[int, ...], dtype: np.dtype, where: str) -> np.n
     if arr.null_count:
         raise UserError(f"{where}: has {arr.null_count} missing value(s); expected a value in every row")
     for _ in shape:
-        if not pa.types.is_list(arr.type) and not pa.types.is_fixed_size_list(arr.type) \
-                and not pa.types.is_large_list(arr.type):
+        if (
+            not pa.types.is_list(arr.type)
+            and not pa.types.is_fixed_size_list(arr.type)
+            and not pa.types.is_large_list(arr.type)
+        ):
             raise UserError(f"{where}: Arrow type {col.type} has fewer dimensions than the expected {shape}")
         arr = arr.flatten()
     values = arr.to_numpy(zero_copy_only=False)
     if values.size != rows * int(np.prod(shape, dtype=np.int64)):
-        raise UserError(f"{where}: holds {values.size} values for {rows} rows of shape {shape}; expected "
-                        f"{rows * int(np.prod(shape, dtype=np.int64))}")
+        raise UserError(
+            f"{where}: holds {values.size} values for {rows} rows of shape {shape}; expected "
+            f"{rows * int(np.prod(shape, dtype=np.int64))}"
+        )
     return values.astype(dtype, copy=False).reshape(rows, *shape)
 
 
@@ -112,8 +120,9 @@ def hf_table(columns: dict[str, pa.Array], features) -> pa.Table:
     return pa.Table.from_arrays(arrays, schema=schema)
 
 
-def write_table(path: Path, columns: dict[str, np.ndarray], layout: dict[str, tuple[tuple, np.dtype]],
-                group_bytes: int = ROWS_BYTES) -> int:
+def write_table(
+    path: Path, columns: dict[str, np.ndarray], layout: dict[str, tuple[tuple, np.dtype]], group_bytes: int = ROWS_BYTES
+) -> int:
     """Write columns ([R, *shape] arrays) as one zstd parquet file with ``datasets`` metadata; return its bytes.
 
     Row groups hold about ``group_bytes`` of raw data each (and so stay far below Arrow's 2^31
@@ -128,7 +137,7 @@ def write_table(path: Path, columns: dict[str, np.ndarray], layout: dict[str, tu
     path.parent.mkdir(parents=True, exist_ok=True)
     with pq.ParquetWriter(path, features.arrow_schema, compression=COMPRESSION) as writer:
         for lo in range(0, rows, step):
-            writer.write_table(hf_table({name: to_arrow(a[lo:lo + step]) for name, a in columns.items()}, features))
+            writer.write_table(hf_table({name: to_arrow(a[lo : lo + step]) for name, a in columns.items()}, features))
     return path.stat().st_size
 
 
@@ -141,31 +150,47 @@ def read_table(path: Path, layout: dict[str, tuple[tuple, np.dtype]]) -> dict[st
     except (pa.ArrowInvalid, OSError) as e:
         msg = str(e).splitlines()[0] if str(e) else type(e).__name__
         raise UserError(f"{path}: cannot be read as parquet with columns {list(layout)} ({msg})") from None
-    return {name: from_arrow(table.column(name), shape, dtype, f"{path}: column '{name}'")
-            for name, (shape, dtype) in layout.items()}
+    return {
+        name: from_arrow(table.column(name), shape, dtype, f"{path}: column '{name}'")
+        for name, (shape, dtype) in layout.items()
+    }
 
 
 # ---------------------------------------------------------------------- per-episode table (both exports)
 def episode_layout(spec: TeamSpec) -> dict[str, tuple[tuple, np.dtype]]:
     """Columns of the per-episode table: what a native dataset keeps per episode besides its steps."""
-    return {"episode_index": ((), np.dtype(np.int64)), "index": ((), np.dtype(np.int64)),
-            "seed": ((), np.dtype(np.int64)), "length": ((), np.dtype(np.int64)),
-            "return": ((), np.dtype(np.float64)),
-            "final_obs": ((spec.n_agents, *spec.obs_shape), np.dtype(spec.obs_dtype))}
+    return {
+        "episode_index": ((), np.dtype(np.int64)),
+        "index": ((), np.dtype(np.int64)),
+        "seed": ((), np.dtype(np.int64)),
+        "length": ((), np.dtype(np.int64)),
+        "return": ((), np.dtype(np.float64)),
+        "final_obs": ((spec.n_agents, *spec.obs_shape), np.dtype(spec.obs_dtype)),
+    }
 
 
 def write_episode_table(path: Path, ds: TrajectoryDataset) -> int:
     """One row per episode (position order): episode_index, index, seed, length, return, final_obs, split."""
-    columns = {"episode_index": np.arange(ds.n_episodes, dtype=np.int64), "index": ds.episode_index,
-               "seed": ds.episode_seed, "length": ds.episode_length, "return": ds.episode_return,
-               "final_obs": ds.read("final_obs")}
+    columns = {
+        "episode_index": np.arange(ds.n_episodes, dtype=np.int64),
+        "index": ds.episode_index,
+        "seed": ds.episode_seed,
+        "length": ds.episode_length,
+        "return": ds.episode_return,
+        "final_obs": ds.read("final_obs"),
+    }
     import datasets
 
     layout = episode_layout(ds.spec)
     features = datasets.Features({**{n: hf_feature(*layout[n]) for n in columns}, "split": datasets.Value("string")})
     names = np.array(["train", "val", "test"])
-    table = hf_table({**{n: to_arrow(a) for n, a in columns.items()},
-                      "split": pa.array(names[split_of_seeds(ds.episode_seed)].tolist(), type=pa.string())}, features)
+    table = hf_table(
+        {
+            **{n: to_arrow(a) for n, a in columns.items()},
+            "split": pa.array(names[split_of_seeds(ds.episode_seed)].tolist(), type=pa.string()),
+        },
+        features,
+    )
     path.parent.mkdir(parents=True, exist_ok=True)
     pq.write_table(table, path, compression=COMPRESSION)
     return path.stat().st_size
@@ -217,9 +242,13 @@ def read_ma2cl_json(path: Path, expected_format: str) -> tuple[dict, TeamSpec]:
         got = doc.get("format") if isinstance(doc, dict) else None
         raise UserError(f"{path}: field 'format' is {got!r}, expected {expected_format!r}")
     if doc.get("export_version") != EXPORT_VERSION:
-        raise UserError(f"{path}: field 'export_version' is {doc.get('export_version')!r}, but this ma2cl reads "
-                        f"version {EXPORT_VERSION}")
+        raise UserError(
+            f"{path}: field 'export_version' is {doc.get('export_version')!r}, but this ma2cl reads "
+            f"version {EXPORT_VERSION}"
+        )
     manifest = doc.get("source")
+    if not isinstance(manifest, dict):
+        raise UserError(f"{path}: field 'source' is missing or not an object (expected the source dataset's manifest)")
     try:
         spec = TeamSpec.from_json(manifest["spec"])
     except (TypeError, KeyError, ValueError) as e:
@@ -239,8 +268,9 @@ def encode_layout(layout: dict[str, tuple[tuple, np.dtype]]) -> dict:
     return {k: {"shape": list(shape), "dtype": np.dtype(dtype).name} for k, (shape, dtype) in layout.items()}
 
 
-def split_episodes(chunks: Iterable[tuple[np.ndarray, dict[str, np.ndarray]]], where: str
-                   ) -> Iterator[tuple[int, dict[str, np.ndarray]]]:
+def split_episodes(
+    chunks: Iterable[tuple[np.ndarray, dict[str, np.ndarray]]], where: str
+) -> Iterator[tuple[int, dict[str, np.ndarray]]]:
     """Regroup row chunks into whole episodes.
 
     ``chunks`` yields (episode_index [R], columns field -> [R, ...]) in row order (files in order);
@@ -271,30 +301,73 @@ def split_episodes(chunks: Iterable[tuple[np.ndarray, dict[str, np.ndarray]]], w
         yield current, {k: np.concatenate(v) for k, v in pending.items()}
 
 
-def write_native(out: Path, spec: TeamSpec, manifest: dict, episode_table: dict[str, np.ndarray],
-                 steps: Iterator[tuple[int, dict[str, np.ndarray]]], where: str, show_progress: bool = True) -> int:
+def write_native(
+    out: Path,
+    spec: TeamSpec,
+    manifest: dict,
+    episode_table: dict[str, np.ndarray],
+    steps: Iterator[tuple[int, dict[str, np.ndarray]]],
+    where: str,
+    show_progress: bool = True,
+) -> int:
     """Write a native dataset from imported arrays (original collection indices, seeds and manifest).
 
     ``steps`` yields (episode position, field -> [T, ...]) with the native field names
     (obs, actions, reward, terminated, truncated, global_state, labels/<name>). Returns episodes written.
+    The dataset is written into a hidden sibling folder and renamed to ``out`` once complete, so a failed
+    import (a corrupt file in the export, Ctrl-C) leaves nothing behind that could pass for a dataset.
     """
+    tmp = out.with_name(f".{out.name}.importing")
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    try:
+        written = _write_native_into(tmp, spec, manifest, episode_table, steps, where, show_progress, out.name)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    if out.exists():
+        out.rmdir()  # check_new_output allowed only an empty directory
+    tmp.rename(out)
+    return written
+
+
+def _write_native_into(
+    out: Path,
+    spec: TeamSpec,
+    manifest: dict,
+    episode_table: dict[str, np.ndarray],
+    steps: Iterator[tuple[int, dict[str, np.ndarray]]],
+    where: str,
+    show_progress: bool,
+    name: str,
+) -> int:
     lengths = episode_table["length"]
     n = len(lengths)
     write_manifest(out, spec, manifest.get("meta"), created=manifest.get("created"))
     written = 0
-    with ShardWriter(out / shard_name(0, 0), spec) as writer, \
-            progress(n, f"import {out.name}", unit="episodes", enabled=show_progress) as bar:
+    with (
+        ShardWriter(out / shard_name(0, 0), spec) as writer,
+        progress(n, f"import {name}", unit="episodes", enabled=show_progress) as bar,
+    ):
         for e, arrays in steps:
             if e >= n:
                 raise UserError(f"{where}: has steps of episode {e} but the episode table lists {n} episodes")
             if len(arrays["reward"]) != lengths[e]:
-                raise UserError(f"{where}: episode {e} has {len(arrays['reward'])} steps but the episode table "
-                                f"says {lengths[e]}")
-            labels = {k[len("labels/"):]: v for k, v in arrays.items() if k.startswith("labels/")}
-            ep = Episode(obs=arrays["obs"], actions=arrays["actions"], reward=arrays["reward"],
-                         terminated=arrays["terminated"], truncated=arrays["truncated"],
-                         global_state=arrays["global_state"], labels=labels,
-                         final_obs=episode_table["final_obs"][e], seed=int(episode_table["seed"][e]))
+                raise UserError(
+                    f"{where}: episode {e} has {len(arrays['reward'])} steps but the episode table says {lengths[e]}"
+                )
+            labels = {k[len("labels/") :]: v for k, v in arrays.items() if k.startswith("labels/")}
+            ep = Episode(
+                obs=arrays["obs"],
+                actions=arrays["actions"],
+                reward=arrays["reward"],
+                terminated=arrays["terminated"],
+                truncated=arrays["truncated"],
+                global_state=arrays["global_state"],
+                labels=labels,
+                final_obs=episode_table["final_obs"][e],
+                seed=int(episode_table["seed"][e]),
+            )
             writer.append(ep, int(episode_table["index"][e]))
             written += 1
             bar.update(1)
@@ -306,8 +379,11 @@ def write_native(out: Path, spec: TeamSpec, manifest: dict, episode_table: dict[
 # ---------------------------------------------------------------------- HF export
 def step_layout_hf(ds: TrajectoryDataset) -> dict[str, tuple[tuple, np.dtype]]:
     """Parquet column -> (shape of one row, dtype) of the step files."""
-    layout = {"episode_index": ((), np.dtype(np.int64)), "step_index": ((), np.dtype(np.int64)),
-              "index": ((), np.dtype(np.int64))}
+    layout: dict[str, tuple[tuple, np.dtype]] = {
+        "episode_index": ((), np.dtype(np.int64)),
+        "step_index": ((), np.dtype(np.int64)),
+        "index": ((), np.dtype(np.int64)),
+    }
     for field in STEP_COLUMNS:
         layout[field] = ds.field_layout(field)
     for field, lay in label_layout(ds).items():
@@ -317,13 +393,12 @@ def step_layout_hf(ds: TrajectoryDataset) -> dict[str, tuple[tuple, np.dtype]]:
 
 def hf_column(field: str) -> str:
     """Native field -> parquet column: ``labels/<name>`` becomes ``labels.<name>``, others keep their name."""
-    return "labels." + field[len("labels/"):] if field.startswith("labels/") else field
+    return "labels." + field[len("labels/") :] if field.startswith("labels/") else field
 
 
 def _episode_batches(ds: TrajectoryDataset, budget: int) -> list[np.ndarray]:
     """Consecutive episode positions grouped so each group's raw step bytes stay near ``budget``."""
-    step_bytes = sum(int(np.prod(s, dtype=np.int64)) * np.dtype(d).itemsize
-                     for s, d in step_layout_hf(ds).values())
+    step_bytes = sum(int(np.prod(s, dtype=np.int64)) * np.dtype(d).itemsize for s, d in step_layout_hf(ds).values())
     groups, current, size = [], [], 0
     for e in range(ds.n_episodes):
         current.append(e)
@@ -336,8 +411,9 @@ def _episode_batches(ds: TrajectoryDataset, budget: int) -> list[np.ndarray]:
     return groups
 
 
-def export_hf(src: Path, out: Path, repo_id: str = "local/ma2cl", show_progress: bool = True,
-              rows_bytes: int = ROWS_BYTES) -> dict:
+def export_hf(
+    src: Path, out: Path, repo_id: str = "local/ma2cl", show_progress: bool = True, rows_bytes: int = ROWS_BYTES
+) -> dict:
     """Write ``src`` (a native dataset) as HF parquet + dataset card into the new directory ``out``.
 
     Returns a summary: episodes, steps, files, bytes.
@@ -351,10 +427,13 @@ def export_hf(src: Path, out: Path, repo_id: str = "local/ma2cl", show_progress:
     with progress(ds.n_episodes, f"export hf {out.name}", unit="episodes", enabled=show_progress) as bar:
         for k, episodes in enumerate(groups):
             lengths = ds.episode_length[episodes]
-            cols = {"episode_index": np.repeat(episodes, lengths),
-                    "step_index": np.concatenate([np.arange(n, dtype=np.int64) for n in lengths]),
-                    "index": np.concatenate([ds.episode_start[e] + np.arange(n, dtype=np.int64)
-                                             for e, n in zip(episodes, lengths)])}
+            cols = {
+                "episode_index": np.repeat(episodes, lengths),
+                "step_index": np.concatenate([np.arange(n, dtype=np.int64) for n in lengths]),
+                "index": np.concatenate(
+                    [ds.episode_start[e] + np.arange(n, dtype=np.int64) for e, n in zip(episodes, lengths)]
+                ),
+            }
             for field in fields:
                 cols[hf_column(field)] = ds.read(field, episodes)
             name = f"{STEPS_DIR}/steps-{k:05d}.parquet"
@@ -362,44 +441,84 @@ def export_hf(src: Path, out: Path, repo_id: str = "local/ma2cl", show_progress:
             files.append(name)
             bar.update(len(episodes))
     total += write_episode_table(out / EPISODES_FILE, ds)
-    doc = {"format": HF_FORMAT, "export_version": EXPORT_VERSION, "repo_id": repo_id,
-           "exported_with": package_versions(), "source": source_manifest(ds), "steps_layout": encode_layout(layout),
-           "columns": {f: hf_column(f) for f in fields}, "files": files, "episodes_file": EPISODES_FILE,
-           "episodes": ds.n_episodes, "steps": ds.n_steps}
-    (out / MA2CL_JSON).write_text(json.dumps(doc, indent=2) + "\n")
+    doc = {
+        "format": HF_FORMAT,
+        "export_version": EXPORT_VERSION,
+        "repo_id": repo_id,
+        "exported_with": package_versions(),
+        "source": source_manifest(ds),
+        "steps_layout": encode_layout(layout),
+        "columns": {f: hf_column(f) for f in fields},
+        "files": files,
+        "episodes_file": EPISODES_FILE,
+        "episodes": ds.n_episodes,
+        "steps": ds.n_steps,
+    }
+    write_json(out / MA2CL_JSON, doc)
     (out / "README.md").write_text(dataset_card(ds, repo_id, layout))
-    return {"format": "hf", "out": str(out), "episodes": ds.n_episodes, "steps": ds.n_steps, "files": len(files) + 1,
-            "bytes": total}
+    return {
+        "format": "hf",
+        "out": str(out),
+        "episodes": ds.n_episodes,
+        "steps": ds.n_steps,
+        "files": len(files) + 1,
+        "bytes": total,
+    }
 
 
-def dataset_card(ds: TrajectoryDataset, repo_id: str, layout: dict[str, tuple[tuple, np.dtype]]) -> str:
-    """README.md of an HF export: YAML header (configs, data_files, features), description, loading, pushing."""
+def _card_header(ds: TrajectoryDataset, layout: dict[str, tuple[tuple, np.dtype]]) -> dict:
+    """The YAML header of the dataset card: configs, data files and features of both tables."""
     import datasets
-    import yaml
 
     spec = ds.spec
     steps_features = datasets.Features({n: hf_feature(*lay) for n, lay in layout.items()})
     ep_layout = episode_layout(spec)
-    ep_features = datasets.Features({**{n: hf_feature(*lay) for n, lay in ep_layout.items()},
-                                     "split": datasets.Value("string")})
+    ep_features = datasets.Features(
+        {**{n: hf_feature(*lay) for n, lay in ep_layout.items()}, "split": datasets.Value("string")}
+    )
     header = {
         "tags": ["ma2cl", "multi-agent", "reinforcement-learning", "trajectories"],
         "configs": [
-            {"config_name": "steps", "default": True, "data_files": [{"split": "train", "path": f"{STEPS_DIR}/*.parquet"}]},
+            {
+                "config_name": "steps",
+                "default": True,
+                "data_files": [{"split": "train", "path": f"{STEPS_DIR}/*.parquet"}],
+            },
             {"config_name": "episodes", "data_files": [{"split": "train", "path": EPISODES_FILE}]},
         ],
         "dataset_info": [
-            {"config_name": "steps", "features": steps_features._to_yaml_list(),
-             "splits": [{"name": "train", "num_examples": int(ds.n_steps)}]},
-            {"config_name": "episodes", "features": ep_features._to_yaml_list(),
-             "splits": [{"name": "train", "num_examples": int(ds.n_episodes)}]},
+            {
+                "config_name": "steps",
+                "features": steps_features._to_yaml_list(),
+                "splits": [{"name": "train", "num_examples": int(ds.n_steps)}],
+            },
+            {
+                "config_name": "episodes",
+                "features": ep_features._to_yaml_list(),
+                "splits": [{"name": "train", "num_examples": int(ds.n_episodes)}],
+            },
         ],
     }
-    obs = (f"images [N, H, W, C] = {[spec.n_agents, *spec.obs_shape]} uint8" if spec.obs_kind == "image"
-           else f"state vectors [N, D] = {[spec.n_agents, *spec.obs_shape]} float32 (agent i uses the first "
-                f"obs_valid_size[i] = {list(spec.obs_valid_size)} entries)")
-    act = (f"[N, A] = {[spec.n_agents, spec.act_size]} float32 in [-1, 1]" if spec.act_kind == "continuous"
-           else f"[N] int64 choices in [0, {spec.act_size})")
+    return header
+
+
+def dataset_card(ds: TrajectoryDataset, repo_id: str, layout: dict[str, tuple[tuple, np.dtype]]) -> str:
+    """README.md of an HF export: YAML header (configs, data_files, features), description, loading, pushing."""
+    import yaml
+
+    spec = ds.spec
+    header = _card_header(ds, layout)
+    obs = (
+        f"images [N, H, W, C] = {[spec.n_agents, *spec.obs_shape]} uint8"
+        if spec.obs_kind == "image"
+        else f"state vectors [N, D] = {[spec.n_agents, *spec.obs_shape]} float32 (agent i uses the first "
+        f"obs_valid_size[i] = {list(spec.obs_valid_size)} entries)"
+    )
+    act = (
+        f"[N, A] = {[spec.n_agents, spec.act_size]} float32 in [-1, 1]"
+        if spec.act_kind == "continuous"
+        else f"[N] int64 choices in [0, {spec.act_size})"
+    )
     labels = ", ".join(f"`labels.{k}` {list(v)}" for k, v in spec.labels.items()) or "none"
     return f"""---
 {yaml.safe_dump(header, sort_keys=False).rstrip()}
@@ -470,8 +589,9 @@ def import_hf(src: Path, out: Path, show_progress: bool = True) -> dict:
     needed = list(STEP_COLUMNS) + [f"labels/{k}" for k in spec.labels]
     missing = [f for f in needed if f not in columns or columns[f] not in layout]
     if missing or "episode_index" not in layout:
-        raise UserError(f"{src / MA2CL_JSON}: field 'columns' lacks {missing or ['episode_index']}; the export is "
-                        f"incomplete")
+        raise UserError(
+            f"{src / MA2CL_JSON}: field 'columns' lacks {missing or ['episode_index']}; the export is incomplete"
+        )
     episode_table = read_episode_table(src / doc.get("episodes_file", EPISODES_FILE), spec)
     files = [src / f for f in doc.get("files", [])]
     read_cols = {"episode_index": layout["episode_index"], **{columns[f]: layout[columns[f]] for f in needed}}
@@ -481,6 +601,7 @@ def import_hf(src: Path, out: Path, show_progress: bool = True) -> dict:
             t = read_table(f, read_cols)
             yield t["episode_index"], {f: t[columns[f]] for f in needed}
 
-    n = write_native(out, spec, doc["source"], episode_table, split_episodes(chunks(), str(src)), str(src),
-                     show_progress)
+    n = write_native(
+        out, spec, doc["source"], episode_table, split_episodes(chunks(), str(src)), str(src), show_progress
+    )
     return {"format": "native", "out": str(out), "episodes": n, "steps": int(episode_table["length"].sum())}

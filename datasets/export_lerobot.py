@@ -31,15 +31,27 @@ import shutil
 from pathlib import Path
 
 import numpy as np
+import pyarrow as pa
 import pyarrow.parquet as pq
 
-from ma2cl.collect.env import TeamSpec
+from ma2cl.core.env import TeamSpec
 from ma2cl.core.errors import UserError
+from ma2cl.core.jsonio import read_json, write_json
 from ma2cl.core.progress import progress
-from ma2cl.core.runs import read_json
-from ma2cl.datasets.export_hf import (EXPORT_VERSION, check_new_output, decode_layout, encode_layout, label_layout,
-                                      open_source, read_episode_table, read_ma2cl_json, source_manifest,
-                                      split_episodes, write_episode_table, write_native)
+from ma2cl.datasets.export_hf import (
+    EXPORT_VERSION,
+    check_new_output,
+    decode_layout,
+    encode_layout,
+    label_layout,
+    open_source,
+    read_episode_table,
+    read_ma2cl_json,
+    source_manifest,
+    split_episodes,
+    write_episode_table,
+    write_native,
+)
 from ma2cl.datasets.writer import package_versions
 
 LEROBOT_FORMAT = "ma2cl-lerobot-export"
@@ -81,15 +93,20 @@ def lerobot_features(spec: TeamSpec, labels: dict[str, tuple[tuple, np.dtype]]) 
         for i in range(n):
             for suffix, _chans in channel_groups(spec):
                 features[f"observation.images.agent_{i}{suffix}"] = {
-                    "dtype": "image", "shape": (int(h), int(w), 3), "names": ["height", "width", "channels"]}
+                    "dtype": "image",
+                    "shape": (int(h), int(w), 3),
+                    "names": ["height", "width", "channels"],
+                }
     else:
         d = int(spec.obs_shape[0])
         names = [f"agent_{i}_{'obs' if j < spec.obs_valid_size[i] else 'pad'}_{j}" for i in range(n) for j in range(d)]
         features["observation.state"] = {"dtype": "float32", "shape": (n * d,), "names": names}
     if spec.global_state_size > 0:
         features["observation.environment_state"] = {
-            "dtype": "float32", "shape": (int(spec.global_state_size),),
-            "names": [f"state_{j}" for j in range(spec.global_state_size)]}
+            "dtype": "float32",
+            "shape": (int(spec.global_state_size),),
+            "names": [f"state_{j}" for j in range(spec.global_state_size)],
+        }
     if spec.act_kind == "continuous":
         a = int(spec.act_size)
         names = [f"agent_{i}_{'act' if j < spec.act_valid_size[i] else 'pad'}_{j}" for i in range(n) for j in range(a)]
@@ -100,11 +117,11 @@ def lerobot_features(spec: TeamSpec, labels: dict[str, tuple[tuple, np.dtype]]) 
     for flag in FLAGS:
         features[f"next.{flag}"] = {"dtype": "bool", "shape": (1,), "names": None}
     for field, (shape, dtype) in labels.items():
-        name = field[len("labels/"):]
+        name = field[len("labels/") :]
         size = int(np.prod(shape, dtype=np.int64))
         per_agent = len(shape) >= 1 and shape[0] == n and size > 0
-        names = [f"agent_{j // (size // n)}_{name}_{j % (size // n)}" for j in range(size)] if per_agent else None
-        features[f"labels.{name}"] = {"dtype": np.dtype(dtype).name, "shape": (max(size, 1),), "names": names}
+        label_names = [f"agent_{j // (size // n)}_{name}_{j % (size // n)}" for j in range(size)] if per_agent else None
+        features[f"labels.{name}"] = {"dtype": np.dtype(dtype).name, "shape": (max(size, 1),), "names": label_names}
     return features
 
 
@@ -117,9 +134,10 @@ def frames_of_episode(spec: TeamSpec, arrays: dict[str, np.ndarray]) -> dict[str
     if spec.obs_kind == "image":
         for i in range(n):
             for suffix, chans in channel_groups(spec):
-                img = obs[:, i, :, :, chans[0]:chans[-1] + 1]
+                img = obs[:, i, :, :, chans[0] : chans[-1] + 1]
                 out[f"observation.images.agent_{i}{suffix}"] = np.ascontiguousarray(
-                    np.repeat(img, 3, axis=-1) if len(chans) == 1 else img)
+                    np.repeat(img, 3, axis=-1) if len(chans) == 1 else img
+                )
     else:
         out["observation.state"] = obs.reshape(t, -1)
     if spec.global_state_size > 0:
@@ -131,12 +149,13 @@ def frames_of_episode(spec: TeamSpec, arrays: dict[str, np.ndarray]) -> dict[str
         out[f"next.{flag}"] = v.reshape(t, 1)
     for field, v in arrays.items():
         if field.startswith("labels/"):
-            out[f"labels.{field[len('labels/'):]}"] = v.reshape(t, -1)   # flat: LeRobot's stats break on 2-D
+            out[f"labels.{field[len('labels/') :]}"] = v.reshape(t, -1)  # flat: LeRobot's stats break on 2-D
     return out
 
 
-def export_lerobot(src: Path, out: Path, repo_id: str = "local/ma2cl", show_progress: bool = True,
-                   image_writer_threads: int = 2) -> dict:
+def export_lerobot(
+    src: Path, out: Path, repo_id: str = "local/ma2cl", show_progress: bool = True, image_writer_threads: int = 2
+) -> dict:
     """Write ``src`` (a native dataset) as a LeRobot v3.0 dataset (PNG images, no video) into ``out``.
 
     Uses ``LeRobotDataset.create`` / ``add_frame`` / ``save_episode`` / ``finalize``; then adds
@@ -149,16 +168,26 @@ def export_lerobot(src: Path, out: Path, repo_id: str = "local/ma2cl", show_prog
     ds = open_source(src)
     out = check_new_output(out)
     if out.exists():
-        out.rmdir()                   # LeRobot creates the root itself and refuses an existing one
+        out.rmdir()  # LeRobot creates the root itself and refuses an existing one
     spec = ds.spec
     labels = label_layout(ds)
     features = lerobot_features(spec, labels)
     fields = ["obs", "actions", "reward", "terminated", "truncated", "global_state", *labels]
-    lr = LeRobotDataset.create(repo_id, fps_of(spec), features, root=out, robot_type=spec.env_id, use_videos=False,
-                               video_backend=VIDEO_BACKEND, image_writer_threads=image_writer_threads)
+    lr = LeRobotDataset.create(
+        repo_id,
+        fps_of(spec),
+        features,
+        root=out,
+        robot_type=spec.env_id,
+        use_videos=False,
+        video_backend=VIDEO_BACKEND,
+        image_writer_threads=image_writer_threads,
+    )
     task = f"{spec.env_id} ({json.dumps(ds.meta.get('policy'))} policy)"
-    with progress(ds.n_episodes, f"export lerobot {out.name}", unit="episodes", enabled=show_progress) as bar, \
-            SuppressProgressBars():      # datasets' per-episode "Map" bars
+    with (
+        progress(ds.n_episodes, f"export lerobot {out.name}", unit="episodes", enabled=show_progress) as bar,
+        SuppressProgressBars(),
+    ):  # datasets' per-episode "Map" bars
         for e in range(ds.n_episodes):
             arrays = {f: ds.read(f, np.array([e])) for f in fields}
             frames = frames_of_episode(spec, arrays)
@@ -167,16 +196,24 @@ def export_lerobot(src: Path, out: Path, repo_id: str = "local/ma2cl", show_prog
             lr.save_episode()
             bar.update(1)
     lr.finalize()
-    images = out / "images"                # LeRobot's temporary PNG folder, left empty after embedding
+    images = out / "images"  # LeRobot's temporary PNG folder, left empty after embedding
     if images.is_dir() and not any(p.is_file() for p in images.rglob("*")):
         shutil.rmtree(images)
     write_episode_table(out / EPISODES_FILE, ds)
-    doc = {"format": LEROBOT_FORMAT, "export_version": EXPORT_VERSION, "repo_id": repo_id,
-           "exported_with": package_versions(), "source": source_manifest(ds), "labels": encode_layout(labels),
-           "image_channels": {s or "rgb": c for s, c in channel_groups(spec)} if spec.obs_kind == "image" else None,
-           "keys": {k: {"dtype": v["dtype"], "shape": list(v["shape"])} for k, v in features.items()},
-           "episodes_file": EPISODES_FILE, "episodes": ds.n_episodes, "steps": ds.n_steps}
-    (out / MA2CL_JSON).write_text(json.dumps(doc, indent=2) + "\n")
+    doc = {
+        "format": LEROBOT_FORMAT,
+        "export_version": EXPORT_VERSION,
+        "repo_id": repo_id,
+        "exported_with": package_versions(),
+        "source": source_manifest(ds),
+        "labels": encode_layout(labels),
+        "image_channels": {s or "rgb": c for s, c in channel_groups(spec)} if spec.obs_kind == "image" else None,
+        "keys": {k: {"dtype": v["dtype"], "shape": list(v["shape"])} for k, v in features.items()},
+        "episodes_file": EPISODES_FILE,
+        "episodes": ds.n_episodes,
+        "steps": ds.n_steps,
+    }
+    write_json(out / MA2CL_JSON, doc)
     size = sum(p.stat().st_size for p in out.rglob("*") if p.is_file())
     return {"format": "lerobot", "out": str(out), "episodes": ds.n_episodes, "steps": ds.n_steps, "bytes": size}
 
@@ -191,13 +228,16 @@ def _decode_png(cell, where: str) -> np.ndarray:
 
     data = cell.get("bytes") if isinstance(cell, dict) else None
     if not data:
-        raise UserError(f"{where}: an image cell has no embedded PNG bytes (the export was not finalized, or "
-                        f"images are stored as video, which this import does not read)")
+        raise UserError(
+            f"{where}: an image cell has no embedded PNG bytes (the export was not finalized, or "
+            f"images are stored as video, which this import does not read)"
+        )
     return np.asarray(Image.open(io.BytesIO(data)).convert("RGB"))
 
 
-def _native_arrays(spec: TeamSpec, table, labels: dict[str, tuple[tuple, np.dtype]], where: str
-                   ) -> dict[str, np.ndarray]:
+def _native_arrays(
+    spec: TeamSpec, table, labels: dict[str, tuple[tuple, np.dtype]], where: str
+) -> dict[str, np.ndarray]:
     """One LeRobot data file (pyarrow table) -> native field -> [R, ...] (inverse of :func:`frames_of_episode`)."""
     from ma2cl.datasets.export_hf import from_arrow
 
@@ -219,7 +259,7 @@ def _native_arrays(spec: TeamSpec, table, labels: dict[str, tuple[tuple, np.dtyp
                     raise UserError(f"{where}: column '{key}' is missing; expected a ma2cl LeRobot export")
                 for r, cell in enumerate(table.column(key).to_pylist()):
                     img = _decode_png(cell, f"{where}: column '{key}'")
-                    obs[r, i, :, :, chans[0]:chans[-1] + 1] = img[..., : len(chans)]
+                    obs[r, i, :, :, chans[0] : chans[-1] + 1] = img[..., : len(chans)]
         out["obs"] = obs
     else:
         out["obs"] = col("observation.state", (n * spec.obs_shape[0],), np.float32).reshape(rows, n, -1)
@@ -235,7 +275,7 @@ def _native_arrays(spec: TeamSpec, table, labels: dict[str, tuple[tuple, np.dtyp
     out["terminated"] = col("next.terminated", (), np.bool_)
     out["truncated"] = col("next.truncated", (), np.bool_)
     for field, (shape, dtype) in labels.items():
-        key = f"labels.{field[len('labels/'):]}"
+        key = f"labels.{field[len('labels/') :]}"
         size = int(np.prod(shape, dtype=np.int64))
         out[field] = col(key, () if size == 1 else (size,), dtype).reshape(rows, *shape)
     return out
@@ -267,7 +307,7 @@ def import_lerobot(src: Path, out: Path, show_progress: bool = True) -> dict:
         for f in files:
             try:
                 table = pq.read_table(f)
-            except OSError as e:
+            except (pa.ArrowInvalid, OSError) as e:
                 raise UserError(f"{f}: cannot be read as parquet ({str(e).splitlines()[0]})") from None
             ep = table.column("episode_index").to_numpy().astype(np.int64)
             frame = table.column("frame_index").to_numpy().astype(np.int64)

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ma2cl.collect.env import TeamSpec
+from ma2cl.core.env import TeamSpec
 from ma2cl.core.errors import UserError
 
 FORMAT_NAME = "ma2cl-trajectories"
@@ -91,15 +91,23 @@ def step_layout(spec: TeamSpec, label_dtypes: dict[str, np.dtype] | None = None)
 def label_dtype(values: np.ndarray) -> np.dtype:
     """Labels keep integer and boolean dtypes; everything else is stored as float32."""
     dt = np.asarray(values).dtype
-    if dt == bool or np.issubdtype(dt, np.integer):
-        return np.dtype(np.int64) if dt != bool else np.dtype(bool)
+    if dt.kind == "b":
+        return np.dtype(bool)
+    if np.issubdtype(dt, np.integer):
+        return np.dtype(np.int64)
     return np.dtype(np.float32)
 
 
 def episode_arrays(ep: Episode) -> dict[str, np.ndarray]:
     """The per-step arrays of an episode keyed like :func:`step_layout`."""
-    out = {"obs": ep.obs, "actions": ep.actions, "reward": ep.reward, "terminated": ep.terminated,
-           "truncated": ep.truncated, "global_state": ep.global_state}
+    out = {
+        "obs": ep.obs,
+        "actions": ep.actions,
+        "reward": ep.reward,
+        "terminated": ep.terminated,
+        "truncated": ep.truncated,
+        "global_state": ep.global_state,
+    }
     for name, v in ep.labels.items():
         out[f"labels/{name}"] = v
     return out
@@ -122,19 +130,35 @@ def check_episode(ep: Episode, spec: TeamSpec, where: str = "episode") -> dict[s
     for name, (shape, dtype) in layout.items():
         a = np.asarray(arrays[name])
         if a.shape != (length, *shape):
-            raise UserError(f"{where}: field '{name}' has shape {a.shape}, expected {(length, *shape)} "
-                            f"(T={length} steps of {spec.env_id})")
+            raise UserError(
+                f"{where}: field '{name}' has shape {a.shape}, expected {(length, *shape)} "
+                f"(T={length} steps of {spec.env_id})"
+            )
         if dtype == np.uint8 and a.dtype != np.uint8:
             raise UserError(f"{where}: field '{name}' has dtype {a.dtype}, expected uint8 images")
         if spec.act_kind == "discrete" and name == "actions" and not np.issubdtype(a.dtype, np.integer):
             raise UserError(f"{where}: field 'actions' has dtype {a.dtype}, expected integer (discrete actions)")
         out[name] = np.ascontiguousarray(a, dtype=dtype)
+        _check_finite(out[name], name, where, per_step=True)
     final = np.asarray(ep.final_obs)
     obs_shape = (spec.n_agents, *spec.obs_shape)
     if final.shape != obs_shape:
         raise UserError(f"{where}: field 'final_obs' has shape {final.shape}, expected {obs_shape}")
     out["final_obs"] = np.ascontiguousarray(final, dtype=np.dtype(spec.obs_dtype))
+    _check_finite(out["final_obs"], "final_obs", where, per_step=False)
     return out
+
+
+def _check_finite(a: np.ndarray, name: str, where: str, per_step: bool) -> None:
+    """A dataset stores finite numbers only: NaN or Inf would poison every model trained on it."""
+    if a.dtype.kind != "f" or np.isfinite(a).all():
+        return
+    first = tuple(int(i) for i in np.argwhere(~np.isfinite(a))[0])
+    at = f"step {first[0]}, entry {list(first[1:])}" if per_step else f"entry {list(first)}"
+    raise UserError(
+        f"{where}: field '{name}' is {a[first]} at {at}; datasets hold finite numbers only "
+        f"(check the environment or the behaviour policy)"
+    )
 
 
 def state_chunk_steps(step_shape: tuple, dtype: np.dtype) -> int:

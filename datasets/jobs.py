@@ -38,15 +38,24 @@ def summarise(path: Path) -> dict:
 
     split = split_of_seeds(ds.episode_seed)
     return {
-        "path": str(ds.path), "env_id": ds.spec.env_id, "episodes": ds.n_episodes, "steps": ds.n_steps,
-        "n_agents": ds.spec.n_agents, "obs_kind": ds.spec.obs_kind, "obs_shape": list(ds.spec.obs_shape),
-        "act_kind": ds.spec.act_kind, "act_size": ds.spec.act_size, "labels": sorted(ds.spec.labels),
+        "path": str(ds.path),
+        "env_id": ds.spec.env_id,
+        "episodes": ds.n_episodes,
+        "steps": ds.n_steps,
+        "n_agents": ds.spec.n_agents,
+        "obs_kind": ds.spec.obs_kind,
+        "obs_shape": list(ds.spec.obs_shape),
+        "act_kind": ds.spec.act_kind,
+        "act_size": ds.spec.act_size,
+        "labels": sorted(ds.spec.labels),
         "episode_index_max": int(ds.episode_index.max()) if ds.n_episodes else None,
         "splits": {name: int((split == i).sum()) for name, i in SPLITS.items()},
-        "return": stats(ret), "length": stats(length.astype(np.float64)),
+        "return": stats(ret),
+        "length": stats(length.astype(np.float64)),
         "shards": [{"file": p.name, "bytes": p.stat().st_size, "steps": n} for p, n in zip(ds.shards, ds.shard_steps)],
         "bytes": int(sum(p.stat().st_size for p in ds.shards)),
-        "policy": ds.meta.get("policy"), "created": ds.manifest.get("created"),
+        "policy": ds.meta.get("policy"),
+        "created": ds.manifest.get("created"),
         "spec": ds.spec.to_json(),
     }
 
@@ -58,12 +67,16 @@ def info(cfg: InfoConfig) -> dict:
         return s
     r = s["return"]
     print(f"{s['path']}: {s['env_id']}, {s['episodes']} episodes, {s['steps']} steps, {s['n_agents']} agents")
-    print(f"  obs {s['obs_kind']} {tuple(s['obs_shape'])}, actions {s['act_kind']} {s['act_size']}, "
-          f"labels {', '.join(s['labels']) or '-'}")
+    print(
+        f"  obs {s['obs_kind']} {tuple(s['obs_shape'])}, actions {s['act_kind']} {s['act_size']}, "
+        f"labels {', '.join(s['labels']) or '-'}"
+    )
     print(f"  splits train/val/test: {s['splits']['train']}/{s['splits']['val']}/{s['splits']['test']}")
     if r:
-        print(f"  return mean {r['mean']:.4g} std {r['std']:.4g} min {r['min']:.4g} max {r['max']:.4g}; "
-              f"length mean {s['length']['mean']:.1f}")
+        print(
+            f"  return mean {r['mean']:.4g} std {r['std']:.4g} min {r['min']:.4g} max {r['max']:.4g}; "
+            f"length mean {s['length']['mean']:.1f}"
+        )
     print(f"  {len(s['shards'])} shard(s), {s['bytes'] / 1e6:.2f} MB; policy {s['policy']}")
     return s
 
@@ -99,8 +112,10 @@ def source_kind(path: Path) -> str:
         return "hf"
     if is_lerobot_export(path):
         return "lerobot"
-    raise UserError(f"{path}: not an export (expected ma2cl.json of an HF export, or meta/info.json of a LeRobot "
-                    f"dataset); pass --from lerobot or --from hf to say which")
+    raise UserError(
+        f"{path}: not an export (expected ma2cl.json of an HF export, or meta/info.json of a LeRobot "
+        f"dataset); pass --from lerobot or --from hf to say which"
+    )
 
 
 def export(cfg: ExportConfig) -> dict:
@@ -117,8 +132,9 @@ def export(cfg: ExportConfig) -> dict:
             summary = import_lerobot(cfg.path, cfg.out, show_progress=cfg.progress)
     else:
         if cfg.source != "auto":
-            raise UserError(f"--from {cfg.source}: only used with --to native (the source of --to {cfg.to} is a "
-                            f"native dataset)")
+            raise UserError(
+                f"--from {cfg.source}: only used with --to native (the source of --to {cfg.to} is a native dataset)"
+            )
         if cfg.to == "hf":
             from ma2cl.datasets.export_hf import export_hf
 
@@ -128,6 +144,8 @@ def export(cfg: ExportConfig) -> dict:
 
             summary = export_lerobot(cfg.path, cfg.out, repo_id=cfg.repo_id, show_progress=cfg.progress)
     size = summary.get("bytes")
-    print(f"{cfg.path} -> {summary['out']} ({cfg.to}): {summary['episodes']} episodes, {summary['steps']} steps"
-          + (f", {size / 1e6:.2f} MB" if size is not None else ""))
+    print(
+        f"{cfg.path} -> {summary['out']} ({cfg.to}): {summary['episodes']} episodes, {summary['steps']} steps"
+        + (f", {size / 1e6:.2f} MB" if size is not None else "")
+    )
     return summary

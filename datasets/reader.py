@@ -10,22 +10,32 @@ from __future__ import annotations
 
 import json
 import os
+from collections.abc import Iterator, Sequence
 from pathlib import Path
-from typing import Iterator, Literal, Sequence
+from typing import Literal
 
 import h5py
 import numpy as np
 import torch
 
-from ma2cl.collect.env import TeamSpec
+from ma2cl.core.env import TeamSpec
 from ma2cl.core.errors import UserError
-from ma2cl.datasets.format import (EPISODE_COLUMNS, FORMAT_NAME, MANIFEST, SCHEMA_VERSION, SHARD_GLOB, SPLITS,
-                                   STEP_FIELDS, split_of_seeds, step_layout)
+from ma2cl.datasets.format import (
+    EPISODE_COLUMNS,
+    FORMAT_NAME,
+    MANIFEST,
+    SCHEMA_VERSION,
+    SHARD_GLOB,
+    SPLITS,
+    STEP_FIELDS,
+    split_of_seeds,
+    step_layout,
+)
 
 SplitName = Literal["train", "val", "test", "all"]
 
 
-def open_dataset(path) -> "TrajectoryDataset":
+def open_dataset(path) -> TrajectoryDataset:
     """Open a dataset directory; a UserError names the file and field when anything is wrong."""
     return TrajectoryDataset(path)
 
@@ -41,7 +51,8 @@ def _hdf5_library():
 
     here = os.path.dirname(h5py.__file__)
     found = glob.glob(os.path.join(here, "..", "h5py.libs", "libhdf5-*.so*")) + glob.glob(
-        os.path.join(here, ".dylibs", "libhdf5*.dylib"))
+        os.path.join(here, ".dylibs", "libhdf5*.dylib")
+    )
     if not found:
         return None
     try:
@@ -73,8 +84,10 @@ def _open_shard(path: Path) -> h5py.File:
                 raise
         return _open_swmr(path)
     except (OSError, ValueError) as e:
-        raise UserError(f"{path}: cannot be read as an HDF5 shard ({str(e).splitlines()[0]}); the file is corrupt "
-                        f"or truncated (move it out of the dataset to keep the other shards' episodes)") from None
+        raise UserError(
+            f"{path}: cannot be read as an HDF5 shard ({str(e).splitlines()[0]}); the file is corrupt "
+            f"or truncated (move it out of the dataset to keep the other shards' episodes)"
+        ) from None
 
 
 def _check_not_truncated(path: Path, d: h5py.Dataset, rows: int, size: int) -> None:
@@ -83,8 +96,10 @@ def _check_not_truncated(path: Path, d: h5py.Dataset, rows: int, size: int) -> N
         return
     info = d.id.get_chunk_info_by_coord((rows - 1 - (rows - 1) % d.chunks[0],) + (0,) * (d.ndim - 1))
     if info.byte_offset is None or info.byte_offset + info.size > size:
-        raise UserError(f"{path}: field '{d.name.lstrip('/')}' ends beyond the end of the file "
-                        f"({size} bytes); the file is truncated")
+        raise UserError(
+            f"{path}: field '{d.name.lstrip('/')}' ends beyond the end of the file "
+            f"({size} bytes); the file is truncated"
+        )
 
 
 def _read_manifest(path: Path) -> dict:
@@ -92,8 +107,10 @@ def _read_manifest(path: Path) -> dict:
         raise UserError(f"{path}: dataset directory not found")
     f = path / MANIFEST
     if not path.is_dir() or not f.is_file():
-        raise UserError(f"{path}: not a ma2cl dataset ({MANIFEST} not found; expected a directory written by "
-                        f"'ma2cl collect' or write_dataset)")
+        raise UserError(
+            f"{path}: not a ma2cl dataset ({MANIFEST} not found; expected a directory written by "
+            f"'ma2cl collect' or write_dataset)"
+        )
     try:
         manifest = json.loads(f.read_text())
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
@@ -103,8 +120,10 @@ def _read_manifest(path: Path) -> dict:
         raise UserError(f"{f}: field 'format' is {got!r}, expected {FORMAT_NAME!r}")
     version = manifest.get("schema_version")
     if version != SCHEMA_VERSION:
-        raise UserError(f"{f}: field 'schema_version' is {version!r}, but this ma2cl reads version {SCHEMA_VERSION} "
-                        f"(use the ma2cl version that wrote it, or re-collect)")
+        raise UserError(
+            f"{f}: field 'schema_version' is {version!r}, but this ma2cl reads version {SCHEMA_VERSION} "
+            f"(use the ma2cl version that wrote it, or re-collect)"
+        )
     return manifest
 
 
@@ -144,8 +163,9 @@ class TrajectoryDataset:
         if len(dup):
             i = int(table["index"][dup[0]])
             where = sorted({self.shards[table["shard"][j]].name for j in (dup[0], dup[0] + 1)})
-            raise UserError(f"{self.path}: episode index {i} is stored twice (in {', '.join(where)}); "
-                            f"remove the duplicate shard")
+            raise UserError(
+                f"{self.path}: episode index {i} is stored twice (in {', '.join(where)}); remove the duplicate shard"
+            )
         self.episode_index: np.ndarray = table["index"]
         """[E] int64: collection index of each episode (its seed is derived from it)."""
         self.episode_seed: np.ndarray = table["seed"]
@@ -155,8 +175,11 @@ class TrajectoryDataset:
         self.episode_local_start: np.ndarray = table["local_start"]
         self.episode_row: np.ndarray = table["row"]
         """[E] row of each episode in its shard's episodes/* datasets."""
-        self.episode_start: np.ndarray = np.concatenate([[0], np.cumsum(self.episode_length)[:-1]]).astype(np.int64) \
-            if len(self.episode_length) else np.zeros(0, np.int64)
+        self.episode_start: np.ndarray = (
+            np.concatenate([[0], np.cumsum(self.episode_length)[:-1]]).astype(np.int64)
+            if len(self.episode_length)
+            else np.zeros(0, np.int64)
+        )
         self.n_episodes = int(len(self.episode_length))
         self.n_steps = int(self.episode_length.sum())
         self._handles: dict[int, h5py.File] = {}
@@ -173,16 +196,18 @@ class TrajectoryDataset:
             version = f.attrs.get("schema_version")
             version = version.item() if isinstance(version, np.generic) else version
             if version != SCHEMA_VERSION:
-                raise UserError(f"{shard}: attribute 'schema_version' is {version!r}, but this ma2cl reads "
-                                f"version {SCHEMA_VERSION}")
+                raise UserError(
+                    f"{shard}: attribute 'schema_version' is {version!r}, but this ma2cl reads version {SCHEMA_VERSION}"
+                )
             try:
                 spec = _spec_from(json.loads(f.attrs["spec"]), str(shard))
             except (KeyError, json.JSONDecodeError):
                 raise UserError(f"{shard}: attribute 'spec' is missing or not JSON") from None
             if spec.to_json() != self.spec.to_json():
                 diff = [k for k, v in spec.to_json().items() if self.spec.to_json().get(k) != v]
-                raise UserError(f"{shard}: attribute 'spec' differs from {MANIFEST} in {diff}; the shard belongs "
-                                f"to another dataset")
+                raise UserError(
+                    f"{shard}: attribute 'spec' differs from {MANIFEST} in {diff}; the shard belongs to another dataset"
+                )
             try:
                 n_ep, n_steps = (int(v) for v in f["committed"][:2])
                 cols = {c: f[f"episodes/{c}"] for c in EPISODE_COLUMNS}
@@ -192,30 +217,42 @@ class TrajectoryDataset:
                 raise UserError(f"{shard}: field {e} is missing; the shard is not a complete ma2cl shard") from None
             for name, d in [*cols.items(), ("final_obs", final)]:
                 if d.shape[0] < n_ep:
-                    raise UserError(f"{shard}: field 'episodes/{name}' has {d.shape[0]} rows but {n_ep} episodes "
-                                    f"are committed; the file is corrupt")
+                    raise UserError(
+                        f"{shard}: field 'episodes/{name}' has {d.shape[0]} rows but {n_ep} episodes "
+                        f"are committed; the file is corrupt"
+                    )
             for name, d in steps.items():
                 if d.shape[0] < n_steps:
-                    raise UserError(f"{shard}: field 'steps/{name}' has {d.shape[0]} steps but {n_steps} are "
-                                    f"committed; the file is corrupt")
+                    raise UserError(
+                        f"{shard}: field 'steps/{name}' has {d.shape[0]} steps but {n_steps} are "
+                        f"committed; the file is corrupt"
+                    )
             size = shard.stat().st_size
             for d in [*steps.values(), final, *cols.values()]:
                 _check_not_truncated(shard, d, n_steps if d.name.startswith("/steps") else n_ep, size)
             try:
                 table = {c: d[:n_ep] for c, d in cols.items()}
             except OSError as e:
-                raise UserError(f"{shard}: field 'episodes' cannot be read ({e}); the file is corrupt or truncated") \
-                    from None
+                raise UserError(
+                    f"{shard}: field 'episodes' cannot be read ({e}); the file is corrupt or truncated"
+                ) from None
         length, start = table["length"], table["start"]
         expected_start = np.concatenate([[0], np.cumsum(length)[:-1]]) if n_ep else start
         if (length < 1).any() or int(length.sum()) != n_steps or not np.array_equal(start, expected_start):
-            raise UserError(f"{shard}: field 'episodes/length' does not add up to the {n_steps} committed steps; "
-                            f"the file is corrupt")
+            raise UserError(
+                f"{shard}: field 'episodes/length' does not add up to the {n_steps} committed steps; "
+                f"the file is corrupt"
+            )
         self.shard_steps.append(n_steps)
-        return {"index": table["index"].astype(np.int64), "seed": table["seed"].astype(np.int64),
-                "length": length.astype(np.int64), "return": table["return"].astype(np.float64),
-                "shard": np.full(n_ep, s, np.int64), "local_start": start.astype(np.int64),
-                "row": np.arange(n_ep, dtype=np.int64)}
+        return {
+            "index": table["index"].astype(np.int64),
+            "seed": table["seed"].astype(np.int64),
+            "length": length.astype(np.int64),
+            "return": table["return"].astype(np.float64),
+            "shard": np.full(n_ep, s, np.int64),
+            "local_start": start.astype(np.int64),
+            "row": np.arange(n_ep, dtype=np.int64),
+        }
 
     def _step_names(self) -> list[str]:
         return list(STEP_FIELDS) + [f"labels/{k}" for k in self.spec.labels]
@@ -228,7 +265,7 @@ class TrajectoryDataset:
     # ------------------------------------------------------------------ files (lazy, per process)
     def _file(self, s: int) -> h5py.File:
         if self._pid != os.getpid():
-            self._handles, self._dsets, self._pid = {}, {}, os.getpid()   # inherited through fork: never reuse
+            self._handles, self._dsets, self._pid = {}, {}, os.getpid()  # inherited through fork: never reuse
         f = self._handles.get(s)
         if f is None:
             f = self._handles[s] = _open_shard(self.shards[s])
@@ -287,8 +324,10 @@ class TrajectoryDataset:
             return np.arange(self.n_episodes, dtype=np.int64)
         episodes = np.asarray(episodes, dtype=np.int64).reshape(-1)
         if len(episodes) and (episodes.min() < 0 or episodes.max() >= self.n_episodes):
-            raise UserError(f"{self.path}: episode positions must be in [0, {self.n_episodes}), "
-                            f"got {episodes.min()}..{episodes.max()}")
+            raise UserError(
+                f"{self.path}: episode positions must be in [0, {self.n_episodes}), "
+                f"got {episodes.min()}..{episodes.max()}"
+            )
         return episodes
 
     def read(self, field: str, episodes: np.ndarray | None = None) -> np.ndarray:
@@ -309,22 +348,26 @@ class TrajectoryDataset:
             src = self._dataset(s, field)
             lo = int(self.episode_row[e]) if per_episode else int(self.episode_local_start[e])
             try:
-                src.read_direct(out, np.s_[lo:lo + n], np.s_[pos:pos + n])
+                src.read_direct(out, np.s_[lo : lo + n], np.s_[pos : pos + n])
             except (OSError, RuntimeError) as err:
-                raise UserError(f"{self.shards[s]}: field '{field}' cannot be read ({str(err).splitlines()[0]}); "
-                                f"the file is corrupt or truncated") from None
+                raise UserError(
+                    f"{self.shards[s]}: field '{field}' cannot be read ({str(err).splitlines()[0]}); "
+                    f"the file is corrupt or truncated"
+                ) from None
             pos += n
         return out
 
-    def windows(self, k: int = 1, split: SplitName = "train", fields: Sequence[str] = ("obs", "actions"),
-                cache: bool = True) -> "WindowDataset":
+    def windows(
+        self, k: int = 1, split: SplitName = "train", fields: Sequence[str] = ("obs", "actions"), cache: bool = True
+    ) -> WindowDataset:
         """Windows (t-k, ..., t) inside one episode of ``split``; see :class:`WindowDataset`."""
-        return WindowDataset(self, k=k, episodes=self.split(split), fields=tuple(fields), cache=cache,
-                             split_name=split)
+        return WindowDataset(self, k=k, episodes=self.split(split), fields=tuple(fields), cache=cache, split_name=split)
 
     def __repr__(self) -> str:
-        return (f"TrajectoryDataset({self.path}, env={self.spec.env_id}, episodes={self.n_episodes}, "
-                f"steps={self.n_steps}, agents={self.spec.n_agents})")
+        return (
+            f"TrajectoryDataset({self.path}, env={self.spec.env_id}, episodes={self.n_episodes}, "
+            f"steps={self.n_steps}, agents={self.spec.n_agents})"
+        )
 
 
 class WindowDataset(torch.utils.data.Dataset):
@@ -339,8 +382,15 @@ class WindowDataset(torch.utils.data.Dataset):
     For a DataLoader use :meth:`loader` (batched reads through ``__getitems__``).
     """
 
-    def __init__(self, ds: TrajectoryDataset, k: int, episodes: np.ndarray, fields: tuple[str, ...],
-                 cache: bool = True, split_name: str = "?"):
+    def __init__(
+        self,
+        ds: TrajectoryDataset,
+        k: int,
+        episodes: np.ndarray,
+        fields: tuple[str, ...],
+        cache: bool = True,
+        split_name: str = "?",
+    ):
         if not (isinstance(k, (int, np.integer)) and k >= 0):
             raise UserError(f"window k={k}: expected an integer >= 0 (1..4 for the objectives)")
         for field in fields:
@@ -352,13 +402,16 @@ class WindowDataset(torch.utils.data.Dataset):
         lengths = ds.episode_length[self.episodes]
         counts = np.maximum(lengths - self.k, 0)
         if counts.sum() == 0:
-            raise UserError(f"{ds.path}: split '{split_name}' has {len(self.episodes)} episode(s) and no window of "
-                            f"k+1={self.k + 1} steps (collect more or longer episodes, or use split='all')")
+            raise UserError(
+                f"{ds.path}: split '{split_name}' has {len(self.episodes)} episode(s) and no window of "
+                f"k+1={self.k + 1} steps (collect more or longer episodes, or use split='all')"
+            )
         self.item_episode = np.repeat(self.episodes, counts)
         """[W] episode position of each window."""
         first = np.concatenate([[0], np.cumsum(counts)[:-1]])
-        self.item_t = (np.arange(int(counts.sum()), dtype=np.int64) - np.repeat(first, counts)
-                       + self.k).astype(np.int64)
+        self.item_t = (np.arange(int(counts.sum()), dtype=np.int64) - np.repeat(first, counts) + self.k).astype(
+            np.int64
+        )
         """[W] step index (inside its episode) of each window's last element."""
         self._offsets = np.arange(-self.k, 1, dtype=np.int64)
         self._layouts: dict[str, tuple] = {}
@@ -408,10 +461,12 @@ class WindowDataset(torch.utils.data.Dataset):
             s, last = int(self._item_shard[i]), int(self._item_local[i])
             d = self.ds._dataset(s, field)
             try:
-                out[j] = d[last - k:last + 1]
+                out[j] = d[last - k : last + 1]
             except (OSError, RuntimeError) as err:
-                raise UserError(f"{self.ds.shards[s]}: field '{field}' cannot be read "
-                                f"({str(err).splitlines()[0]}); the file is corrupt or truncated") from None
+                raise UserError(
+                    f"{self.ds.shards[s]}: field '{field}' cannot be read "
+                    f"({str(err).splitlines()[0]}); the file is corrupt or truncated"
+                ) from None
         return out
 
     def __getitem__(self, i) -> dict:
@@ -446,8 +501,9 @@ class WindowDataset(torch.utils.data.Dataset):
         Yields dict field -> torch.Tensor [B, k+1, N, ...] (plus ``episode``, ``t``), in order.
         """
         sampler = _IndexStream(self, batch, seed, steps)
-        return torch.utils.data.DataLoader(self, batch_sampler=sampler, num_workers=workers,
-                                           collate_fn=_to_torch, persistent_workers=False)
+        return torch.utils.data.DataLoader(
+            self, batch_sampler=sampler, num_workers=workers, collate_fn=_to_torch, persistent_workers=False
+        )
 
 
 class _IndexStream(torch.utils.data.Sampler):

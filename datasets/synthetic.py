@@ -9,23 +9,43 @@ from __future__ import annotations
 
 import numpy as np
 
-from ma2cl.collect.env import TeamSpec
+from ma2cl.core.env import ActKind, ObsKind, TeamSpec
+from ma2cl.core.seeds import synthetic_episode_seed
 from ma2cl.datasets.format import Episode
 
 
-def synthetic_spec(obs_kind: str = "state", n_agents: int = 3, obs_size: int = 8, hw: tuple[int, int] = (48, 64),
-                   channels: int = 4, act_size: int = 2, act_kind: str = "continuous", global_state_size: int = 5,
-                   max_steps: int = 200, env_id: str | None = None) -> TeamSpec:
+def synthetic_spec(
+    obs_kind: ObsKind = "state",
+    n_agents: int = 3,
+    obs_size: int = 8,
+    hw: tuple[int, int] = (48, 64),
+    channels: int = 4,
+    act_size: int = 2,
+    act_kind: ActKind = "continuous",
+    global_state_size: int = 5,
+    max_steps: int = 200,
+    env_id: str | None = None,
+) -> TeamSpec:
     """A spec with a ``position`` label [N, 3]; state obs [N, obs_size] or images [N, H, W, C] uint8."""
     image = obs_kind == "image"
     obs_shape = (*hw, channels) if image else (obs_size,)
     valid = int(np.prod(obs_shape)) if image else obs_size
     return TeamSpec(
-        env_id=env_id or f"synthetic/{obs_kind}", n_agents=n_agents, obs_kind=obs_kind, obs_shape=obs_shape,
-        obs_dtype="uint8" if image else "float32", obs_valid_size=(valid,) * n_agents, act_kind=act_kind,
-        act_size=act_size, act_valid_size=(act_size if act_kind == "continuous" else 1,) * n_agents,
-        global_state_size=global_state_size, labels={"position": (n_agents, 3)}, control_hz=48.0,
-        max_steps=max_steps, options={"synthetic": True})
+        env_id=env_id or f"synthetic/{obs_kind}",
+        n_agents=n_agents,
+        obs_kind=obs_kind,
+        obs_shape=obs_shape,
+        obs_dtype="uint8" if image else "float32",
+        obs_valid_size=(valid,) * n_agents,
+        act_kind=act_kind,
+        act_size=act_size,
+        act_valid_size=(act_size if act_kind == "continuous" else 1,) * n_agents,
+        global_state_size=global_state_size,
+        labels={"position": (n_agents, 3)},
+        control_hz=48.0,
+        max_steps=max_steps,
+        options={"synthetic": True},
+    )
 
 
 def expected_step_value(seed: int, t: np.ndarray) -> np.ndarray:
@@ -42,10 +62,16 @@ def synthetic_episode(spec: TeamSpec, length: int, seed: int, terminated: bool =
     agent = np.arange(n) / 10.0
     if spec.obs_kind == "image":
         obs = rng.integers(0, 256, size=(T + 1, n, *spec.obs_shape), dtype=np.uint8)
-        obs[:, :, :8] //= 16          # some structure, so compression has something to do
-        marker = np.stack(np.broadcast_arrays(
-            (np.arange(T + 1) % 256)[:, None], np.arange(n)[None, :], np.full((T + 1, n), seed % 256),
-            (255 - np.arange(T + 1) % 256)[:, None]), axis=-1).astype(np.uint8)
+        obs[:, :, :8] //= 16  # some structure, so compression has something to do
+        marker = np.stack(
+            np.broadcast_arrays(
+                (np.arange(T + 1) % 256)[:, None],
+                np.arange(n)[None, :],
+                np.full((T + 1, n), seed % 256),
+                (255 - np.arange(T + 1) % 256)[:, None],
+            ),
+            axis=-1,
+        ).astype(np.uint8)
         obs[:, :, 0, 0, : min(4, spec.obs_shape[-1])] = marker[..., : min(4, spec.obs_shape[-1])]
     else:
         obs = rng.normal(size=(T + 1, n, *spec.obs_shape)).astype(np.float32)
@@ -59,10 +85,19 @@ def synthetic_episode(spec: TeamSpec, length: int, seed: int, terminated: bool =
     (term if terminated else trunc)[-1] = True
     gs = np.repeat(expected_step_value(seed, t)[:, None], spec.global_state_size, axis=1).astype(np.float32)
     labels = {name: rng.normal(size=(T, *shape)).astype(np.float32) for name, shape in spec.labels.items()}
-    return Episode(obs=obs[:T], actions=actions, reward=rng.normal(size=T).astype(np.float32), terminated=term,
-                   truncated=trunc, global_state=gs, labels=labels, final_obs=obs[T], seed=int(seed))
+    return Episode(
+        obs=obs[:T],
+        actions=actions,
+        reward=rng.normal(size=T).astype(np.float32),
+        terminated=term,
+        truncated=trunc,
+        global_state=gs,
+        labels=labels,
+        final_obs=obs[T],
+        seed=int(seed),
+    )
 
 
 def synthetic_episodes(spec: TeamSpec, lengths, seed: int = 0) -> list[Episode]:
-    """One episode per entry of ``lengths``; episode e has seed ``seed * 100003 + e``."""
-    return [synthetic_episode(spec, L, seed * 100003 + e) for e, L in enumerate(lengths)]
+    """One episode per entry of ``lengths``; episode e has seed ``synthetic_episode_seed(seed, e)``."""
+    return [synthetic_episode(spec, L, synthetic_episode_seed(seed, e)) for e, L in enumerate(lengths)]

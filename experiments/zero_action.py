@@ -6,19 +6,23 @@
 from __future__ import annotations
 
 import json
+import sys
 from dataclasses import dataclass, field
 from typing import Annotated
 
 import numpy as np
 import tyro
 
-from ma2cl.collect.registry import EnvConfig, make_env
-from ma2cl.finetune.evaluate import eval_seeds, run_episodes
+from ma2cl.collect.drones.options import DronesOptions
+from ma2cl.collect.registry import EnvOptions, make_env
+from ma2cl.core.config import parse
+from ma2cl.core.seeds import eval_seeds
+from ma2cl.finetune.evaluate import run_episodes
 
 
 @dataclass
 class Args:
-    env: Annotated[EnvConfig, tyro.conf.OmitArgPrefixes] = field(default_factory=EnvConfig)
+    env: Annotated[EnvOptions, tyro.conf.OmitArgPrefixes] = field(default_factory=DronesOptions)
     episodes: int = 10
     seed: int = 0
 
@@ -34,7 +38,7 @@ class ZeroPolicy:
 
 
 if __name__ == "__main__":
-    args = tyro.cli(Args)
+    args = parse(Args, sys.argv[1:], prog="experiments/zero_action.py")  # the env options of ENV's family
     spec = make_env(args.env).spec
     res = run_episodes(ZeroPolicy(spec), args.env, eval_seeds(args.seed, args.episodes))
     print(json.dumps({"policy": "zero-action", "env": args.env.env, **res}))

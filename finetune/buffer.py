@@ -12,7 +12,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from ma2cl.collect.env import TeamSpec
+from ma2cl.core.env import TeamSpec
 from ma2cl.finetune.ppo import gae
 
 
@@ -25,9 +25,12 @@ class RolloutBuffer:
         self.global_state = torch.zeros((T + 1, K, spec.global_state_size))
         if spec.act_kind == "discrete":
             self.actions = torch.zeros((T, K, N), dtype=torch.long)
+            self.log_prob = torch.zeros((T, K, N))
         else:
+            # the policy's unclipped samples (what the log-probabilities score); the environment gets them clipped
             self.actions = torch.zeros((T, K, N, spec.act_size))
-        self.log_prob = torch.zeros((T, K, N))
+            # log-probabilities per action dimension (summed in the loss for --ratio joint)
+            self.log_prob = torch.zeros((T, K, N, spec.act_size))
         self.values = torch.zeros((T + 1, K, N))
         """Critic outputs as predicted (normalised when a ValueNorm is used)."""
         self.final_values = torch.zeros((T, K, N))
@@ -75,7 +78,8 @@ class RolloutBuffer:
     def sample_windows(self, k: int, batch: int, generator: torch.Generator | None = None,
                        starts: np.ndarray | None = None) -> dict[str, Tensor] | None:
         """An auxiliary batch like a dataset window batch: obs [B, k+1, N, ...], actions [B, k+1, N, A]
-        ([B, k+1, N] int64 for discrete actions).
+        ([B, k+1, N] int64 for discrete actions). Continuous actions are clipped to [-1, 1]: what the
+        environment executed and what a dataset records (the buffer keeps the policy's unclipped samples).
 
         Windows never cross an episode boundary; None when the rollout has no valid window.
         ``starts``: ``window_starts(k)`` computed once for this rollout (recomputed when None).
@@ -89,4 +93,7 @@ class RolloutBuffer:
         steps = t[:, None] + np.arange(-k, 1)[None, :]                   # [B, k+1]
         envs = e[:, None].repeat(k + 1, 1)
         obs = self.obs[steps, envs]
-        return {"obs": obs, "actions": self.actions[steps, envs]}
+        actions = self.actions[steps, envs]
+        if self.spec.act_kind == "continuous":
+            actions = actions.clamp(-1.0, 1.0)
+        return {"obs": obs, "actions": actions}

@@ -1,8 +1,11 @@
 """Action distributions of the policies, aware of padded action dimensions.
 
-Continuous: a diagonal Gaussian with a learned state-independent log-std. Agents with fewer real
-action entries than the padded size (``spec.act_valid_size``) only count their real entries in
-log-probabilities and entropies. Discrete: a categorical over ``spec.act_size`` choices.
+Continuous: a diagonal Gaussian with a learned state-independent log-std; its log-probabilities
+and entropies are kept per action dimension ([B, N, A]), so the PPO loss can take one ratio per
+dimension (MAT's reference) or sum them into one ratio per agent (``--ratio``,
+``finetune/ppo.py: policy_loss``). Agents with fewer real action entries than the padded size
+(``spec.act_valid_size``) have zeros at the padded entries, which never count. Discrete: a
+categorical over ``spec.act_size`` choices, one log-probability per agent ([B, N]).
 """
 
 from __future__ import annotations
@@ -12,7 +15,8 @@ import math
 import torch
 from torch import Tensor
 
-from ma2cl.collect.env import TeamSpec
+from ma2cl.core.env import TeamSpec
+from ma2cl.pretrain.layers import init_linear  # noqa: F401  (re-exported: the policies' initialisation)
 
 
 def action_mask(spec: TeamSpec) -> Tensor:
@@ -38,14 +42,15 @@ class Gaussian:
         return self.mean * self.mask
 
     def log_prob(self, actions: Tensor) -> Tensor:
-        """actions [B, N, A] -> [B, N], summed over real entries."""
+        """actions [B, N, A] -> per-dimension log-probabilities [B, N, A] (0 at padded entries)."""
         z = (actions - self.mean) * torch.exp(-self.log_std)
         lp = -0.5 * z**2 - self.log_std - 0.5 * math.log(2 * math.pi)
-        return (lp * self.mask).sum(-1)
+        return lp * self.mask
 
     def entropy(self) -> Tensor:
+        """Per-dimension entropies [B, N, A] (0 at padded entries)."""
         ent = 0.5 + 0.5 * math.log(2 * math.pi) + self.log_std
-        return (ent * self.mask).sum(-1)
+        return ent * self.mask
 
 
 class Categorical:
@@ -65,11 +70,3 @@ class Categorical:
 
     def entropy(self) -> Tensor:
         return -(self.logits.exp() * self.logits).sum(-1)
-
-
-def init_linear(layer: torch.nn.Linear, gain: float) -> torch.nn.Linear:
-    """Orthogonal weights with ``gain`` and zero bias (the MAPPO / MAT initialisation)."""
-    torch.nn.init.orthogonal_(layer.weight, gain=gain)
-    if layer.bias is not None:
-        torch.nn.init.zeros_(layer.bias)
-    return layer

@@ -6,28 +6,23 @@ import json
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
 import tyro
 
-import numpy as np
-
-from ma2cl.collect.registry import EnvConfig, make_env
+from ma2cl.collect.registry import EnvOptions, make_env
 from ma2cl.core.errors import UserError
-
-EVAL_SEED_OFFSET = 1_000_003
-
-
-def eval_seeds(seed: int, episodes: int) -> list[int]:
-    """Environment seeds of evaluation episodes: fixed for a run seed, disjoint from training seeds."""
-    ss = np.random.SeedSequence([seed, EVAL_SEED_OFFSET])
-    return [int(s) & 0x7FFFFFFF for s in ss.generate_state(episodes)]
+from ma2cl.core.seeds import eval_seeds
+from ma2cl.core.video import check_video_path, write_video
 
 
-def run_episodes(policy, env_cfg: EnvConfig, seeds: list[int], video: Path | None = None) -> dict:
+def run_episodes(policy, env_cfg: EnvOptions, seeds: list[int], video: Path | None = None) -> dict:
     """Run one episode per seed, all in lockstep in this process.
 
     ``policy`` has ``act_batch(obs [K, N, ...], global_state [K, S]) -> actions``. Returns returns and
-    lengths per episode and their mean. ``video`` writes the first episode's frames as MP4.
+    lengths per episode and their mean. ``video`` writes the first episode's frames (.gif or .mp4).
     """
+    if video is not None:
+        video = check_video_path(video, "--video")
     envs = [make_env(env_cfg) for _ in seeds]
     frames: list[np.ndarray] = []
     try:
@@ -54,25 +49,9 @@ def run_episodes(policy, env_cfg: EnvConfig, seeds: list[int], video: Path | Non
         for env in envs:
             env.close()
     if video is not None:
-        write_video(Path(video), frames, fps=min(int(envs[0].spec.control_hz), 60) or 30)
+        write_video(video, frames, fps=min(int(envs[0].spec.control_hz), 60) or 30)
     return {"mean_return": float(returns.mean()), "std_return": float(returns.std()),
             "returns": returns.tolist(), "lengths": lengths.tolist(), "seeds": list(seeds)}
-
-
-def write_video(path: Path, frames: list[np.ndarray], fps: int) -> None:
-    """RGB frames [H, W, 3] uint8 -> MP4 (mp4v) with OpenCV."""
-    import cv2
-
-    if not frames:
-        raise UserError(f"--video {path}: the environment produced no frames")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    h, w = frames[0].shape[:2]
-    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), fps, (w, h))
-    if not writer.isOpened():
-        raise UserError(f"--video {path}: OpenCV cannot write this file (expected a path ending in .mp4)")
-    for f in frames:
-        writer.write(cv2.cvtColor(np.ascontiguousarray(f[..., :3]), cv2.COLOR_RGB2BGR))
-    writer.release()
 
 
 @dataclass
@@ -90,7 +69,7 @@ class EvalConfig:
     json: bool = False
     """Print the result as one JSON object (keys mean_return, std_return, returns, lengths, ...)."""
     video: Path | None = None
-    """Write the first episode as an MP4 video to this path."""
+    """Write the first episode as a video to this path (.mp4 or .gif)."""
     threads: int = 1
     """Torch CPU threads."""
 

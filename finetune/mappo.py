@@ -10,19 +10,9 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
-from ma2cl.collect.env import TeamSpec
-from ma2cl.finetune.distributions import Categorical, Gaussian, action_mask, init_linear
-
-
-def mlp(in_size: int, hidden: int, layers: int, out_size: int, out_gain: float) -> nn.Sequential:
-    """LayerNorm on the input, ``layers`` hidden Linear + ReLU layers, a linear output."""
-    mods: list[nn.Module] = [nn.LayerNorm(in_size)]
-    size = in_size
-    for _ in range(layers):
-        mods += [init_linear(nn.Linear(size, hidden), gain=2**0.5), nn.ReLU(), nn.LayerNorm(hidden)]
-        size = hidden
-    mods.append(init_linear(nn.Linear(size, out_size), gain=out_gain))
-    return nn.Sequential(*mods)
+from ma2cl.core.env import TeamSpec
+from ma2cl.finetune.distributions import Categorical, Gaussian, action_mask
+from ma2cl.pretrain.layers import init_linear, mlp
 
 
 class MAPPOPolicy(nn.Module):
@@ -39,7 +29,8 @@ class MAPPOPolicy(nn.Module):
         self.action_head = init_linear(nn.Linear(e, spec.act_size), gain=gain)
         if spec.act_kind == "continuous":
             self.log_std = nn.Parameter(torch.full((spec.act_size,), float(torch.tensor(init_std).log())))
-        self.critic = mlp(spec.global_state_size, critic_hidden, critic_layers, 1, out_gain=1.0)
+        self.critic = mlp([spec.global_state_size, *[critic_hidden] * critic_layers, 1], nn.ReLU, input_norm=True,
+                          hidden_norm=True, gains=[2**0.5] * critic_layers + [1.0])
         self.register_buffer("act_mask", action_mask(spec), persistent=False)
 
     def distribution(self, obs: Tensor):

@@ -10,62 +10,11 @@ over the shifted joint action; causal masks make both give the same distribution
 from __future__ import annotations
 
 import torch
-import torch.nn.functional as F
 from torch import Tensor, nn
 
-from ma2cl.collect.env import TeamSpec
-from ma2cl.core.errors import UserError
-from ma2cl.finetune.distributions import Categorical, Gaussian, action_mask, init_linear
-
-
-class Attention(nn.Module):
-    """Multi-head attention with the query from one sequence and keys/values from another.
-
-    The parameters are named and initialised like ``torch.nn.MultiheadAttention`` (``in_proj_weight``
-    [3E, E] = query, key, value rows; ``in_proj_bias`` [3E]; ``out_proj``), so checkpoints keep their
-    keys. The forward is lean (fused projections, ``scaled_dot_product_attention``) and has the
-    pieces incremental decoding needs: projecting the query, projecting keys/values, attending.
-    Heads are laid out as [B, H, L, E/H].
-    """
-
-    def __init__(self, embed_dim: int, heads: int):
-        super().__init__()
-        if embed_dim % heads:
-            raise UserError(f"--heads {heads}: must divide the embedding size {embed_dim}")
-        self.embed_dim, self.heads = embed_dim, heads
-        self.in_proj_weight = nn.Parameter(torch.empty(3 * embed_dim, embed_dim))
-        self.in_proj_bias = nn.Parameter(torch.empty(3 * embed_dim))
-        self.out_proj = nn.Linear(embed_dim, embed_dim)
-        nn.init.xavier_uniform_(self.in_proj_weight)
-        nn.init.zeros_(self.in_proj_bias)
-        nn.init.zeros_(self.out_proj.bias)
-
-    def _heads(self, x: Tensor, parts: int) -> Tensor:
-        """[B, L, parts * E] -> [parts, B, H, L, E/H]."""
-        b, n, _ = x.shape
-        return x.view(b, n, parts, self.heads, self.embed_dim // self.heads).permute(2, 0, 3, 1, 4)
-
-    def query(self, x: Tensor) -> Tensor:
-        """x [B, L, E] -> queries [B, H, L, E/H]."""
-        e = self.embed_dim
-        return self._heads(F.linear(x, self.in_proj_weight[:e], self.in_proj_bias[:e]), 1)[0]
-
-    def keys_values(self, x: Tensor) -> tuple[Tensor, Tensor]:
-        """x [B, L, E] -> keys, values [B, H, L, E/H]."""
-        e = self.embed_dim
-        k, v = self._heads(F.linear(x, self.in_proj_weight[e:], self.in_proj_bias[e:]), 2)
-        return k, v
-
-    def query_keys_values(self, x: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-        """Self-attention projections in one matmul: x [B, L, E] -> q, k, v [B, H, L, E/H]."""
-        q, k, v = self._heads(F.linear(x, self.in_proj_weight, self.in_proj_bias), 3)
-        return q, k, v
-
-    def attend(self, q: Tensor, k: Tensor, v: Tensor, causal: bool) -> Tensor:
-        """q [B, H, Lq, d], k / v [B, H, Lk, d] -> [B, Lq, E] (causal: query i sees keys 0..i)."""
-        y = F.scaled_dot_product_attention(q, k, v, is_causal=causal)
-        b, _, n, _ = y.shape
-        return self.out_proj(y.transpose(1, 2).reshape(b, n, self.embed_dim))
+from ma2cl.core.env import TeamSpec
+from ma2cl.finetune.distributions import Categorical, Gaussian, action_mask
+from ma2cl.pretrain.layers import Attention, mlp
 
 
 class DecodeBlock(nn.Module):
@@ -76,8 +25,7 @@ class DecodeBlock(nn.Module):
         self.self_attn = Attention(embed_dim, heads)
         self.cross_attn = Attention(embed_dim, heads)
         self.ln1, self.ln2, self.ln3 = nn.LayerNorm(embed_dim), nn.LayerNorm(embed_dim), nn.LayerNorm(embed_dim)
-        self.mlp = nn.Sequential(init_linear(nn.Linear(embed_dim, embed_dim), 2**0.5), nn.GELU(),
-                                 init_linear(nn.Linear(embed_dim, embed_dim), 0.01))
+        self.mlp = mlp([embed_dim, embed_dim, embed_dim], nn.GELU, gains=[2**0.5, 0.01])
 
     def forward(self, x: Tensor, rep: Tensor) -> Tensor:
         """Teacher-forced: x [B, N, E] embedded shifted actions, rep [B, N, E] -> [B, N, E]."""
@@ -122,12 +70,11 @@ class MATDecoder(nn.Module):
         super().__init__()
         self.spec = spec
         a_in = spec.act_size + 1 if spec.act_kind == "discrete" else spec.act_size
-        self.action_embed = nn.Sequential(init_linear(nn.Linear(a_in, embed_dim, bias=spec.act_kind != "discrete"),
-                                                      2**0.5), nn.GELU())
+        self.action_embed = mlp([a_in, embed_dim], nn.GELU, activate_last=True, gains=[2**0.5],
+                                bias=spec.act_kind != "discrete")
         self.ln = nn.LayerNorm(embed_dim)
         self.blocks = nn.ModuleList(DecodeBlock(embed_dim, heads) for _ in range(blocks))
-        self.head = nn.Sequential(init_linear(nn.Linear(embed_dim, embed_dim), 2**0.5), nn.GELU(),
-                                  nn.LayerNorm(embed_dim), init_linear(nn.Linear(embed_dim, spec.act_size), gain))
+        self.head = mlp([embed_dim, embed_dim, spec.act_size], nn.GELU, hidden_norm=True, gains=[2**0.5, gain])
         if spec.act_kind == "continuous":
             self.log_std = nn.Parameter(torch.full((spec.act_size,), float(torch.tensor(init_std).log())))
 
@@ -161,8 +108,7 @@ class MATPolicy(nn.Module):
         self.spec = spec
         self.encoder = encoder
         e = encoder.embed_dim
-        self.value_head = nn.Sequential(init_linear(nn.Linear(e, e), 2**0.5), nn.GELU(), nn.LayerNorm(e),
-                                        init_linear(nn.Linear(e, 1), 1.0))
+        self.value_head = mlp([e, e, 1], nn.GELU, hidden_norm=True, gains=[2**0.5, 1.0])
         self.decoder = MATDecoder(spec, e, blocks, heads, gain, init_std)
         self.register_buffer("act_mask", action_mask(spec), persistent=False)
 

@@ -26,8 +26,8 @@ class PlotConfig:
 
 
 def curve(run: Path, metric: str) -> tuple[list[int], list[float]]:
-    """(steps, values) of ``metric`` in a run's metrics.jsonl."""
-    rows = [r for r in read_metrics(run) if metric in r]
+    """(steps, values) of ``metric`` in a run's metrics.jsonl (non-finite values, stored as null, skipped)."""
+    rows = [r for r in read_metrics(run) if r.get(metric) is not None]
     return [r["step"] for r in rows], [r[metric] for r in rows]
 
 

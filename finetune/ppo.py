@@ -1,14 +1,25 @@
 """The PPO core shared by MAPPO and MAT: GAE, value normalisation and the three loss terms.
 
-Shapes: T rollout steps, K environments, N agents. Every loss takes an ``active`` mask (1 where an
-agent is alive and its entry counts) and averages over active entries only.
+Shapes: T rollout steps, K environments, N agents, A action dimensions. Every loss takes an
+``active`` mask (1 where an agent is alive and its entry counts) and averages over active entries only.
+
+The ratio of the clipped surrogate (``--ratio``): ``per-dim`` (MAT's reference) takes one ratio per
+action dimension, clips each, sums the surrogates over dimensions and averages the entropy over
+dimensions; ``joint`` (MAPPO's reference) sums the log-probabilities over dimensions into one ratio
+per agent and sums the entropy over dimensions. With A > 1 the joint ratio leaves the clip range
+much sooner, so the same clip epsilon is a tighter trust region.
 """
 
 from __future__ import annotations
 
+from typing import Literal
+
 import numpy as np
 import torch
 from torch import Tensor
+
+RatioMode = Literal["per-dim", "joint"]
+RATIO_MODES: tuple[str, ...] = ("per-dim", "joint")
 
 
 def gae(rewards: np.ndarray, values: np.ndarray, final_values: np.ndarray, terminated: np.ndarray,
@@ -63,7 +74,10 @@ class ValueNorm(torch.nn.Module):
 
     @torch.no_grad()
     def update(self, x: Tensor, mask: Tensor | None = None) -> None:
-        """x: any shape; mask: same shape (1 = include). Batch mean and mean square enter the EMA."""
+        """x: any shape; mask: same shape (1 = include). Batch mean and mean square enter the EMA.
+
+        The trainer feeds each minibatch's returns before its value loss (``--value-norm-update minibatch``,
+        as the MAT and MAPPO references do), or the whole rollout's once (``rollout``)."""
         x = x.detach().to(torch.float64)
         if mask is None:
             mask = torch.ones_like(x)
@@ -97,20 +111,56 @@ def normalize_advantages(adv: Tensor, mask: Tensor, eps: float = 1e-5) -> Tensor
     return (adv - mean) / (var.sqrt() + eps) * mask
 
 
-def policy_loss(log_prob: Tensor, old_log_prob: Tensor, advantages: Tensor, active: Tensor,
-                clip: float) -> tuple[Tensor, dict[str, float]]:
-    """Clipped surrogate: -mean(min(r A, clip(r, 1-eps, 1+eps) A)), r = exp(logp - old logp).
+def per_dimension(x: Tensor, active: Tensor) -> Tensor:
+    """Log-probabilities or entropies as [B, N, A]: continuous ones already are; discrete ones [B, N] are one
+    dimension ([B, N, 1])."""
+    return x if x.dim() > active.dim() else x.unsqueeze(-1)
 
-    All inputs [B, N] (log-probs summed over action dimensions).
+
+def policy_loss(log_prob: Tensor, old_log_prob: Tensor, advantages: Tensor, active: Tensor, clip: float,
+                ratio: RatioMode = "joint", dims: Tensor | None = None) -> tuple[Tensor, dict[str, float]]:
+    """Clipped surrogate -mean(min(r A, clip(r, 1-eps, 1+eps) A)) over active agents.
+
+    log_prob, old_log_prob: [B, N, A] per action dimension (0 at padded entries), or [B, N] for discrete
+    actions (one dimension); advantages, active: [B, N]; dims: [N, A] 1 for an agent's real action
+    dimensions (default: all). ``joint``: one ratio per agent, r = exp(sum_a logp - sum_a old logp).
+    ``per-dim``: one ratio per real dimension, r_a = exp(logp_a - old logp_a); the surrogates are summed over
+    dimensions, then averaged over active agents. ``clip_frac`` counts the ratios outside the clip range
+    (agents, or real dimensions); ``approx_kl`` is the joint estimate mean((r - 1) - log r) in both modes.
     """
-    ratio = torch.exp(log_prob - old_log_prob)
-    surr1 = ratio * advantages
-    surr2 = torch.clamp(ratio, 1.0 - clip, 1.0 + clip) * advantages
-    loss = -masked_mean(torch.min(surr1, surr2), active)
+    log_prob, old_log_prob = per_dimension(log_prob, active), per_dimension(old_log_prob, active)
+    joint_log_ratio = log_prob.sum(-1) - old_log_prob.sum(-1)                    # [B, N]
+    if ratio == "joint":
+        r, adv, weight = torch.exp(joint_log_ratio), advantages, active
+    elif ratio == "per-dim":
+        r, adv = torch.exp(log_prob - old_log_prob), advantages.unsqueeze(-1)     # [B, N, A], [B, N, 1]
+        real = torch.ones_like(r[0]) if dims is None else dims                    # [N, A]
+        weight = active.unsqueeze(-1) * real
+    else:
+        raise ValueError(f"ratio {ratio!r}: expected one of {RATIO_MODES}")
+    surrogate = torch.min(r * adv, torch.clamp(r, 1.0 - clip, 1.0 + clip) * adv)
+    if ratio == "per-dim":
+        surrogate = (surrogate * real).sum(-1)                                    # [B, N]
+    loss = -masked_mean(surrogate, active)
     with torch.no_grad():
-        clip_frac = masked_mean(((ratio - 1.0).abs() > clip).float(), active).item()
-        approx_kl = masked_mean((ratio - 1.0) - (log_prob - old_log_prob), active).item()
+        clip_frac = masked_mean(((r - 1.0).abs() > clip).float(), weight).item()
+        approx_kl = masked_mean((torch.exp(joint_log_ratio) - 1.0) - joint_log_ratio, active).item()
     return loss, {"clip_frac": clip_frac, "approx_kl": approx_kl}
+
+
+def entropy_mean(entropy: Tensor, active: Tensor, ratio: RatioMode = "joint", dims: Tensor | None = None) -> Tensor:
+    """The entropy bonus: per agent the sum over action dimensions (``joint``) or their mean over the real
+    dimensions (``per-dim``, MAT's reference), then the mean over active agents.
+
+    entropy: [B, N, A] per dimension (0 at padded entries) or [B, N] (discrete); dims: [N, A] as in
+    :func:`policy_loss`.
+    """
+    entropy = per_dimension(entropy, active)
+    per_agent = entropy.sum(-1)
+    if ratio == "per-dim":
+        real = entropy.new_full((entropy.shape[-2],), entropy.shape[-1]) if dims is None else dims.sum(-1)
+        per_agent = per_agent / real
+    return masked_mean(per_agent, active)
 
 
 def huber(x: Tensor, delta: float) -> Tensor:

@@ -1,9 +1,12 @@
-"""Online fine-tuning: MAPPO or MAT on K environments in worker processes, optionally from a
-pretrained encoder and with an auxiliary representation loss (MA2CL or MAJOR) trained jointly.
+"""Online fine-tuning: an algorithm of the registry (``finetune/algorithms.py``: MAPPO, MAT) on K
+environments in worker processes, optionally from a pretrained encoder and with an auxiliary
+representation loss (a pretraining objective: MA2CL or MAJOR) trained jointly.
 
     ma2cl finetune mamujoco/HalfCheetah-2x3 --algo mappo --steps 1000000 --out runs/cheetah
     ma2cl finetune drones/leader_follower --algo mat --encoder runs/pretrain --aux ma2cl --out runs/lf
 
+``finetune()`` sets up a :class:`FinetuneJob`, then runs its phases once per iteration
+(``rollout``, ``update``, ``log``: metrics, evaluation and checkpoint when due).
 One iteration: a rollout of ``rollout`` steps in each of ``envs`` environments, GAE (bootstrapping
 on time limits, not on terminations), then ``epochs`` x ``minibatches`` PPO updates; with ``--aux``
 every minibatch also draws ``aux_batch`` windows from the rollout (never across an episode
@@ -17,27 +20,43 @@ import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Annotated, Literal
+from typing import TYPE_CHECKING, Annotated, Any, Literal, TypedDict, TypeVar, cast
 
 import numpy as np
 import torch
 import tyro
 
-from ma2cl.collect.env import TeamSpec
-from ma2cl.collect.registry import EnvConfig
+from ma2cl.collect.registry import DronesOptions, EnvOptions
+from ma2cl.core.env import TeamSpec
 from ma2cl.core.errors import UserError
-from ma2cl.finetune.presets import auto_preset, preset_values
-from ma2cl.finetune.seeds import EpisodeSeeds
+from ma2cl.core.seeds import EpisodeSeeds
+from ma2cl.finetune.algorithms import AlgoName, algorithm_help, get_algorithm
+from ma2cl.finetune.ppo import RATIO_MODES
+from ma2cl.finetune.presets import DEFAULT_PRESET, auto_preset, preset_values
+from ma2cl.pretrain.objectives import build_objective, get_objective, objective_names
+
+if TYPE_CHECKING:
+    from ma2cl.collect.vec import VecTeamEnv
+    from ma2cl.finetune.policy import Policy
+
+    AuxName = str
+else:
+    AuxName = Literal[("none", *objective_names(auxiliary=True))]
+
+
+def _aux_help() -> str:
+    return ("Auxiliary loss trained jointly with RL, a pretraining objective: "
+            f"{', '.join(objective_names(auxiliary=True))}; or none.")
 
 
 @dataclass
 class FinetuneConfig:
     """Train MAPPO or MAT online, optionally from a pretrained encoder (fields left unset come from --preset)."""
 
-    env: Annotated[EnvConfig, tyro.conf.OmitArgPrefixes] = field(default_factory=EnvConfig)
+    env: Annotated[EnvOptions, tyro.conf.OmitArgPrefixes] = field(default_factory=DronesOptions)
     """The environment and its options."""
-    algo: Literal["mappo", "mat"] = "mappo"
-    """Algorithm: mappo = shared actor + centralised critic, mat = Multi-Agent Transformer."""
+    algo: Annotated[AlgoName, tyro.conf.arg(help=algorithm_help())] = "mappo"
+    """Algorithm (the registry of finetune/algorithms.py)."""
     steps: int = 200_000
     """Environment steps to train for (joint team steps, all environments together)."""
     out: Path = Path("runs/finetune")
@@ -66,6 +85,9 @@ class FinetuneConfig:
     """Minibatches per epoch."""
     clip: float | None = None
     """PPO ratio clip epsilon."""
+    ratio: Literal["per-dim", "joint"] | None = None
+    """PPO ratio: per-dim = one per action dimension, surrogates summed and entropy averaged over dimensions
+    (MAT's reference; the MAT presets); joint = one per agent from the summed log-probabilities (MAPPO's)."""
     value_clip: float | None = None
     """Value clip range (around the rollout's values, in normalised units)."""
     entropy: float | None = None
@@ -84,6 +106,9 @@ class FinetuneConfig:
     """Huber loss delta of the value loss."""
     value_norm: bool = True
     """Normalise value targets with running statistics (ValueNorm)."""
+    value_norm_update: Literal["minibatch", "rollout"] | None = None
+    """When the ValueNorm statistics take in returns: minibatch = each minibatch's, before its value loss (both
+    references; every preset); rollout = the whole rollout's once, before the epochs."""
     init_std: float = 0.5
     """Initial standard deviation of continuous actions (state-independent, learned)."""
 
@@ -99,7 +124,7 @@ class FinetuneConfig:
     heads: int = 1
     """(mat) Attention heads."""
     encoder_kind: Literal["auto", "mlp", "cnn", "mat"] = "auto"
-    """Fresh encoder kind; auto = mat for MAT, cnn for images, else mlp."""
+    """Fresh encoder kind; auto = the algorithm's default for the observation kind (mappo: cnn/mlp, mat: mat)."""
 
     # --- encoder reuse
     encoder: Path | None = None
@@ -110,8 +135,8 @@ class FinetuneConfig:
     """Encoder learning rate = this x the actor learning rate (finetune mode)."""
 
     # --- auxiliary representation loss (joint training)
-    aux: Literal["none", "ma2cl", "major"] = "none"
-    """Auxiliary loss trained jointly with RL: ma2cl (masked attentive contrastive), major, or none."""
+    aux: Annotated[AuxName, tyro.conf.arg(help=_aux_help())] = "none"
+    """Auxiliary loss trained jointly with RL (the pretraining objectives registered as auxiliary), or none."""
     aux_weight: float = 1.0
     """lambda: weight of the auxiliary loss."""
     aux_batch: int | None = None
@@ -138,42 +163,101 @@ class FinetuneConfig:
     """Show a progress bar (a log line every 10 s off a terminal)."""
 
 
+T = TypeVar("T")
+
+
+def given(value: T | None) -> T:
+    """A preset field of a resolved config (:func:`resolve` sets every one); ValueError on an unresolved config."""
+    if value is None:
+        raise ValueError("a preset field is unset: pass the config through finetune.train.resolve() first")
+    return value
+
+
 PRESET_FIELDS = ("envs", "rollout", "lr", "critic_lr", "epochs", "minibatches", "clip", "value_clip", "entropy",
                  "gamma", "gae_lambda", "max_grad_norm", "adam_eps", "gain", "hidden", "layers", "aux_batch",
-                 "aux_tau")
+                 "aux_tau", "ratio", "value_norm_update")
 
 
 def resolve(cfg: FinetuneConfig) -> FinetuneConfig:
     """Fill unset fields from the preset, validate, and return the resolved config."""
-    preset = auto_preset(cfg.env.env) if cfg.preset == "auto" else cfg.preset
-    values = preset_values(preset, cfg.algo)
+    algorithm = get_algorithm(cfg.algo)
+    preset = cfg.preset
+    if preset == "auto":        # the env's benchmark preset where the algorithm has one
+        preset = auto_preset(cfg.env.env)
+        preset = preset if preset in algorithm.presets else DEFAULT_PRESET
+    values = preset_values(preset, algorithm.name, algorithm.presets)
     cfg = dataclasses.replace(cfg, preset=preset,
                               **{k: values[k] for k in PRESET_FIELDS if getattr(cfg, k) is None})
-    positive = {"steps": cfg.steps, "envs": cfg.envs, "rollout": cfg.rollout, "epochs": cfg.epochs,
-                "minibatches": cfg.minibatches, "hidden": cfg.hidden, "layers": cfg.layers,
-                "aux_batch": cfg.aux_batch, "eval_episodes": cfg.eval_episodes, "threads": cfg.threads}
-    for name, v in positive.items():
-        if v < 1:
-            raise UserError(f"--{name.replace('_', '-')} {v}: expected a positive number")
+    _check_numbers(cfg)
+    envs, rows = given(cfg.envs), given(cfg.envs) * given(cfg.rollout)
     if cfg.workers is not None and cfg.workers < 0:
         raise UserError(f"--workers {cfg.workers}: expected 0 (step in this process) or more")
-    if cfg.workers is None or cfg.workers > cfg.envs:
+    if cfg.workers is None or cfg.workers > envs:
         from ma2cl.collect.vec import default_workers
 
-        cfg = dataclasses.replace(cfg, workers=default_workers(cfg.envs) if cfg.workers is None else cfg.envs)
-    if cfg.envs * cfg.rollout < cfg.minibatches:
-        raise UserError(f"--minibatches {cfg.minibatches}: more than the {cfg.envs * cfg.rollout} rows of a "
+        cfg = dataclasses.replace(cfg, workers=default_workers(envs) if cfg.workers is None else envs)
+    if rows < given(cfg.minibatches):
+        raise UserError(f"--minibatches {cfg.minibatches}: more than the {rows} rows of a "
                         f"rollout (--envs x --rollout)")
-    if not 0.0 < cfg.gamma <= 1.0 or not 0.0 <= cfg.gae_lambda <= 1.0:
-        raise UserError(f"--gamma {cfg.gamma} / --gae-lambda {cfg.gae_lambda}: expected values in (0, 1]")
+    for name, choices in (("ratio", RATIO_MODES), ("value_norm_update", ("minibatch", "rollout"))):
+        if getattr(cfg, name) not in choices:
+            raise UserError(f"{_flag(name)} {getattr(cfg, name)}: expected one of {', '.join(choices)}")
+    aux_names = objective_names(auxiliary=True)
+    if cfg.aux != "none" and cfg.aux not in aux_names:
+        raise UserError(f"--aux {cfg.aux}: expected none or one of {', '.join(aux_names)} (the pretraining "
+                        f"objectives usable as auxiliary losses)")
     if cfg.aux != "none" and cfg.encoder_mode == "frozen":
         raise UserError(f"--aux {cfg.aux} trains the encoder, but --encoder-mode frozen keeps it fixed; "
                         f"use --encoder-mode finetune or --aux none")
     if cfg.encoder is not None and not Path(cfg.encoder).exists():
         raise UserError(f"--encoder {cfg.encoder}: not found (expected a pretraining run directory)")
+    return cfg
+
+
+def _flag(name: str) -> str:
+    return "--" + name.replace("_", "-")
+
+
+POSITIVE_COUNTS = ("steps", "envs", "rollout", "epochs", "minibatches", "hidden", "layers", "aux_batch",
+                   "eval_episodes", "threads")
+FINITE_NUMBERS = {"lr": 0.0, "critic_lr": 0.0, "clip": 0.0, "max_grad_norm": 0.0, "adam_eps": 0.0,
+                  "huber_delta": 0.0, "init_std": 0.0, "value_clip": None, "entropy": None, "gain": None,
+                  "aux_weight": None, "aux_tau": None, "encoder_lr_scale": None}
+"""Float fields that must be finite, with the value they must exceed (None: any finite value)."""
+
+
+def _check_numbers(cfg: FinetuneConfig) -> None:
+    """UserError naming the flag of a count below 1, a non-finite number or one out of range."""
+    for name in POSITIVE_COUNTS:
+        if given(getattr(cfg, name)) < 1:
+            raise UserError(f"{_flag(name)} {getattr(cfg, name)}: expected a positive number")
+    for name, above in FINITE_NUMBERS.items():
+        v = given(getattr(cfg, name))
+        if not math.isfinite(v) or (above is not None and v <= above):
+            raise UserError(f"{_flag(name)} {v}: expected a finite number" + (f" > {above:g}" if above is not None
+                                                                             else ""))
+    if not 0.0 < given(cfg.gamma) <= 1.0 or not 0.0 <= given(cfg.gae_lambda) <= 1.0:
+        raise UserError(f"--gamma {cfg.gamma} / --gae-lambda {cfg.gae_lambda}: expected values in (0, 1]")
     if cfg.encoder_lr_scale < 0:
         raise UserError(f"--encoder-lr-scale {cfg.encoder_lr_scale}: expected >= 0")
-    return cfg
+
+
+LEGACY_DEFAULTS = {"ratio": "joint", "value_norm_update": "rollout"}
+"""What a run did before these fields existed: ``--resume`` of a run whose ``config.json`` lacks one keeps
+doing that (unless the command line sets it)."""
+
+
+def legacy_defaults(cfg: FinetuneConfig) -> tuple[FinetuneConfig, tuple[str, ...]]:
+    """On ``--resume``: the config with :data:`LEGACY_DEFAULTS` filled in for the fields the run's saved config
+    predates, and those fields' names (left out of the resume comparison)."""
+    saved_file = Path(cfg.out) / "config.json"
+    if not cfg.resume or not saved_file.is_file():
+        return cfg, ()
+    from ma2cl.core.jsonio import read_json
+
+    saved = read_json(saved_file)
+    missing = tuple(k for k in LEGACY_DEFAULTS if isinstance(saved, dict) and k not in saved)
+    return dataclasses.replace(cfg, **{k: LEGACY_DEFAULTS[k] for k in missing if getattr(cfg, k) is None}), missing
 
 
 # ----------------------------------------------------------------------------- the learner
@@ -185,12 +269,12 @@ GATHER_PER_EPOCH_BYTES = 64 * 2**20
 class Learner:
     """Policy, value normaliser, optimisers and the optional auxiliary objective; one PPO update."""
 
-    def __init__(self, cfg: FinetuneConfig, spec: TeamSpec, policy: torch.nn.Module | None = None):
+    def __init__(self, cfg: FinetuneConfig, spec: TeamSpec, policy: Policy | None = None):
         from ma2cl.finetune.policy import build_policy
         from ma2cl.finetune.ppo import ValueNorm
 
         self.cfg, self.spec = cfg, spec
-        self.policy = build_policy(cfg, spec) if policy is None else policy
+        self.policy: Policy = build_policy(cfg, spec) if policy is None else policy
         self.value_norm = ValueNorm() if cfg.value_norm else None
         encoder_params = list(self.policy.encoder.parameters())
         enc_ids = {id(p) for p in encoder_params}
@@ -204,22 +288,28 @@ class Learner:
             own = {id(p) for p in self.policy.parameters()}
             aux_params = [p for p in self.objective.parameters() if p.requires_grad and id(p) not in own]
         actor_rest = [p for p in self.policy.actor_parameters() if id(p) not in enc_ids]
-        groups = [{"params": actor_rest, "lr": cfg.lr}]
+        lr, eps = given(cfg.lr), given(cfg.adam_eps)
+        groups: list[dict[str, Any]] = [{"params": actor_rest, "lr": lr}]
         if cfg.encoder_mode == "finetune":
-            groups.append({"params": encoder_params, "lr": cfg.lr * cfg.encoder_lr_scale})
+            groups.append({"params": encoder_params, "lr": lr * cfg.encoder_lr_scale})
         if aux_params:
-            groups.append({"params": aux_params, "lr": cfg.lr})
+            groups.append({"params": aux_params, "lr": lr})
         # fused: one kernel per step for all parameters (about 4x faster than foreach for these small nets)
-        self.optimizers = {"actor": torch.optim.Adam(groups, eps=cfg.adam_eps, fused=True)}
-        critic = self.policy.critic_parameters()
+        self.optimizers = {"actor": torch.optim.Adam(groups, eps=eps, fused=True)}
+        critic = self.critic_params = self.policy.critic_parameters()
         if critic:
-            self.optimizers["critic"] = torch.optim.Adam([{"params": critic, "lr": cfg.critic_lr}], eps=cfg.adam_eps,
+            self.optimizers["critic"] = torch.optim.Adam([{"params": critic, "lr": cfg.critic_lr}], eps=eps,
                                                          fused=True)
         self.actor_params = [p for g in groups for p in g["params"]]
         self.base_lrs = {name: [g["lr"] for g in opt.param_groups] for name, opt in self.optimizers.items()}
+        from ma2cl.finetune.distributions import action_mask
+
+        self.dims = action_mask(spec)
+        """[N, A] 1 for each agent's real action dimensions (the per-dimension ratios and entropies that count)."""
 
     def modules(self) -> dict[str, torch.nn.Module]:
-        mods = {"policy": self.policy, "encoder": self.policy.encoder}
+        """The checkpointed modules, by name (their safetensors files are named after them)."""
+        mods = {"policy": cast(torch.nn.Module, self.policy), "encoder": self.policy.encoder}
         if self.value_norm is not None:
             mods["value_norm"] = self.value_norm
         if self.objective is not None:
@@ -227,82 +317,119 @@ class Learner:
         return mods
 
     def set_lr_fraction(self, frac: float) -> None:
+        """Every learning rate = ``frac`` x its initial value (``--lr-decay``)."""
         for name, opt in self.optimizers.items():
             for g, base in zip(opt.param_groups, self.base_lrs[name]):
                 g["lr"] = base * frac
 
     def raw_values(self, normalised: torch.Tensor) -> torch.Tensor:
+        """Critic outputs in return units (denormalised when a ValueNorm is used)."""
         return self.value_norm.denormalize(normalised) if self.value_norm is not None else normalised
 
     def update(self, buf) -> dict[str, float]:
-        """PPO epochs x minibatches over the rollout ``buf`` (returns already computed)."""
-        from ma2cl.finetune.ppo import grad_norm_clip, masked_mean, normalize_advantages, policy_loss, value_loss
+        """PPO epochs x minibatches over the rollout ``buf`` (returns already computed) -> mean metrics.
+
+        Raises :class:`NonFiniteUpdate` (before any optimiser step applies it) on a non-finite loss or gradient
+        norm, and after the update if a weight or ValueNorm statistic became non-finite.
+        """
+        from ma2cl.finetune.ppo import normalize_advantages
 
         cfg = self.cfg
         data = buf.flat()
-        active = data["active"]
-        if self.value_norm is not None:
-            self.value_norm.update(data["returns"], active)
-        data["advantages"] = normalize_advantages(data["advantages"], active)
+        if self.value_norm is not None and cfg.value_norm_update == "rollout":
+            self.value_norm.update(data["returns"], data["active"])
+        data["advantages"] = normalize_advantages(data["advantages"], data["active"])
         rows = data["obs"].shape[0]
-        mb = rows // cfg.minibatches
+        epochs, minibatches = given(cfg.epochs), given(cfg.minibatches)
+        mb = rows // minibatches
         window_starts = buf.window_starts(self.objective.window_k) if self.objective is not None else None
-        critic_params = self.policy.critic_parameters()
         sums: dict[str, float] = {}
         count = 0
         self.policy.train()
-        for _ in range(cfg.epochs):
+        for epoch in range(epochs):
             perm = torch.randperm(rows)
             # small fields: one gather per epoch, minibatches are contiguous slices of it (views);
             # large ones (image observations) are gathered per minibatch, never copied whole
             shuffled = {k: v[perm] for k, v in data.items() if v.numel() * v.element_size() <= GATHER_PER_EPOCH_BYTES}
-            for m in range(cfg.minibatches):
+            for m in range(minibatches):
                 idx = perm[m * mb:(m + 1) * mb]
                 batch = {k: shuffled[k][m * mb:(m + 1) * mb] if k in shuffled else v[idx] for k, v in data.items()}
-                log_prob, ent, values = self.policy.evaluate_actions(batch["obs"], batch["global_state"],
-                                                                     batch["actions"])
-                act = batch["active"]
-                pl, info = policy_loss(log_prob, batch["log_prob"], batch["advantages"], act, cfg.clip)
-                vl = value_loss(values, batch["values"], batch["returns"], act, cfg.value_clip,
-                                cfg.huber_delta, self.value_norm)
-                entropy = masked_mean(ent, act)
-                loss = pl - cfg.entropy * entropy + vl
-                metrics = {"policy_loss": pl.item(), "value_loss": vl.item(), "entropy": entropy.item(), **info}
-                if self.objective is not None:
-                    window = buf.sample_windows(self.objective.window_k, cfg.aux_batch, starts=window_starts)
-                    if window is not None:
-                        aux_loss, aux_metrics = self.objective.loss(window)
-                        loss = loss + cfg.aux_weight * aux_loss
-                        metrics["aux_loss"] = aux_loss.item()
-                        metrics.update({f"aux_{k}": float(v) for k, v in aux_metrics.items()})
-                for opt in self.optimizers.values():
-                    opt.zero_grad(set_to_none=True)
-                loss.backward()
-                metrics["actor_grad_norm"] = grad_norm_clip(self.actor_params, cfg.max_grad_norm)
-                if "critic" in self.optimizers:
-                    metrics["critic_grad_norm"] = grad_norm_clip(critic_params, cfg.max_grad_norm)
-                for opt in self.optimizers.values():
-                    opt.step()
-                if self.objective is not None:
-                    self.objective.ema_update()
+                metrics = self.minibatch_step(batch, buf, window_starts, f"epoch {epoch + 1}, minibatch {m + 1}")
                 for k, v in metrics.items():
                     sums[k] = sums.get(k, 0.0) + v
                 count += 1
+        bad = nonfinite_tensors(self.modules())
+        if bad:
+            raise NonFiniteUpdate(f"non-finite weights after the optimiser steps ({', '.join(bad[:3])})")
         return {k: v / count for k, v in sums.items()}
+
+    def minibatch_step(self, batch: dict[str, torch.Tensor], buf, window_starts, where: str) -> dict[str, float]:
+        """One gradient step: ValueNorm update (``--value-norm-update minibatch``), loss, backward, gradient
+        clipping, optimiser steps, EMA targets; -> the minibatch's metrics. ``where`` names it in errors."""
+        from ma2cl.finetune.ppo import grad_norm_clip
+
+        cfg = self.cfg
+        if self.value_norm is not None and cfg.value_norm_update == "minibatch":
+            self.value_norm.update(batch["returns"], batch["active"])
+        loss, metrics = self.loss(batch, buf, window_starts)
+        if not math.isfinite(loss.item()):
+            terms = ", ".join(f"{k} {v:.4g}" for k, v in metrics.items() if k.endswith("loss") or k == "entropy")
+            raise NonFiniteUpdate(f"the loss is {loss.item()} at {where} ({terms})")
+        for opt in self.optimizers.values():
+            opt.zero_grad(set_to_none=True)
+        loss.backward()
+        metrics["actor_grad_norm"] = grad_norm_clip(self.actor_params, given(cfg.max_grad_norm))
+        if "critic" in self.optimizers:
+            metrics["critic_grad_norm"] = grad_norm_clip(self.critic_params, given(cfg.max_grad_norm))
+        bad = [k for k in ("actor_grad_norm", "critic_grad_norm") if k in metrics and not math.isfinite(metrics[k])]
+        if bad:
+            raise NonFiniteUpdate(f"the gradient norm is non-finite ({', '.join(bad)}) at {where}, loss {loss.item():.4g}")
+        for opt in self.optimizers.values():
+            opt.step()
+        if self.objective is not None:
+            self.objective.ema_update()
+        return metrics
+
+    def loss(self, batch: dict[str, torch.Tensor], buf, window_starts) -> tuple[torch.Tensor, dict[str, float]]:
+        """The minibatch's PPO loss (policy - entropy bonus + value, plus ``--aux-weight`` x the auxiliary loss on
+        windows of ``buf``) and its terms as metrics."""
+        from ma2cl.finetune.ppo import entropy_mean, policy_loss, value_loss
+
+        cfg, ratio = self.cfg, given(self.cfg.ratio)
+        log_prob, ent, values = self.policy.evaluate_actions(batch["obs"], batch["global_state"], batch["actions"])
+        act = batch["active"]
+        pl, info = policy_loss(log_prob, batch["log_prob"], batch["advantages"], act, given(cfg.clip), ratio,
+                               self.dims)
+        vl = value_loss(values, batch["values"], batch["returns"], act, given(cfg.value_clip), cfg.huber_delta,
+                        self.value_norm)
+        entropy = entropy_mean(ent, act, ratio, self.dims)
+        loss = pl - given(cfg.entropy) * entropy + vl
+        metrics = {"policy_loss": pl.item(), "value_loss": vl.item(), "entropy": entropy.item(), **info}
+        if self.objective is not None:
+            window = buf.sample_windows(self.objective.window_k, given(cfg.aux_batch), starts=window_starts)
+            if window is not None:
+                aux_loss, aux_metrics = self.objective.loss(window)
+                loss = loss + cfg.aux_weight * aux_loss
+                metrics["aux_loss"] = aux_loss.item()
+                metrics.update({f"aux_{k}": float(v) for k, v in aux_metrics.items()})
+        return loss, metrics
+
+
+class NonFiniteUpdate(ValueError):
+    """A loss, gradient or weight of an update became NaN or infinite (the job turns it into a UserError)."""
+
+
+def nonfinite_tensors(modules: dict[str, torch.nn.Module]) -> list[str]:
+    """``module.key`` of every floating-point parameter or buffer with a NaN or infinite entry."""
+    return [f"{name}.{k}" for name, module in modules.items() for k, v in module.state_dict().items()
+            if v.is_floating_point() and not bool(torch.isfinite(v).all())]
 
 
 def build_aux_objective(cfg: FinetuneConfig, encoder: torch.nn.Module, spec: TeamSpec):
-    """The pretrain stage's objective ``cfg.aux`` on the policy's own encoder, with the run's EMA tau."""
-    try:
-        from ma2cl.pretrain.objectives import ObjectiveConfig, build_objective
-    except ModuleNotFoundError as e:
-        raise UserError(f"--aux {cfg.aux}: the pretraining objectives are not available ({e.name})") from None
-    obj_cfg = ObjectiveConfig()
-    names = {f.name for f in dataclasses.fields(obj_cfg)}
-    for tau_name in ("tau", "ema_tau"):
-        if tau_name in names:
-            obj_cfg = dataclasses.replace(obj_cfg, **{tau_name: cfg.aux_tau})
-    return build_objective(cfg.aux, obj_cfg, encoder, spec)
+    """The pretrain stage's objective ``cfg.aux`` (its default options) on the policy's own encoder, with the
+    run's EMA tau."""
+    options = dataclasses.replace(get_objective(cfg.aux).options(), tau=given(cfg.aux_tau))
+    return build_objective(cfg.aux, options, encoder, spec)
 
 
 # ----------------------------------------------------------------------------- the job
@@ -311,135 +438,296 @@ def _to_tensor(x: np.ndarray) -> torch.Tensor:
     return torch.from_numpy(np.ascontiguousarray(x))
 
 
-def finetune(cfg: FinetuneConfig) -> Path:
-    """Train (or resume) one fine-tuning run; returns the run directory."""
-    from ma2cl.collect.vec import VecTeamEnv
-    from ma2cl.core.progress import progress
-    from ma2cl.core.runs import Checkpoint, RunDir, load_checkpoint, save_checkpoint
-    from ma2cl.core.seeding import seed_everything
-    from ma2cl.finetune.buffer import RolloutBuffer
-    from ma2cl.finetune.evaluate import eval_seeds, run_episodes
-    from ma2cl.finetune.policy import TrainedPolicy, describe_policy
+class TrainState(TypedDict):
+    """The counters a checkpoint stores as its job state (``training_state/state.json``)."""
 
-    cfg = resolve(cfg)
-    torch.set_num_threads(cfg.threads)
-    np_rng = seed_everything(cfg.seed)
-    run = RunDir(cfg.out, cfg, resume=cfg.resume, tensorboard=cfg.tensorboard)
-    K, T = cfg.envs, cfg.rollout
-    per_update = K * T
-    n_updates = math.ceil(cfg.steps / per_update)
+    update: int
+    env_steps: int
+    episodes: list[int]
+    """Per environment, episodes started so far (its episode seeds continue from there on resume)."""
+    episode_step: list[int]
+    aligned: bool
+    """Every environment was at an episode boundary when the state was saved."""
+    last_eval: int
+    last_checkpoint: int
 
-    # the spec, from one environment built in this process (also catches bad env options early)
-    from ma2cl.collect.registry import make_env
 
-    with make_env(cfg.env) as probe_env:
-        spec = probe_env.spec
-    learner = Learner(cfg, spec)
-    policy = learner.policy
+@dataclass
+class PhaseTimes:
+    """Wall-clock seconds of one iteration, logged as ``perf/*`` (``ma2cl bench finetune`` reads them)."""
 
-    state = {"update": 0, "env_steps": 0, "episodes": [0] * K, "episode_step": [0] * K, "aligned": True,
-             "last_eval": 0, "last_checkpoint": 0}
-    if cfg.resume and run.last_checkpoint() is not None:
-        ckpt_dir = run.last_checkpoint()
-        saved = load_checkpoint(ckpt_dir, Checkpoint(0, learner.modules(), learner.optimizers, {}, {}), np_rng)
-        state.update({k: saved[k] for k in state if k in saved})
-        run.truncate_metrics(state["env_steps"])
-        if not state["aligned"]:
-            print(f"resume: {ckpt_dir.name} was written mid-episode; the environments start new episodes "
-                  f"(training state is restored exactly)")
-    elif cfg.resume:
-        print(f"resume: {cfg.out} has no checkpoint yet; starting from the beginning")
+    rollout_s: float = 0.0
+    """Acting, stepping the environments, filling the buffer and GAE."""
+    env_s: float = 0.0
+    """Of the rollout, the time blocked waiting for the environments."""
+    update_s: float = 0.0
+    """The PPO epochs."""
 
-    def checkpoint() -> None:
-        meta = {"policy": describe_policy(policy), "encoder": policy.encoder.describe()}
-        save_checkpoint(run.path, Checkpoint(state["env_steps"], learner.modules(), learner.optimizers, {},
-                                             dict(state), module_meta=meta), np_rng)
-        state["last_checkpoint"] = state["env_steps"]
 
-    def evaluate_now() -> float:
+class FinetuneJob:
+    """One fine-tuning run: the learner, environments, buffer and counters that its phases share.
+
+    ``state`` holds the counters a checkpoint stores (update, env_steps, per-environment episode
+    counts, ...); ``obs`` / ``global_state`` are the environments' current observations.
+    """
+
+    def __init__(self, cfg: FinetuneConfig, unrecorded: tuple[str, ...] = ()):
+        """Set up: seeds, the env spec, the learner (every input checked), then the run directory and the state
+        of a resumed run. ``unrecorded``: fields the resumed run's saved config predates (:func:`legacy_defaults`).
+        """
+        from ma2cl.collect.registry import make_env
+        from ma2cl.core.runs import RunDir
+        from ma2cl.core.seeding import seed_everything
+
+        self.cfg = cfg
+        torch.set_num_threads(cfg.threads)
+        self.np_rng = seed_everything(cfg.seed)
+        self.n_envs, self.rollout_steps = given(cfg.envs), given(cfg.rollout)
+        self.per_update = self.n_envs * self.rollout_steps
+        self.n_updates = math.ceil(cfg.steps / self.per_update)
+        self.vec: VecTeamEnv | None = None
+        # the spec, from one environment built in this process (checks the env id and options)
+        with make_env(cfg.env) as probe_env:
+            self.spec: TeamSpec = probe_env.spec
+        self.learner = Learner(cfg, self.spec)      # checks the algorithm against the team and the --encoder
+        self.policy = self.learner.policy
+        self._check_resume_steps()
+        # only now, with every input checked, the run directory is created (or reopened)
+        self.run = RunDir(cfg.out, cfg, resume=cfg.resume, tensorboard=cfg.tensorboard,
+                          ignore_on_resume=("resume", "steps", "out", *unrecorded))
+        self.state = TrainState(update=0, env_steps=0, episodes=[0] * self.n_envs, episode_step=[0] * self.n_envs,
+                                aligned=True, last_eval=0, last_checkpoint=0)
+        self._restore()
+        self.last_eval_return = float("nan")
+
+    def _check_resume_steps(self) -> None:
+        """``--resume`` with ``--steps`` below what the run has already trained: a UserError, before anything is
+        written."""
+        from ma2cl.core.jsonio import read_json
+        from ma2cl.core.runs import last_checkpoint
+
+        cfg = self.cfg
+        ckpt = last_checkpoint(cfg.out) if cfg.resume else None
+        if ckpt is None:
+            return
+        saved = read_json(ckpt / "training_state" / "state.json")
+        if int(saved.get("update", 0)) > self.n_updates:
+            done = int(saved.get("env_steps", 0))
+            raise UserError(f"--steps {cfg.steps}: the run in --out {cfg.out} has already trained {done} steps; "
+                            f"pass --steps {done} or more to continue it")
+
+    def _restore(self) -> None:
+        """On ``--resume``: weights, optimisers, random generators and counters of the last checkpoint."""
+        from ma2cl.core.runs import Checkpoint, load_checkpoint
+
+        cfg, run = self.cfg, self.run
+        if cfg.resume and run.last_checkpoint() is not None:
+            ckpt_dir = run.last_checkpoint()
+            saved = load_checkpoint(ckpt_dir, Checkpoint(0, self.learner.modules(), self.learner.optimizers, {}, {}),
+                                    self.np_rng)
+            self.state.update({k: saved[k] for k in self.state if k in saved})  # type: ignore[typeddict-item]
+            run.truncate_metrics(self.state["env_steps"])
+            if not self.state["aligned"]:
+                print(f"resume: {ckpt_dir.name} was written mid-episode; the environments start new episodes "
+                      f"(training state is restored exactly)")
+        elif cfg.resume:
+            print(f"resume: {cfg.out} has no checkpoint yet; starting from the beginning")
+
+    @property
+    def done(self) -> bool:
+        """Every update of ``--steps`` has run."""
+        return self.state["update"] >= self.n_updates
+
+    def start_envs(self) -> None:
+        """Start the K environments (episode seeds continue from the state), the buffer and the progress bar."""
+        from ma2cl.collect.vec import VecTeamEnv
+        from ma2cl.core.progress import progress
+        from ma2cl.finetune.buffer import RolloutBuffer
+
+        cfg, K = self.cfg, self.n_envs
+        self.buf = RolloutBuffer(self.spec, self.rollout_steps, K)
+        self.vec = VecTeamEnv(cfg.env, K, seed=cfg.seed, workers=cfg.workers,
+                              seed_fn=EpisodeSeeds(cfg.seed, self.state["episodes"]))
+        first = self.vec.reset()
+        self.obs, self.global_state = _to_tensor(first.obs), _to_tensor(first.global_state.astype(np.float32))
+        self.episode_step = np.zeros(K, np.int64)
+        self.bar = progress(self.n_updates * self.per_update, desc=f"finetune {cfg.algo}", unit="step",
+                            initial=self.state["env_steps"], enabled=cfg.progress)
+        self.t_start = time.perf_counter()
+        self.steps_start = self.state["env_steps"]
+
+    def rollout(self, times: PhaseTimes) -> list[float]:
+        """Act for ``rollout`` steps in every environment into the buffer, then GAE; -> returns of finished episodes."""
+        t0 = time.perf_counter()
+        policy, buf, vec, learner = self.policy, self.buf, self.vec, self.learner
+        assert vec is not None, "start_envs() first"
+        T = self.rollout_steps
         policy.eval()
-        res = run_episodes(TrainedPolicy(policy, deterministic=True), cfg.env, eval_seeds(cfg.seed, cfg.eval_episodes))
-        run.log(state["env_steps"], **{"eval/mean_return": res["mean_return"], "eval/std_return": res["std_return"]})
-        state["last_eval"] = state["env_steps"]
+        finished: list[float] = []
+        obs, gs = self.obs, self.global_state
+        for t in range(T):
+            self._check_env_data(t, observation=obs, global_state=gs)
+            buf.obs[t], buf.global_state[t] = obs, gs
+            with torch.inference_mode():
+                actions, log_prob, values = policy.act(obs, gs)
+            env_actions = actions.numpy()
+            if self.spec.act_kind == "continuous":
+                env_actions = np.clip(env_actions, -1.0, 1.0)
+            t_env = time.perf_counter()
+            b = vec.step(env_actions)
+            times.env_s += time.perf_counter() - t_env
+            buf.actions[t], buf.log_prob[t], buf.values[t] = actions, log_prob, values
+            buf.rewards[t] = _to_tensor(b.reward)
+            self._check_env_data(t, reward=buf.rewards[t])
+            buf.terminated[t], buf.truncated[t] = _to_tensor(b.terminated), _to_tensor(b.truncated)
+            self.episode_step += 1
+            buf.final_values[t] = 0.0
+            if b.done.any():
+                ix = np.flatnonzero(b.done)
+                with torch.inference_mode():
+                    fv = policy.values(_to_tensor(b.final_obs[ix]),
+                                       _to_tensor(b.final_global_state[ix].astype(np.float32)))
+                buf.final_values[t, torch.from_numpy(ix)] = learner.raw_values(fv)
+                finished += [float(r) for r in b.episode_return[ix]]
+                self.episode_step[ix] = 0
+                for i in ix:
+                    self.state["episodes"][i] += 1
+            obs, gs = _to_tensor(b.obs), _to_tensor(b.global_state.astype(np.float32))
+        self.obs, self.global_state = obs, gs
+        self._check_env_data(T, observation=obs, global_state=gs)
+        buf.obs[T], buf.global_state[T] = obs, gs
+        with torch.inference_mode():
+            buf.values[T] = policy.values(obs, gs)
+        buf.compute_returns(learner.raw_values(buf.values), given(self.cfg.gamma), given(self.cfg.gae_lambda))
+        times.rollout_s = time.perf_counter() - t0
+        return finished
+
+    def _check_env_data(self, t: int, **fields: torch.Tensor) -> None:
+        """UserError naming the environments when an observation, global state or reward ([K, ...]) of rollout
+        step ``t`` is NaN or infinite: caught before the policy sees it, so it is not blamed on the actions."""
+        for name, x in fields.items():
+            if x.is_floating_point() and not bool(torch.isfinite(x).all()):
+                bad = (~torch.isfinite(x)).reshape(x.shape[0], -1).any(1).nonzero().flatten().tolist()
+                what = name.replace("_", " ")
+                raise UserError(f"{self.cfg.env.env}: environment(s) {bad} returned a non-finite {what} at rollout "
+                                f"step {t} of update {self.state['update'] + 1}; check the environment options "
+                                f"(the simulation diverged, or an observation/reward is undefined)")
+
+    def update(self, times: PhaseTimes) -> dict[str, float]:
+        """PPO epochs over the buffer (learning rates decayed first with ``--lr-decay``); advance the counters.
+
+        A non-finite loss, gradient or weight ends the job with a UserError naming the update (nothing of it is
+        checkpointed)."""
+        if self.cfg.lr_decay:
+            self.learner.set_lr_fraction(1.0 - self.state["update"] / self.n_updates)
+        t0 = time.perf_counter()
+        try:
+            metrics = self.learner.update(self.buf)
+        except NonFiniteUpdate as e:
+            raise UserError(self._nonfinite_message(str(e))) from None
+        times.update_s = time.perf_counter() - t0
+        self.state["update"] += 1
+        self.state["env_steps"] += self.per_update
+        self.state["episode_step"] = self.episode_step.tolist()
+        self.state["aligned"] = bool((self.episode_step == 0).all())
+        return metrics
+
+    def _nonfinite_message(self, what: str) -> str:
+        """One line: which update went non-finite, the likely cause (flags to change), the checkpoint that stays."""
+        cfg, u = self.cfg, self.state["update"]
+        lrs = f"--lr {cfg.lr}" + (f" / --critic-lr {cfg.critic_lr}" if "critic" in self.learner.optimizers else "")
+        aux = f", or --aux-weight {cfg.aux_weight}" if cfg.aux != "none" else ""
+        last = self.run.last_checkpoint()
+        kept = f"{last} is unchanged" if last is not None else "no checkpoint was written"
+        return (f"finetune: update {u + 1} (env steps {u * self.per_update}-{(u + 1) * self.per_update}): {what}; "
+                f"likely a learning rate too high for this model: retry with a smaller {lrs}{aux} "
+                f"(or --max-grad-norm); {kept}")
+
+    def log(self, metrics: dict[str, float], finished: list[float], times: PhaseTimes) -> None:
+        """One metrics row per update (train/*, perf/*), then evaluation and checkpoint when they are due."""
+        cfg, state = self.cfg, self.state
+        self.bar.update(self.per_update)
+        sps = (state["env_steps"] - self.steps_start) / max(time.perf_counter() - self.t_start, 1e-9)
+        row = {f"train/{k}": v for k, v in metrics.items()}
+        row.update({"perf/steps_per_s": sps, "perf/rollout_s": times.rollout_s, "perf/env_s": times.env_s,
+                    "perf/update_s": times.update_s})
+        if finished:
+            row["train/episode_return"] = float(np.mean(finished))
+        self.run.log(state["env_steps"], **row)
+        last = self.done
+        if (cfg.eval_every and state["env_steps"] - state["last_eval"] >= cfg.eval_every) or (last and cfg.final_eval):
+            self.last_eval_return = self.evaluate()
+        self.bar.set_postfix_str(f"return {row.get('train/episode_return', float('nan')):.1f} "
+                                 f"eval {self.last_eval_return:.1f}")
+        if state["env_steps"] - state["last_checkpoint"] >= cfg.checkpoint_every or last:
+            self.checkpoint()
+
+    def evaluate(self) -> float:
+        """Deterministic episodes on the run's fixed evaluation seeds; logs and returns their mean return."""
+        from ma2cl.core.seeds import eval_seeds
+        from ma2cl.finetune.evaluate import run_episodes
+        from ma2cl.finetune.policy import TrainedPolicy
+
+        self.policy.eval()
+        res = run_episodes(TrainedPolicy(self.policy, deterministic=True), self.cfg.env,
+                           eval_seeds(self.cfg.seed, self.cfg.eval_episodes))
+        self.run.log(self.state["env_steps"], **{"eval/mean_return": res["mean_return"],
+                                                 "eval/std_return": res["std_return"]})
+        self.state["last_eval"] = self.state["env_steps"]
         return res["mean_return"]
 
-    buf = RolloutBuffer(spec, T, K)
-    vec = VecTeamEnv(cfg.env, K, seed=cfg.seed, workers=cfg.workers, seed_fn=EpisodeSeeds(cfg.seed, state["episodes"]))
+    def checkpoint(self) -> None:
+        """Write ``checkpoints/<env_steps>`` (weights, optimisers, random generators, counters) and ``last``."""
+        from ma2cl.core.runs import Checkpoint, save_checkpoint
+        from ma2cl.finetune.policy import describe_policy
+
+        learner = self.learner
+        bad = nonfinite_tensors(learner.modules())
+        if bad:     # never replace a good checkpoints/last with NaN weights
+            raise UserError(self._nonfinite_message(f"non-finite weights ({', '.join(bad[:3])}), not checkpointed"))
+        meta = {"policy": describe_policy(self.policy), "encoder": self.policy.encoder.describe()}
+        save_checkpoint(self.run.path, Checkpoint(self.state["env_steps"], learner.modules(), learner.optimizers, {},
+                                                  dict(self.state), module_meta=meta), self.np_rng)
+        self.state["last_checkpoint"] = self.state["env_steps"]
+
+    def finish(self) -> None:
+        """After the last update: close the progress bar; checkpoint unless the last update did; say where the
+        output went."""
+        self.bar.close()
+        if self.state["last_checkpoint"] != self.state["env_steps"]:
+            self.checkpoint()
+        cfg, path = self.cfg, self.run.path
+        ret = f", eval mean return {self.last_eval_return:.1f}" if math.isfinite(self.last_eval_return) else ""
+        print(f"finetune: {self.state['env_steps']} steps of {cfg.algo} on {cfg.env.env}{ret}; policy in "
+              f"{path / 'checkpoints' / 'last'}, metrics in {path / 'metrics.jsonl'}", flush=True)
+
+    def close(self) -> None:
+        """Stop the environment workers and close the run's metric files (also after an error)."""
+        if self.vec is not None:
+            self.vec.close()
+        self.run.close()
+
+
+def finetune(cfg: FinetuneConfig) -> Path:
+    """Train (or resume) one fine-tuning run; returns the run directory.
+
+    Every input is checked before the run directory is created; ``--resume`` of a run that already holds
+    ``--steps`` says so and trains nothing."""
+    cfg, unrecorded = legacy_defaults(cfg)
+    job = FinetuneJob(resolve(cfg), unrecorded)
+    if job.done:
+        job.close()
+        print(f"finetune: --out {job.run.path} already holds {job.state['env_steps']} steps (--steps {cfg.steps}); "
+              f"nothing to train; pass a larger --steps to continue", flush=True)
+        return job.run.path
     try:
-        first = vec.reset()
-        obs, gs = _to_tensor(first.obs), _to_tensor(first.global_state.astype(np.float32))
-        episode_step = np.zeros(K, np.int64)
-        bar = progress(n_updates * per_update, desc=f"finetune {cfg.algo}", unit="step",
-                       initial=state["env_steps"], enabled=cfg.progress)
-        last_eval_return = float("nan")
-        t_start = time.perf_counter()
-        steps_start = state["env_steps"]
-        while state["update"] < n_updates:
-            if cfg.lr_decay:
-                learner.set_lr_fraction(1.0 - state["update"] / n_updates)
-            # ---------------------------------------------------------------- rollout
-            t0 = time.perf_counter()
-            policy.eval()
-            finished: list[float] = []
-            env_s = 0.0                     # time waiting for the environments (the rest is the learner's)
-            for t in range(T):
-                buf.obs[t], buf.global_state[t] = obs, gs
-                with torch.inference_mode():
-                    actions, log_prob, values = policy.act(obs, gs)
-                env_actions = actions.numpy()
-                if spec.act_kind == "continuous":
-                    env_actions = np.clip(env_actions, -1.0, 1.0)
-                t_env = time.perf_counter()
-                b = vec.step(env_actions)
-                env_s += time.perf_counter() - t_env
-                buf.actions[t], buf.log_prob[t], buf.values[t] = actions, log_prob, values
-                buf.rewards[t] = _to_tensor(b.reward)
-                buf.terminated[t], buf.truncated[t] = _to_tensor(b.terminated), _to_tensor(b.truncated)
-                done = b.done
-                episode_step += 1
-                buf.final_values[t] = 0.0
-                if done.any():
-                    ix = np.flatnonzero(done)
-                    with torch.inference_mode():
-                        fv = policy.values(_to_tensor(b.final_obs[ix]),
-                                           _to_tensor(b.final_global_state[ix].astype(np.float32)))
-                    buf.final_values[t, torch.from_numpy(ix)] = learner.raw_values(fv)
-                    finished += [float(r) for r in b.episode_return[ix]]
-                    episode_step[ix] = 0
-                    for i in ix:
-                        state["episodes"][i] += 1
-                obs, gs = _to_tensor(b.obs), _to_tensor(b.global_state.astype(np.float32))
-            buf.obs[T], buf.global_state[T] = obs, gs
-            with torch.inference_mode():
-                buf.values[T] = policy.values(obs, gs)
-            buf.compute_returns(learner.raw_values(buf.values), cfg.gamma, cfg.gae_lambda)
-            t1 = time.perf_counter()
-            # ---------------------------------------------------------------- update
-            metrics = learner.update(buf)
-            t2 = time.perf_counter()
-            state["update"] += 1
-            state["env_steps"] += per_update
-            state["episode_step"] = episode_step.tolist()
-            state["aligned"] = bool((episode_step == 0).all())
-            bar.update(per_update)
-            sps = (state["env_steps"] - steps_start) / max(time.perf_counter() - t_start, 1e-9)
-            row = {f"train/{k}": v for k, v in metrics.items()}
-            row.update({"perf/steps_per_s": sps, "perf/rollout_s": t1 - t0, "perf/env_s": env_s,
-                        "perf/update_s": t2 - t1})
-            if finished:
-                row["train/episode_return"] = float(np.mean(finished))
-            run.log(state["env_steps"], **row)
-            last = state["update"] == n_updates
-            if (cfg.eval_every and state["env_steps"] - state["last_eval"] >= cfg.eval_every) or (last and cfg.final_eval):
-                last_eval_return = evaluate_now()
-            bar.set_postfix_str(f"return {row.get('train/episode_return', float('nan')):.1f} "
-                                f"eval {last_eval_return:.1f}")
-            if state["env_steps"] - state["last_checkpoint"] >= cfg.checkpoint_every or last:
-                checkpoint()
-        bar.close()
-        if state["last_checkpoint"] != state["env_steps"]:
-            checkpoint()
+        job.start_envs()
+        while not job.done:
+            times = PhaseTimes()
+            finished = job.rollout(times)
+            metrics = job.update(times)
+            job.log(metrics, finished, times)
+        job.finish()
     finally:
-        vec.close()
-        run.close()
-    return run.path
+        job.close()
+    return job.run.path

@@ -29,25 +29,28 @@ import dataclasses
 import math
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
+from typing import Annotated, Literal
 
 import torch
 import torch.nn.functional as F
+import tyro
 from torch import Tensor, nn
 
-from ma2cl.collect.env import TeamSpec
+from ma2cl.core.env import TeamSpec
 from ma2cl.core.errors import UserError
+from ma2cl.pretrain.layers import AttentionBlock, mlp
 
 ENCODER_FORMAT = 1
 
 
 @dataclass
 class EncoderConfig:
-    """Which observation encoder to build."""
+    """Which observation encoder to build (on the command line, ``kind`` and ``base`` are ``--encoder`` and
+    ``--encoder-base``)."""
 
-    kind: Literal["mlp", "cnn", "mat"] = "mlp"
+    kind: Annotated[Literal["mlp", "cnn", "mat"], tyro.conf.arg(name="encoder")] = "mlp"
     """Encoder: mlp = per-agent shared MLP (state), cnn = per-agent shared CNN (images), mat = MAT encoder."""
-    base: Literal["auto", "mlp", "cnn"] = "auto"
+    base: Annotated[Literal["auto", "mlp", "cnn"], tyro.conf.arg(name="encoder-base")] = "auto"
     """(mat) Per-agent observation embedding: mlp for state vectors, cnn for images; auto = from the obs kind."""
     embed_dim: int = 64
     """Embedding size E per agent."""
@@ -63,50 +66,6 @@ class EncoderConfig:
 
 # ----------------------------------------------------------------------------- building blocks
 
-class SelfAttention(nn.Module):
-    """Multi-head self-attention over a token axis: x [B, L, W] -> [B, L, W] (non-causal)."""
-
-    def __init__(self, width: int, heads: int):
-        super().__init__()
-        if width % heads:
-            raise UserError(f"attention width {width} is not divisible by heads={heads}; "
-                            f"choose heads that divide it")
-        self.heads = heads
-        self.qkv = nn.Linear(width, 3 * width)
-        self.proj = nn.Linear(width, width)
-
-    def forward(self, x: Tensor) -> Tensor:
-        b, n, w = x.shape
-        q, k, v = self.qkv(x).view(b, n, 3, self.heads, w // self.heads).permute(2, 0, 3, 1, 4)
-        y = F.scaled_dot_product_attention(q, k, v)            # [B, heads, L, W/heads]
-        return self.proj(y.transpose(1, 2).reshape(b, n, w))
-
-
-class AttentionBlock(nn.Module):
-    """Transformer block on tokens [B, L, W].
-
-    ``pre_ln=False`` (MAT): ``x = LN(x + Attn(x)); x = LN(x + MLP(x))``.
-    ``pre_ln=True`` (MA2CL reconstruction): ``h = Attn(LN(x)) + x; x = MLP(LN(h)) + h``.
-    The MLP is ``Linear(W, mlp_ratio*W)``, ``GELU``, ``Linear(mlp_ratio*W, W)``.
-    """
-
-    def __init__(self, width: int, heads: int, pre_ln: bool, mlp_ratio: int = 1):
-        super().__init__()
-        self.pre_ln = pre_ln
-        self.ln1 = nn.LayerNorm(width)
-        self.ln2 = nn.LayerNorm(width)
-        self.attn = SelfAttention(width, heads)
-        self.mlp = nn.Sequential(nn.Linear(width, mlp_ratio * width), nn.GELU(),
-                                 nn.Linear(mlp_ratio * width, width))
-
-    def forward(self, x: Tensor) -> Tensor:
-        if self.pre_ln:
-            h = x + self.attn(self.ln1(x))
-            return h + self.mlp(self.ln2(h))
-        x = self.ln1(x + self.attn(x))
-        return self.ln2(x + self.mlp(x))
-
-
 class MLPBase(nn.Module):
     """Shared MLP on each agent's state vector: x [..., D] -> [..., out]."""
 
@@ -114,13 +73,8 @@ class MLPBase(nn.Module):
         super().__init__()
         if layers < 1:
             raise UserError(f"encoder.layers={layers}: expected at least 1")
-        mods: list[nn.Module] = [nn.LayerNorm(in_size)]
-        width = in_size
-        for i in range(layers):
-            nxt = out if i == layers - 1 else hidden
-            mods += [nn.Linear(width, nxt), nn.ReLU(), nn.LayerNorm(nxt)]
-            width = nxt
-        self.net = nn.Sequential(*mods)
+        self.net = mlp([in_size, *[hidden] * (layers - 1), out], nn.ReLU, input_norm=True, hidden_norm=True,
+                       activate_last=True)
 
     def forward(self, x: Tensor) -> Tensor:
         return self.net(x)
@@ -181,8 +135,7 @@ class Encoder(nn.Module):
             if base == "cnn":
                 self.base = CNNBase(self.obs_shape, e)
             else:
-                d = spec.obs_shape[0]
-                self.base = nn.Sequential(nn.LayerNorm(d), nn.Linear(d, e), nn.GELU())
+                self.base = mlp([spec.obs_shape[0], e], nn.GELU, input_norm=True, activate_last=True)
             self.ln = nn.LayerNorm(e)
             self.blocks = nn.Sequential(*[AttentionBlock(e, cfg.heads, pre_ln=False) for _ in range(cfg.blocks)])
         self._image_base = isinstance(self.base, CNNBase)
@@ -279,16 +232,25 @@ def encoder_from_description(desc: dict, source: str = "encoder.json") -> Encode
     return build_encoder(cfg, spec)
 
 
-def load_encoder(run_or_checkpoint: Path) -> Encoder:
-    """The pretrained encoder of a run (its ``checkpoints/last``) or of one checkpoint directory."""
-    from ma2cl.core.runs import load_module, read_json, resolve_checkpoint
+def load_encoder(run_or_checkpoint: Path, spec: TeamSpec | None = None, source: str | None = None) -> Encoder:
+    """The pretrained encoder of a run (its ``checkpoints/last``) or of one checkpoint directory.
+
+    ``spec``: build it for this team (checked with ``check_encoder_fits``; the number of agents may differ)
+    instead of the one it was trained on. ``source`` (e.g. the flag that named the run) starts error messages.
+    """
+    from ma2cl.core.jsonio import read_json
+    from ma2cl.core.runs import load_module, resolve_checkpoint
 
     ckpt = resolve_checkpoint(Path(run_or_checkpoint))
     meta = ckpt / "encoder.json"
     if not meta.is_file():
-        raise UserError(f"{ckpt}: no encoder.json (expected a checkpoint written by 'ma2cl pretrain' "
-                        f"or a policy with an encoder)")
-    enc = encoder_from_description(read_json(meta), str(meta))
+        raise UserError(f"{source + ': ' if source else ''}{ckpt}: no encoder.json (expected a checkpoint written "
+                        f"by 'ma2cl pretrain' or a policy with an encoder)")
+    desc = read_json(meta)
+    if spec is not None:
+        check_encoder_fits(desc, spec, source or str(meta))
+        desc = {**desc, "spec": spec.to_json()}
+    enc = encoder_from_description(desc, str(meta))
     load_module(ckpt, "encoder", enc)
     return enc
 

@@ -9,7 +9,7 @@ and return ``(loss, metrics)``; metric values are 0-d tensors (no device sync in
 ``float()`` them to log). ``window_k`` says how many previous steps an objective needs; the
 sampler never builds a window across an episode boundary, so every (t-k, t) pair is one episode.
 
-MA2CL, with each choice a field of :class:`ObjectiveConfig` (paper values by default):
+MA2CL, with each choice a field of :class:`MA2CLOptions` (paper values by default):
 
 1. choose ``masked_agents`` agents per sample (uniformly, vectorised: one ``argsort`` of noise);
 2. replace their observation and action at t by ``mask_strategy``: ``previous`` = (o_{t-k}, a_{t-k}),
@@ -42,71 +42,102 @@ Every objective reports ``acc``: for MA2CL the masked agent's retrieval accuracy
 MAJOR and CURL the same question asked of their predictions (which agent of the step is this),
 so chance is 1/N for ``team`` keys. ``online_std`` / ``target_std``: the per-dimension standard
 deviation of L2-normalised features (collapse drives it to 0; healthy ~ 1/sqrt(E)).
+
+Registry: each objective is one :class:`Objective` subclass plus its own options dataclass
+(subclassing :class:`ObjectiveOptions`), registered with ``@register_objective(name, Options)``.
+``ma2cl pretrain --objective``, its ``--loss.*`` flags, the pretraining benchmark and
+``ma2cl finetune --aux`` (entries with ``auxiliary=True``) all read :func:`objective_names` /
+:func:`get_objective`; :func:`build_objective` builds one.
 """
 
 from __future__ import annotations
 
 import copy
+import dataclasses
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Literal
+from typing import Literal, TypeVar, cast
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from ma2cl.collect.env import TeamSpec
+from ma2cl.core.env import TeamSpec
 from ma2cl.core.errors import UserError
-from ma2cl.pretrain.encoders import AttentionBlock, Encoder, sinusoidal_embedding
+from ma2cl.pretrain.encoders import Encoder, sinusoidal_embedding
+from ma2cl.pretrain.layers import AttentionBlock, mlp
 
-ObjectiveName = Literal["ma2cl", "major", "curl"]
-OBJECTIVES: tuple[str, ...] = ("ma2cl", "major", "curl")
+# ----------------------------------------------------------------------------- options
+
+@dataclass
+class ObjectiveOptions:
+    """Options every objective has; each objective's own options dataclass subclasses this."""
+
+    tau: float = 0.01
+    """EMA rate of the target encoder (and target projector): target <- (1 - tau) target + tau online."""
 
 
 @dataclass
-class ObjectiveConfig:
-    """Options of the pretraining objectives (each names the objective it applies to)."""
+class ProjectedOptions(ObjectiveOptions):
+    """Options of the objectives with a projector and an agent embedding (MA2CL, MAJOR)."""
+
+    agent_embedding: Literal["sinusoidal", "learned", "none"] = "sinusoidal"
+    """Agent-identity embedding added to the tokens."""
+    projector_hidden: int = 512
+    """Hidden width of the projector MLP (Linear, GELU, Linear)."""
+    target_projector_init: Literal["copy", "independent"] = "copy"
+    """Target projector starts as a copy of the online one, or independently initialised (authors' code)."""
+
+
+@dataclass
+class MA2CLOptions(ProjectedOptions):
+    """MA2CL: masking, reconstruction and contrast (paper values by default)."""
 
     masked_agents: int = 1
-    """(ma2cl) Agents masked per sample, N_m."""
+    """Agents masked per sample, N_m."""
     mask_strategy: Literal["previous", "previous_noise", "noise", "zero"] = "previous"
-    """(ma2cl) What replaces a masked agent: previous = (o_{t-k}, a_{t-k}); previous_noise = that + noise; noise; zero."""
+    """What replaces a masked agent: previous = (o_{t-k}, a_{t-k}); previous_noise = that + noise; noise; zero."""
     k: int = 1
-    """(ma2cl) How many steps back the 'previous' observation is (o_{t-k})."""
+    """How many steps back the 'previous' observation is (o_{t-k})."""
     mask_noise_std: float = 1.0
-    """(ma2cl) Std of the noise of previous_noise / noise, on the encoder's input scale (images: x/255)."""
+    """Std of the noise of previous_noise / noise, on the encoder's input scale (images: x/255)."""
     action_tokens: bool = True
-    """(ma2cl) Append each agent's (masked) action to its token in the reconstruction model."""
-    agent_embedding: Literal["sinusoidal", "learned", "none"] = "sinusoidal"
-    """(ma2cl, major) Agent-identity embedding added to the tokens."""
-    projector_hidden: int = 512
-    """(ma2cl, major) Hidden width of the projector MLP (Linear, GELU, Linear)."""
+    """Append each agent's (masked) action to its token in the reconstruction model."""
     recon_blocks: int = 1
-    """(ma2cl) Pre-LN attention blocks of the reconstruction model."""
+    """Pre-LN attention blocks of the reconstruction model."""
     recon_heads: int = 1
-    """(ma2cl) Attention heads of the reconstruction model (must divide E, or E + A with action tokens)."""
-    tau: float = 0.01
-    """(all) EMA rate of the target encoder and projector: target <- (1 - tau) target + tau online."""
+    """Attention heads of the reconstruction model (must divide E, or E + A with action tokens)."""
     negatives: Literal["team", "batch"] = "team"
-    """(ma2cl) Keys of the contrast: team = the agents of the same step (paper); batch = all B*N targets (authors' code)."""
-    target_projector_init: Literal["copy", "independent"] = "copy"
-    """(ma2cl, major) Target projector starts as a copy of the online one, or independently initialised (authors' code)."""
+    """Keys of the contrast: team = the agents of the same step (paper); batch = all B*N targets (authors' code)."""
+
+
+@dataclass
+class MAJOROptions(ProjectedOptions):
+    """MAJOR: the joint transition model."""
+
     major_steps: int = 1
-    """(major) Prediction horizon: latents of t+1 .. t+major_steps are predicted."""
+    """Prediction horizon: latents of t+1 .. t+major_steps are predicted."""
     major_blocks: int = 1
-    """(major) Attention blocks of the joint transition model."""
+    """Attention blocks of the joint transition model."""
     major_heads: int = 1
-    """(major) Attention heads of the joint transition model."""
+    """Attention heads of the joint transition model."""
+
+
+@dataclass
+class CURLOptions(ObjectiveOptions):
+    """CURL: the augmentations."""
+
     curl_shift: int = 4
-    """(curl) Random shift augmentation for images, in pixels (replicate padding)."""
+    """Random shift augmentation for images, in pixels (replicate padding)."""
     curl_noise_std: float = 0.1
-    """(curl) Gaussian noise augmentation for state vectors."""
+    """Gaussian noise augmentation for state vectors."""
 
 
 # ----------------------------------------------------------------------------- shared parts
 
 def projector(e: int, hidden: int) -> nn.Sequential:
     """Projection MLP: [..., E] -> [..., E] (Linear, GELU, Linear)."""
-    return nn.Sequential(nn.Linear(e, hidden), nn.GELU(), nn.Linear(hidden, e))
+    return mlp([e, hidden, e], nn.GELU)
 
 
 class Bilinear(nn.Module):
@@ -163,32 +194,48 @@ def _actions_as_float(actions: Tensor, spec: TeamSpec) -> Tensor:
 
 
 class Objective(nn.Module):
-    """Base class: holds the online encoder (``.encoder``) and its EMA targets.
+    """Base class of a pretraining objective: the online encoder (``.encoder``), its EMA target, the loss.
 
-    Subclasses keep every parameter in child modules; :meth:`state_module` gives all of them except
-    the online encoder (saved separately as module ``encoder``).
+    A subclass (registered with :func:`register_objective`) implements :meth:`loss`, keeps every
+    parameter in child modules (:meth:`state_module` saves all of them but the online encoder, which
+    is saved as module ``encoder``), adds each further EMA target with :meth:`add_ema_target`, and
+    says what its batches need by setting, in ``__init__``:
+
+    - ``window_k``: window batches hold steps t-k .. t (``batch["obs"]`` [B, k+1, N, ...]);
+    - ``masked_agents``: the trainer draws this many distinct agents per sample into
+      ``batch["mask_index"]`` [B, masked_agents] int64 from the step's seed (0 = none drawn).
     """
 
-    window_k: int = 1
     name: str = ""
+    """The registered name (set by :func:`register_objective`)."""
+    window_k: int = 1
+    masked_agents: int = 0
 
-    def __init__(self, cfg: ObjectiveConfig, encoder: Encoder, spec: TeamSpec):
+    def __init__(self, options: ObjectiveOptions, encoder: Encoder, spec: TeamSpec):
         super().__init__()
-        if not 0.0 < cfg.tau <= 1.0:
-            raise UserError(f"objective.tau={cfg.tau}: expected 0 < tau <= 1")
-        self.cfg = cfg
+        if not 0.0 < options.tau <= 1.0:
+            raise UserError(f"objective.tau={options.tau}: expected 0 < tau <= 1")
+        self.options = options
         self.spec = spec
         self.encoder = encoder
         self.target_encoder = copy.deepcopy(encoder).requires_grad_(False)
         self._ema_pairs: list[tuple[nn.Module, nn.Module]] = [(self.target_encoder, self.encoder)]
 
-    def forward(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict[str, float]]:
+    def add_ema_target(self, target: nn.Module, online: nn.Module) -> None:
+        """Make ``target`` follow ``online`` in :meth:`ema_update` (both already child modules)."""
+        self._ema_pairs.append((target, online))
+
+    def forward(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict[str, Tensor]]:
         return self.loss(batch)
 
-    def loss(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict[str, float]]:
+    def loss(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict[str, Tensor]]:
+        """Window batch -> (loss, metrics); metrics are 0-d tensors and include ``loss`` (and ``acc``
+        if the objective has an accuracy: the trainer logs it and validates on it)."""
         raise NotImplementedError
 
-    def _check_batch(self, batch: dict[str, Tensor]) -> tuple[Tensor, Tensor]:
+    def check_batch(self, batch: dict[str, Tensor]) -> tuple[Tensor, Tensor]:
+        """The window batch's obs [B, k+1, N, ...] (shape checked against the spec and ``window_k``) and its
+        actions as float [B, k+1, N, A] (discrete actions one-hot)."""
         obs, actions = batch["obs"], batch["actions"]
         need = self.window_k + 1
         n, shape = self.spec.n_agents, tuple(self.spec.obs_shape)
@@ -209,11 +256,12 @@ class Objective(nn.Module):
             src += list(online.parameters()) + list(online.buffers())
         tgt_f = [t for t in tgt if t.is_floating_point()]
         src_f = [s.detach() for s, t in zip(src, tgt) if t.is_floating_point()]
-        torch._foreach_lerp_(tgt_f, src_f, self.cfg.tau)
+        torch._foreach_lerp_(tgt_f, src_f, self.options.tau)
 
     def state_module(self) -> nn.Module:
         """Every child module except the online encoder (for checkpoints as module ``objective``)."""
-        if any(True for _ in self.named_parameters(recurse=False)) or any(True for _ in self.named_buffers(recurse=False)):
+        own = list(self.named_parameters(recurse=False)) + list(self.named_buffers(recurse=False))
+        if own:
             raise RuntimeError(f"{type(self).__name__} keeps tensors outside child modules")
         return nn.ModuleDict({name: m for name, m in self.named_children() if name != "encoder"})
 
@@ -229,40 +277,107 @@ def _target_projector(online: nn.Module, how: str) -> nn.Module:
     return t.requires_grad_(False)
 
 
+# ----------------------------------------------------------------------------- registry
+
+@dataclass(frozen=True)
+class ObjectiveEntry:
+    """One registered objective: its class, its options dataclass and what it can be used for."""
+
+    name: str
+    objective: type[Objective]
+    options: type[ObjectiveOptions]
+    auxiliary: bool
+    """Usable online as an auxiliary loss next to RL (``ma2cl finetune --aux NAME``)."""
+
+
+_OBJECTIVES: dict[str, ObjectiveEntry] = {}
+ObjectiveClass = TypeVar("ObjectiveClass", bound=type[Objective])
+
+
+def register_objective(name: str, options: type[ObjectiveOptions], *, auxiliary: bool = False
+                       ) -> Callable[[ObjectiveClass], ObjectiveClass]:
+    """Class decorator: make an :class:`Objective` subclass ``--objective NAME`` with its options dataclass.
+
+    ``options`` (a dataclass subclassing :class:`ObjectiveOptions`) becomes the ``--loss.*`` flags of
+    ``ma2cl pretrain --objective NAME`` and the ``loss`` field of its saved config;
+    ``auxiliary=True`` also offers it as ``ma2cl finetune --aux NAME`` (its loss must then work on
+    rollout windows without ``mask_index``). Registering a name again replaces the entry.
+    """
+    if not name or not name.replace("_", "").replace("-", "").isalnum():
+        raise ValueError(f"objective name {name!r}: expected letters, digits, '-' or '_'")
+    if not (dataclasses.is_dataclass(options) and isinstance(options, type) and issubclass(options, ObjectiveOptions)):
+        raise TypeError(f"objective {name!r}: options must be a dataclass subclassing ObjectiveOptions")
+
+    def register(cls: ObjectiveClass) -> ObjectiveClass:
+        if not (isinstance(cls, type) and issubclass(cls, Objective)):
+            raise TypeError(f"objective {name!r}: {cls!r} is not an Objective subclass")
+        cls.name = name
+        _OBJECTIVES[name] = ObjectiveEntry(name, cls, options, auxiliary)
+        return cls
+
+    return register
+
+
+def objective_names(auxiliary: bool = False) -> tuple[str, ...]:
+    """Registered objective names in registration order (``auxiliary=True``: only those usable in fine-tuning)."""
+    return tuple(n for n, e in _OBJECTIVES.items() if e.auxiliary or not auxiliary)
+
+
+def get_objective(name: str) -> ObjectiveEntry:
+    """The registry entry of objective ``name`` (UserError naming ``--objective`` if there is none)."""
+    if name not in _OBJECTIVES:
+        raise UserError(f"--objective {name}: expected one of {', '.join(_OBJECTIVES)}")
+    return _OBJECTIVES[name]
+
+
+def build_objective(name: str, options: ObjectiveOptions | None, encoder: Encoder, spec: TeamSpec) -> Objective:
+    """The objective ``name`` with ``options`` (None = its defaults) around the online ``encoder`` for ``spec``."""
+    entry = get_objective(name)
+    if options is None:
+        options = entry.options()
+    if not isinstance(options, entry.options):
+        raise UserError(f"--objective {name}: its options are {entry.options.__name__}, "
+                        f"got {type(options).__name__}")
+    return entry.objective(options, encoder, spec)
+
+
 # ----------------------------------------------------------------------------- MA2CL
 
+@register_objective("ma2cl", MA2CLOptions, auxiliary=True)
 class MA2CL(Objective):
     """Masked attentive contrastive learning (Song et al., IJCAI 2023)."""
 
-    name = "ma2cl"
+    options: MA2CLOptions
 
-    def __init__(self, cfg: ObjectiveConfig, encoder: Encoder, spec: TeamSpec):
-        super().__init__(cfg, encoder, spec)
+    def __init__(self, options: MA2CLOptions, encoder: Encoder, spec: TeamSpec):
+        super().__init__(options, encoder, spec)
         n, e = spec.n_agents, encoder.embed_dim
-        if not 1 <= cfg.masked_agents <= n:
-            raise UserError(f"objective.masked_agents={cfg.masked_agents}: expected 1..{n} (the team has {n} agents)")
-        if cfg.k < 1:
-            raise UserError(f"objective.k={cfg.k}: expected >= 1 (mask with o_(t-k))")
-        if cfg.recon_blocks < 1:
-            raise UserError(f"objective.recon_blocks={cfg.recon_blocks}: expected >= 1")
-        self.window_k = cfg.k
-        self.act_width = spec.act_size if cfg.action_tokens else 0
+        if not 1 <= options.masked_agents <= n:
+            raise UserError(f"objective.masked_agents={options.masked_agents}: expected 1..{n} "
+                            f"(the team has {n} agents)")
+        if options.k < 1:
+            raise UserError(f"objective.k={options.k}: expected >= 1 (mask with o_(t-k))")
+        if options.recon_blocks < 1:
+            raise UserError(f"objective.recon_blocks={options.recon_blocks}: expected >= 1")
+        self.window_k = options.k
+        self.masked_agents = options.masked_agents                    # the trainer draws them with the batch
+        self.act_width = spec.act_size if options.action_tokens else 0
         width = e + self.act_width
-        if width % cfg.recon_heads:
-            raise UserError(f"objective.recon_heads={cfg.recon_heads} must divide the token width {width} "
+        if width % options.recon_heads:
+            raise UserError(f"objective.recon_heads={options.recon_heads} must divide the token width {width} "
                             f"(embed {e}" + (f" + action {self.act_width})" if self.act_width else ")"))
-        self.projector = projector(e, cfg.projector_hidden)
-        self.target_projector = _target_projector(self.projector, cfg.target_projector_init)
-        self.agent_embedding = AgentEmbedding(cfg.agent_embedding, n, width)
-        self.recon = nn.Sequential(*[AttentionBlock(width, cfg.recon_heads, pre_ln=True)
-                                     for _ in range(cfg.recon_blocks)])
+        self.projector = projector(e, options.projector_hidden)
+        self.target_projector = _target_projector(self.projector, options.target_projector_init)
+        self.agent_embedding = AgentEmbedding(options.agent_embedding, n, width)
+        self.recon = nn.Sequential(*[AttentionBlock(width, options.recon_heads, pre_ln=True)
+                                     for _ in range(options.recon_blocks)])
         self.similarity = Bilinear(e)
-        self._ema_pairs.append((self.target_projector, self.projector))
+        self.add_ema_target(self.target_projector, self.projector)
 
     def sample_mask(self, batch: int, device: torch.device) -> Tensor:
         """Indices of the masked agents: [B, N_m] int64, distinct within a row, uniform."""
         noise = torch.rand(batch, self.spec.n_agents, device=device)
-        return noise.argsort(dim=1)[:, : self.cfg.masked_agents]
+        return noise.argsort(dim=1)[:, : self.options.masked_agents]
 
     def masked_inputs(self, obs_t: Tensor, obs_prev: Tensor, act_t: Tensor, act_prev: Tensor,
                       idx: Tensor) -> tuple[Tensor, Tensor]:
@@ -271,7 +386,7 @@ class MA2CL(Objective):
         Only the masked rows are built (replacement [B, N_m, ...]) and written into a copy of the
         step: one vectorised index_put, no per-row loop; images stay uint8 unless noise is added.
         """
-        strategy, std = self.cfg.mask_strategy, self.cfg.mask_noise_std
+        strategy, std = self.options.mask_strategy, self.options.mask_noise_std
         scale = 255.0 * std if self.spec.obs_kind == "image" else std
         rows = torch.arange(obs_t.shape[0], device=obs_t.device)[:, None]
         if strategy == "previous":
@@ -293,12 +408,12 @@ class MA2CL(Objective):
         a_in[rows, idx] = a_rep.to(a_in.dtype)
         return o_in, a_in
 
-    def loss(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict[str, float]]:
+    def loss(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict[str, Tensor]]:
         """batch["obs"] [B, k+1, N, ...], batch["actions"] [B, k+1, N, A]; optional batch["mask_index"]
         [B, N_m] int64 fixes which agents are masked (otherwise sampled)."""
-        obs, actions = self._check_batch(batch)
+        obs, actions = self.check_batch(batch)
         b, _, n = obs.shape[:3]
-        k = self.cfg.k
+        k = self.options.k
         obs_t, obs_prev = obs[:, -1], obs[:, -1 - k]
         act_t, act_prev = actions[:, -1], actions[:, -1 - k]
         idx = batch.get("mask_index")
@@ -321,7 +436,7 @@ class MA2CL(Objective):
         b, n, e = y.shape
         q = y_hat.gather(1, idx[..., None].expand(-1, -1, e))             # [B, N_m, E] masked predictions only
         qw = self.similarity(q)
-        if self.cfg.negatives == "team":
+        if self.options.negatives == "team":
             logits = torch.einsum("bme,bne->bmn", qw, y.to(qw.dtype)).reshape(-1, n)      # [B*N_m, N]
             labels = idx.reshape(-1)
         else:
@@ -333,29 +448,30 @@ class MA2CL(Objective):
 
 # ----------------------------------------------------------------------------- MAJOR
 
+@register_objective("major", MAJOROptions, auxiliary=True)
 class MAJOR(Objective):
     """Joint transition model over all agents' latents and actions, BYOL-style loss (Feng et al.)."""
 
-    name = "major"
+    options: MAJOROptions
 
-    def __init__(self, cfg: ObjectiveConfig, encoder: Encoder, spec: TeamSpec):
-        super().__init__(cfg, encoder, spec)
+    def __init__(self, options: MAJOROptions, encoder: Encoder, spec: TeamSpec):
+        super().__init__(options, encoder, spec)
         e = encoder.embed_dim
-        if cfg.major_steps < 1:
-            raise UserError(f"objective.major_steps={cfg.major_steps}: expected >= 1")
-        if e % cfg.major_heads:
-            raise UserError(f"objective.major_heads={cfg.major_heads} must divide the embedding size {e}")
-        self.window_k = cfg.major_steps
+        if options.major_steps < 1:
+            raise UserError(f"objective.major_steps={options.major_steps}: expected >= 1")
+        if e % options.major_heads:
+            raise UserError(f"objective.major_heads={options.major_heads} must divide the embedding size {e}")
+        self.window_k = options.major_steps
         self.action_embed = nn.Linear(spec.act_size, e)
-        self.agent_embedding = AgentEmbedding(cfg.agent_embedding, spec.n_agents, e)
+        self.agent_embedding = AgentEmbedding(options.agent_embedding, spec.n_agents, e)
         self.token_type = nn.Embedding(2, e)
-        self.transition = nn.Sequential(*[AttentionBlock(e, cfg.major_heads, pre_ln=True)
-                                          for _ in range(cfg.major_blocks)])
+        self.transition = nn.Sequential(*[AttentionBlock(e, options.major_heads, pre_ln=True)
+                                          for _ in range(options.major_blocks)])
         self.transition_ln = nn.LayerNorm(e)
-        self.projector = projector(e, cfg.projector_hidden)
+        self.projector = projector(e, options.projector_hidden)
         self.predictor = nn.Linear(e, e)
-        self.target_projector = _target_projector(self.projector, cfg.target_projector_init)
-        self._ema_pairs.append((self.target_projector, self.projector))
+        self.target_projector = _target_projector(self.projector, options.target_projector_init)
+        self.add_ema_target(self.target_projector, self.projector)
 
     def step(self, z: Tensor, action: Tensor) -> Tensor:
         """One transition: latents z [B, N, E], joint action [B, N, A] -> predicted next latents [B, N, E]."""
@@ -366,10 +482,10 @@ class MAJOR(Objective):
         h = self.transition_ln(self.transition(tokens))
         return h[:, 0::2]
 
-    def loss(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict[str, float]]:
+    def loss(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict[str, Tensor]]:
         """batch["obs"] [B, S+1, N, ...] (S = major_steps; steps t .. t+S), batch["actions"] [B, S+1, N, A]."""
-        obs, actions = self._check_batch(batch)
-        steps = self.cfg.major_steps
+        obs, actions = self.check_batch(batch)
+        steps = self.options.major_steps
         obs, actions = obs[:, -1 - steps:], actions[:, -1 - steps:]
         z = self.encoder(obs[:, 0])
         total, accs = 0.0, []
@@ -384,7 +500,7 @@ class MAJOR(Objective):
             accs.append((sim.argmax(-1) == torch.arange(sim.shape[1], device=sim.device)).float().mean())
             preds.append(p)
             targets.append(y)
-        loss = total / steps
+        loss = cast(Tensor, total) / steps
         return loss, {"loss": loss.detach(), "acc": torch.stack(accs).mean(),
                       "online_std": feature_std(torch.cat(preds)), "target_std": feature_std(torch.cat(targets))}
 
@@ -402,14 +518,15 @@ def random_shift(images: Tensor, pad: int) -> Tensor:
     return images[torch.arange(m, device=dev)[:, None, None], rows[:, :, None], cols[:, None, :]]
 
 
+@register_objective("curl", CURLOptions)
 class CURL(Objective):
     """Per-agent instance contrast between two augmentations, bilinear InfoNCE (Laskin et al. 2020)."""
 
-    name = "curl"
+    options: CURLOptions
     window_k = 0
 
-    def __init__(self, cfg: ObjectiveConfig, encoder: Encoder, spec: TeamSpec):
-        super().__init__(cfg, encoder, spec)
+    def __init__(self, options: CURLOptions, encoder: Encoder, spec: TeamSpec):
+        super().__init__(options, encoder, spec)
         self.window_k = 0
         self.similarity = Bilinear(encoder.embed_dim)
 
@@ -417,12 +534,12 @@ class CURL(Objective):
         """obs [B, N, ...] -> an augmented copy (images: random shift; states: Gaussian noise)."""
         if self.spec.obs_kind == "image":
             b, n = obs.shape[:2]
-            return random_shift(obs.reshape(b * n, *obs.shape[2:]), self.cfg.curl_shift).view(obs.shape)
-        return obs + self.cfg.curl_noise_std * torch.randn_like(obs)
+            return random_shift(obs.reshape(b * n, *obs.shape[2:]), self.options.curl_shift).view(obs.shape)
+        return obs + self.options.curl_noise_std * torch.randn_like(obs)
 
-    def loss(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict[str, float]]:
+    def loss(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict[str, Tensor]]:
         """batch["obs"] [B, >=1, N, ...]: the last step is used."""
-        obs, _ = self._check_batch(batch)
+        obs, _ = self.check_batch(batch)
         o = obs[:, -1]
         b, n = o.shape[:2]
         q = self.encoder(self.augment(o))                                 # [B, N, E]
@@ -434,11 +551,3 @@ class CURL(Objective):
         team = torch.einsum("bme,bne->bmn", self.similarity(q.detach()), k.to(q.dtype))
         acc = (team.argmax(-1) == torch.arange(n, device=o.device)).float().mean()
         return loss, {"loss": loss.detach(), "acc": acc, "online_std": feature_std(q), "target_std": feature_std(k)}
-
-
-def build_objective(name: ObjectiveName, cfg: ObjectiveConfig, encoder: Encoder, spec: TeamSpec) -> Objective:
-    """The objective ``name`` around the online ``encoder`` for teams of ``spec``."""
-    classes = {"ma2cl": MA2CL, "major": MAJOR, "curl": CURL}
-    if name not in classes:
-        raise UserError(f"--objective {name}: expected one of {', '.join(classes)}")
-    return classes[name](cfg, encoder, spec)

@@ -39,6 +39,7 @@ import torch
 import tyro
 
 from ma2cl.core.errors import UserError
+from ma2cl.core.jsonio import write_json
 
 CATEGORIES = ("own", "teammates", "global")
 DEFAULT_ALPHAS = (1e-6, 1e-5, 1e-4, 1e-3, 1e-2, 1e-1, 1.0, 10.0, 100.0, 1000.0)
@@ -189,8 +190,8 @@ def ridge_probe(x_train: np.ndarray, y_train: np.ndarray, x_val: np.ndarray, y_v
     proj = evecs.T @ (xs[0].T @ (y_train - ymu) / m)              # [F, T]
     val_v = xs[1] @ evecs                                          # [Mv, F]
     alphas = np.asarray(alphas, np.float64)
-    best_mse = np.full(y_train.shape[1], np.inf)
-    best_alpha = np.zeros(y_train.shape[1])
+    best_mse: np.ndarray = np.full(y_train.shape[1], np.inf)
+    best_alpha: np.ndarray = np.zeros(y_train.shape[1])
     for a in alphas:
         coef_v = proj / (evals + a)[:, None]                      # weights in the eigenbasis [F, T]
         mse = ((val_v @ coef_v + ymu - y_val) ** 2).mean(0)
@@ -319,7 +320,7 @@ def write_report(report: dict, out: Path) -> None:
     import matplotlib.pyplot as plt
 
     out.mkdir(parents=True, exist_ok=True)
-    (out / "probe.json").write_text(json.dumps(report, indent=2) + "\n")
+    write_json(out / "probe.json", report)
     (out / "probe.md").write_text(f"Linear probes on {report['data']} ({report['env_id']}), test R^2\n\n"
                                   + markdown_table(report) + "\n")
     names = list(report["encoders"])

@@ -10,7 +10,8 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from ma2cl.collect.env import TeamSpec
+from ma2cl.core.env import TeamSpec
+from ma2cl.core.seeds import synthetic_episode_seed
 
 
 def state_spec(n_agents: int = 6, obs_size: int = 9, act_size: int = 1, labels: dict | None = None,
@@ -85,7 +86,7 @@ def linear_team_episodes(spec: TeamSpec, n_episodes: int, length: int, noise: fl
     others = np.array([[j for j in range(n) if j != i] for i in range(n)])
     out = []
     for e in range(n_episodes):
-        ep_seed = seed * 100003 + e
+        ep_seed = synthetic_episode_seed(seed, e)
         rng = np.random.default_rng(ep_seed)
         vel = rng.normal(size=(length + 1, n, 3)).astype(np.float32)
         pos = np.empty((length + 1, n, 3), np.float32)                  # stationary AR(1), variance 1
@@ -112,7 +113,8 @@ def linear_team_episodes(spec: TeamSpec, n_episodes: int, length: int, noise: fl
 
 def drone_like_spec(n_agents: int = 4, act_size: int = 3, constant_label: bool = False) -> TeamSpec:
     """A state spec (obs 6) with drone-style labels: position, velocity [N, 3], teammates_rel_position [N, N-1, 3]."""
-    labels = {"position": (n_agents, 3), "velocity": (n_agents, 3), "teammates_rel_position": (n_agents, n_agents - 1, 3)}
+    labels = {"position": (n_agents, 3), "velocity": (n_agents, 3),
+              "teammates_rel_position": (n_agents, n_agents - 1, 3)}
     if constant_label:
         labels["constant"] = (n_agents,)
     return state_spec(n_agents=n_agents, obs_size=6, act_size=act_size, labels=labels, env_id="synthetic/drone_like",

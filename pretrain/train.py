@@ -5,8 +5,11 @@
 One process, or several with ``torchrun --nproc-per-node P -m ma2cl.core.cli pretrain ...``
 (DistributedDataParallel; gloo on CPU, nccl on GPU). The global batch ``--batch`` is split evenly
 over the processes. Batch b of step s is the same whatever the number of processes or DataLoader
-workers: its window indices (and, for MA2CL, its masked agents) are drawn from a NumPy generator
-seeded with (seed, s), and each process takes its slice. That also makes resume exact.
+workers: its window indices (and its masked agents, for objectives that ask for them, as MA2CL does)
+are drawn from a NumPy generator seeded with (seed, s), and each process takes its slice. That also
+makes resume exact. The job is a few named phases: ``_set_up`` (devices, data, objective, optimiser,
+run directory, resume), ``_train`` (the loop of updates), ``_after_step`` (log, validate,
+checkpoint when due), ``_summary``.
 
 Per step: AdamW, linear warmup then cosine decay, gradient clipping, EMA of the targets; bf16
 autocast and ``torch.compile`` on a GPU (``--amp`` / ``--compile``: auto = on for CUDA, off on CPU).
@@ -18,51 +21,42 @@ and module ``objective`` (projectors, targets, W, ...), optimiser, scheduler, RN
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
 import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal
+from typing import Annotated, Any, Literal
 
 import numpy as np
 import torch
 import tyro
 
 from ma2cl.core.errors import UserError
+from ma2cl.core.seeds import process_stream_seed, validation_seed
 from ma2cl.pretrain.encoders import EncoderConfig, build_encoder
-from ma2cl.pretrain.objectives import ObjectiveConfig, build_objective
+from ma2cl.pretrain.objectives import Objective, ObjectiveOptions, build_objective, get_objective, objective_names
 
-VAL_SEED_OFFSET = 1_000_003
+DEFAULT_OBJECTIVE = "ma2cl"
 
 
 @dataclass
 class PretrainConfig:
-    """Pretrain an observation encoder on a dataset (MA2CL, MAJOR or CURL)."""
+    """Pretrain an observation encoder on a dataset (MA2CL, MAJOR, CURL or another registered objective)."""
 
     data: tyro.conf.Positional[Path]
     """Dataset directory (written by 'ma2cl collect' or write_dataset)."""
     out: Path = Path("runs/pretrain")
     """Run directory: config.json, metrics.jsonl, tb/, checkpoints/."""
-    objective: Literal["ma2cl", "major", "curl"] = "ma2cl"
-    """Pretraining objective."""
-    encoder: Literal["mlp", "cnn", "mat"] = "mlp"
-    """Encoder: mlp (per-agent, state obs), cnn (per-agent, images), mat (MAT encoder, either obs)."""
-    encoder_base: Literal["auto", "mlp", "cnn"] = "auto"
-    """(mat) Per-agent observation embedding; auto = mlp for state vectors, cnn for images."""
-    embed_dim: int = 64
-    """Embedding size per agent."""
-    hidden: int = 64
-    """(mlp) Hidden width."""
-    layers: int = 2
-    """(mlp) Number of Linear layers."""
-    blocks: int = 1
-    """(mat) Attention blocks."""
-    heads: int = 1
-    """(mat) Attention heads."""
-    loss: ObjectiveConfig = field(default_factory=ObjectiveConfig)
-    """Objective options (masking, projector, EMA, negatives, baselines)."""
+    objective: str = DEFAULT_OBJECTIVE
+    """Pretraining objective (a registered name: ma2cl, major, curl, ...)."""
+    encoder: Annotated[EncoderConfig, tyro.conf.OmitArgPrefixes] = field(default_factory=EncoderConfig)
+    """Encoder architecture (flags --encoder, --encoder-base, --embed-dim, --hidden, --layers, --blocks, --heads)."""
+    loss: ObjectiveOptions | None = None
+    """Options of the chosen --objective (its own options dataclass; None = its defaults). '--objective NAME --help'
+    lists them."""
     steps: int = 5000
     """Optimiser steps in total (a resumed run continues up to this many)."""
     batch: int = 128
@@ -108,9 +102,99 @@ class PretrainConfig:
     progress: bool = True
     """Show a progress bar (a log line every 10 s off a terminal)."""
 
-    def encoder_config(self) -> EncoderConfig:
-        return EncoderConfig(kind=self.encoder, base=self.encoder_base, embed_dim=self.embed_dim, hidden=self.hidden,
-                             layers=self.layers, blocks=self.blocks, heads=self.heads)
+    def __post_init__(self) -> None:
+        entry = get_objective(self.objective)
+        if not isinstance(self.encoder, EncoderConfig):
+            raise UserError(f"PretrainConfig.encoder: expected an EncoderConfig (e.g. EncoderConfig(kind='mat')), "
+                            f"got {self.encoder!r}")
+        if self.loss is None:
+            self.loss = entry.options()
+        elif not isinstance(self.loss, entry.options):
+            raise UserError(f"PretrainConfig.loss: --objective {self.objective} takes {entry.options.__name__}, "
+                            f"got {type(self.loss).__name__}")
+
+    @classmethod
+    def resolve_config(cls, data: dict, source: str) -> tuple[type[PretrainConfig], dict]:
+        """The class to build saved config ``data`` with (``loss`` typed by its objective), and ``data`` in
+        the current layout: configs saved with flat encoder fields (``encoder: "mlp"``, ``embed_dim``, ...)
+        and one ``loss`` holding every objective's options get the encoder fields nested and keep the
+        objective's own options."""
+        data = dict(data)
+        name = data.get("objective", DEFAULT_OBJECTIVE)
+        if not isinstance(name, str) or name not in objective_names():
+            raise UserError(f"{source}: field 'objective' is {name!r}; expected one of {', '.join(objective_names())}")
+        if isinstance(data.get("encoder"), str):
+            data["encoder"] = {new: data.pop(old) for old, new in _FLAT_ENCODER_FIELDS.items() if old in data}
+            if isinstance(data.get("loss"), dict):
+                own = {f.name for f in dataclasses.fields(get_objective(name).options)}
+                data["loss"] = {k: v for k, v in data["loss"].items() if k in own}
+        return config_class(name), data
+
+    @classmethod
+    def resolve_cli(cls, args: list[str], default: PretrainConfig | None
+                    ) -> tuple[type[PretrainConfig], PretrainConfig | None]:
+        """The command-line class for ``args``: its ``--loss.*`` flags are the options of the chosen
+        ``--objective`` (else the one of ``--config``, else ma2cl). A ``--config`` of another objective
+        keeps its other fields and the options both objectives share."""
+        name = _flag_value(args, "--objective") or (default.objective if default is not None else DEFAULT_OBJECTIVE)
+        variant = config_class(name)
+        _check_loss_flags(args, name)
+        if default is not None and default.objective != name:
+            options = get_objective(name).options
+            shared = {f.name: getattr(default.loss, f.name) for f in dataclasses.fields(options)
+                      if hasattr(default.loss, f.name)}
+            rest = {f.name: getattr(default, f.name) for f in dataclasses.fields(default)
+                    if f.name not in ("objective", "loss")}
+            default = variant(**rest, objective=name, loss=options(**shared))
+        return variant, default
+
+
+# flag/field of the flat layout (configs saved before the encoder options were nested) -> EncoderConfig field
+_FLAT_ENCODER_FIELDS = {"encoder": "kind", "encoder_base": "base", "embed_dim": "embed_dim", "hidden": "hidden",
+                        "layers": "layers", "blocks": "blocks", "heads": "heads"}
+_CONFIG_CLASSES: dict[tuple, type[PretrainConfig]] = {}
+
+
+def config_class(objective: str) -> type[PretrainConfig]:
+    """``PretrainConfig`` with ``loss`` typed as the options of ``objective`` and ``objective`` limited to the
+    registered names: the class the command line and saved configs are parsed into."""
+    entry = get_objective(objective)
+    key = (objective, entry.options, objective_names())
+    if key not in _CONFIG_CLASSES:
+        choices = Literal[objective_names()]  # type: ignore[valid-type]
+        _CONFIG_CLASSES[key] = dataclasses.make_dataclass(
+            "PretrainConfig", [("objective", choices, field(default=objective)),
+                               ("loss", entry.options, field(default_factory=entry.options))],
+            bases=(PretrainConfig,), namespace={"__module__": __name__, "__doc__": PretrainConfig.__doc__})
+    return _CONFIG_CLASSES[key]
+
+
+def _check_loss_flags(args: list[str], objective: str) -> None:
+    """UserError for a ``--loss.*`` flag that is an option of other objectives but not of ``objective``."""
+    own = {f.name for f in dataclasses.fields(get_objective(objective).options)}
+    for arg in args:
+        if not arg.startswith("--loss."):
+            continue
+        flag = arg.split("=", 1)[0]
+        name = flag[len("--loss."):].replace("-", "_")
+        name = name[3:] if name.startswith("no_") and name not in own else name
+        if name in own:
+            continue
+        others = [n for n in objective_names()
+                  if name in {f.name for f in dataclasses.fields(get_objective(n).options)}]
+        if others:
+            raise UserError(f"{flag}: an option of --objective {' / '.join(others)}, not of --objective {objective}")
+
+
+def _flag_value(args: list[str], flag: str) -> str | None:
+    """The value of ``flag`` in ``args`` (``--flag V`` or ``--flag=V``; the last one wins), else None."""
+    value = None
+    for i, arg in enumerate(args):
+        if arg == flag and i + 1 < len(args):
+            value = args[i + 1]
+        elif arg.startswith(flag + "="):
+            value = arg.split("=", 1)[1]
+    return value
 
 
 RESUME_IGNORED = ("resume", "steps", "out", "workers", "progress", "log_every", "val_every", "checkpoint_every",
@@ -147,8 +231,9 @@ def init_distributed(device_kind: str) -> Dist:
 class StepBatches(torch.utils.data.Dataset):
     """Item s = this process's slice of the global batch of step s (a dict of tensors).
 
-    The global batch of step s: ``batch`` window indices and, for MA2CL, ``mask_index`` [B, N_m],
-    drawn from ``np.random.default_rng((seed, s))``; process r of P takes rows r*B/P .. (r+1)*B/P.
+    The global batch of step s: ``batch`` window indices and, when the objective asks for
+    ``masked_agents`` N_m > 0 (MA2CL), ``mask_index`` [B, N_m], drawn from
+    ``np.random.default_rng((seed, s))``; process r of P takes rows r*B/P .. (r+1)*B/P.
     """
 
     def __init__(self, windows, batch: int, seed: int, rank: int = 0, world: int = 1, masked_agents: int = 0,
@@ -234,7 +319,7 @@ def train_step(model, objective, opt, sched, params, batch: dict[str, torch.Tens
     return dict(metrics, grad_norm=grad_norm)
 
 
-def make_optimizer(params, cfg: "PretrainConfig") -> torch.optim.AdamW:
+def make_optimizer(params, cfg: PretrainConfig) -> torch.optim.AdamW:
     return torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay, eps=cfg.adam_eps, foreach=True)
 
 
@@ -246,12 +331,67 @@ def _to_device(batch: dict[str, torch.Tensor], device: torch.device) -> dict[str
 
 def pretrain(cfg: PretrainConfig) -> dict:
     """Run the pretraining job ``cfg``; return a summary (run dir, steps, last metrics)."""
-    from ma2cl.core.progress import progress
-    from ma2cl.core.runs import Checkpoint, RunDir, load_checkpoint, save_checkpoint
+    job = _set_up(cfg)
+    try:
+        last_log = _train(job)
+    finally:
+        _close(job)
+    return _summary(job, last_log)
+
+
+@dataclass
+class _Job:
+    """What the training loop of one run works with (built by :func:`_set_up`)."""
+
+    cfg: PretrainConfig
+    dist: Dist
+    device: torch.device
+    autocast: Any
+    objective: Objective
+    model: torch.nn.Module                  # the objective, wrapped by DDP and torch.compile where enabled
+    params: list[torch.nn.Parameter]
+    opt: torch.optim.Optimizer
+    sched: torch.optim.lr_scheduler.LambdaLR
+    ckpt: Any                               # ma2cl.core.runs.Checkpoint
+    run: Any                                # ma2cl.core.runs.RunDir on the main process, else None
+    start: int
+    train_windows: Any
+    val_windows: Any                        # None when the val split has no windows
+
+
+def _set_up(cfg: PretrainConfig) -> _Job:
+    """Devices and processes, the dataset's windows, encoder and objective, optimiser, run directory, resume."""
     from ma2cl.core.seeding import seed_everything
     from ma2cl.datasets.reader import open_dataset
 
     _check(cfg)
+    dist_info, device, use_amp, use_compile = _placement(cfg)
+    ds = open_dataset(cfg.data)
+    seed_everything(cfg.seed)
+    encoder = build_encoder(cfg.encoder, ds.spec)
+    objective = build_objective(cfg.objective, cfg.loss, encoder, ds.spec).to(device)
+    torch.manual_seed(process_stream_seed(cfg.seed, dist_info.rank))     # per-process noise/augmentation streams
+    train_windows, val_windows = _windows(ds, objective.window_k, cfg, dist_info)
+
+    params = [p for p in objective.parameters() if p.requires_grad]
+    opt = make_optimizer(params, cfg)
+    sched = torch.optim.lr_scheduler.LambdaLR(
+        opt, lambda s: lr_factor(s, min(cfg.warmup, cfg.steps // 5), cfg.steps, cfg.final_lr_ratio))
+    run, ckpt, start = _open_run(cfg, dist_info, objective, opt, sched)
+
+    model: torch.nn.Module = objective
+    if dist_info.world > 1:
+        model = torch.nn.parallel.DistributedDataParallel(
+            objective, device_ids=[device.index] if device.type == "cuda" else None)
+    if use_compile:
+        model = torch.compile(model)
+    autocast = torch.autocast(device_type=device.type, dtype=torch.bfloat16, enabled=use_amp)
+    return _Job(cfg, dist_info, device, autocast, objective, model, params, opt, sched, ckpt, run, start,
+                train_windows, val_windows)
+
+
+def _placement(cfg: PretrainConfig) -> tuple[Dist, torch.device, bool, bool]:
+    """The process group (under torchrun), this process's device, and whether bf16 autocast / compile are on."""
     if cfg.device == "cuda" and not torch.cuda.is_available():
         raise UserError("--device cuda: no CUDA device is available (use --device cpu or auto)")
     kind = "cuda" if cfg.device == "cuda" or (cfg.device == "auto" and torch.cuda.is_available()) else "cpu"
@@ -263,16 +403,11 @@ def pretrain(cfg: PretrainConfig) -> dict:
     use_compile = cfg.compile == "on" or (cfg.compile == "auto" and kind == "cuda")
     if cfg.batch % dist_info.world:
         raise UserError(f"--batch {cfg.batch}: must be divisible by the {dist_info.world} processes")
+    return dist_info, device, use_amp, use_compile
 
-    ds = open_dataset(cfg.data)
-    spec = ds.spec
-    seed_everything(cfg.seed)
-    encoder = build_encoder(cfg.encoder_config(), spec)
-    objective = build_objective(cfg.objective, cfg.loss, encoder, spec).to(device)
-    torch.manual_seed(cfg.seed + 7919 * (dist_info.rank + 1))        # per-process noise/augmentation streams
-    k = objective.window_k
-    masked = cfg.loss.masked_agents if cfg.objective == "ma2cl" else 0
 
+def _windows(ds, k: int, cfg: PretrainConfig, dist_info: Dist) -> tuple[Any, Any]:
+    """Train and val windows of k+1 steps (val None when that split has too few episodes)."""
     train_windows = ds.windows(k=k, split="train", fields=("obs", "actions"), cache=cfg.cache)
     try:
         val_windows = ds.windows(k=k, split="val", fields=("obs", "actions"), cache=cfg.cache)
@@ -280,11 +415,12 @@ def pretrain(cfg: PretrainConfig) -> dict:
         val_windows = None
         if dist_info.main:
             print(f"pretrain: {cfg.data}: the val split has no windows; validation is skipped", file=sys.stderr)
+    return train_windows, val_windows
 
-    params = [p for p in objective.parameters() if p.requires_grad]
-    opt = make_optimizer(params, cfg)
-    sched = torch.optim.lr_scheduler.LambdaLR(
-        opt, lambda s: lr_factor(s, min(cfg.warmup, cfg.steps // 5), cfg.steps, cfg.final_lr_ratio))
+
+def _open_run(cfg: PretrainConfig, dist_info: Dist, objective: Objective, opt, sched) -> tuple[Any, Any, int]:
+    """The run directory (main process), the checkpoint layout, and the step to start from (after --resume)."""
+    from ma2cl.core.runs import Checkpoint, RunDir, last_checkpoint, load_checkpoint
 
     run = RunDir(cfg.out, cfg, resume=cfg.resume, tensorboard=cfg.tensorboard,
                  ignore_on_resume=RESUME_IGNORED) if dist_info.main else None
@@ -293,82 +429,123 @@ def pretrain(cfg: PretrainConfig) -> dict:
     ckpt = Checkpoint(step=0, modules={"encoder": objective.encoder, "objective": objective.state_module()},
                       optimizers={"adamw": opt}, schedulers={"lr": sched}, state={})
     start = 0
-    if cfg.resume:
-        from ma2cl.core.runs import last_checkpoint
+    last = last_checkpoint(cfg.out) if cfg.resume else None
+    if last is not None:
+        state = load_checkpoint(last, ckpt)
+        start = int(state["step"])
+        if dist_info.world > 1:                                       # every process restored rank 0's RNG
+            torch.manual_seed(process_stream_seed(cfg.seed, dist_info.rank, start))
+        if run is not None:
+            run.truncate_metrics(start)
+    return run, ckpt, start
 
-        last = last_checkpoint(cfg.out)
-        if last is not None:
-            state = load_checkpoint(last, ckpt)
-            start = int(state["step"])
-            if dist_info.world > 1:                                   # every process restored rank 0's RNG
-                torch.manual_seed(cfg.seed + 7919 * (dist_info.rank + 1) + 104729 * start)
-            if run is not None:
-                run.truncate_metrics(start)
 
-    model: torch.nn.Module = objective
-    if dist_info.world > 1:
-        model = torch.nn.parallel.DistributedDataParallel(
-            objective, device_ids=[device.index] if kind == "cuda" else None)
-    if use_compile:
-        model = torch.compile(model)
+def _train(job: _Job) -> dict:
+    """Steps ``start .. steps-1``: one update each, then logging, validation and checkpoints when due."""
+    from ma2cl.core.progress import progress
 
-    batches = StepBatches(train_windows, cfg.batch, cfg.seed, dist_info.rank, dist_info.world, masked, spec.n_agents)
-    loader = step_loader(batches, start, cfg.steps, cfg.workers, pin=kind == "cuda")
-    autocast = torch.autocast(device_type=kind, dtype=torch.bfloat16, enabled=use_amp)
-
-    sums: dict[str, torch.Tensor] = {}
-    count = 0
-    t_interval = time.perf_counter()
+    cfg, k = job.cfg, job.objective.window_k
+    batches = StepBatches(job.train_windows, cfg.batch, cfg.seed, job.dist.rank, job.dist.world,
+                          job.objective.masked_agents, job.objective.spec.n_agents)
+    loader = step_loader(batches, job.start, cfg.steps, cfg.workers, pin=job.device.type == "cuda")
+    interval = _Interval(job.device)
     last_log: dict = {}
-    bar = progress(cfg.steps, "pretrain", unit="step", initial=start, enabled=cfg.progress and dist_info.main)
+    bar = progress(cfg.steps, "pretrain", unit="step", initial=job.start, enabled=cfg.progress and job.dist.main)
     try:
-        for step, batch in enumerate(loader, start=start):
+        for step, batch in enumerate(loader, start=job.start):
             if "t" in batch and bool((batch["t"] < k).any()):
                 raise RuntimeError(f"a window of k={k} reaches before its episode's first step")
-            metrics = train_step(model, objective, opt, sched, params, _to_device(batch, device), cfg.grad_clip,
-                                 autocast)
-            for name, v in metrics.items():
-                v = v.detach().float() if torch.is_tensor(v) else torch.tensor(float(v), device=device)
-                sums[name] = sums[name] + v if name in sums else v
-            count += 1
-            done = step + 1
+            interval.add(train_step(job.model, job.objective, job.opt, job.sched, job.params,
+                                    _to_device(batch, job.device), cfg.grad_clip, job.autocast))
             bar.update(1)
-            if done % cfg.log_every == 0 or done == cfg.steps:
-                last_log = _reduce_log(sums, count, dist_info)
-                elapsed = time.perf_counter() - t_interval
-                last_log["samples_per_s"] = count * cfg.batch / max(elapsed, 1e-9)
-                last_log["lr"] = sched.get_last_lr()[0]
-                if run is not None:
-                    run.log(done, **last_log)
-                bar.set_postfix_str(f"loss {last_log['loss']:.4f} acc {last_log['acc']:.3f}")
-                sums, count, t_interval = {}, 0, time.perf_counter()
-            if (cfg.val_every and done % cfg.val_every == 0) or done == cfg.steps:
-                if val_windows is not None and dist_info.main:
-                    val = validate(objective, val_windows, cfg, spec.n_agents, masked, device, autocast)
-                    run.log(done, **val)
-                    last_log.update(val)
-                t_interval = time.perf_counter()
-            if (cfg.checkpoint_every and done % cfg.checkpoint_every == 0) or done == cfg.steps:
-                if dist_info.main:
-                    ckpt.step = done
-                    ckpt.module_meta = {"encoder": objective.encoder.describe()}
-                    ckpt.state = {"objective": cfg.objective, "world_size": dist_info.world}
-                    save_checkpoint(cfg.out, ckpt, keep=cfg.keep_checkpoints or None)
-                if dist_info.world > 1:
-                    torch.distributed.barrier()
-                t_interval = time.perf_counter()
+            last_log = _after_step(job, step + 1, interval, last_log, bar)
     finally:
         bar.close()
-        if run is not None:
-            run.close()
-        if dist_info.world > 1 and torch.distributed.is_initialized():
-            torch.distributed.destroy_process_group()
-    summary = {"run": str(cfg.out), "step": max(start, cfg.steps), **last_log}
-    if dist_info.rank == 0:
-        shown = " ".join(f"{k} {float(v):.4g}" for k, v in last_log.items() if k in ("loss", "acc", "val_loss", "val_acc"))
-        print(f"pretrain: {summary['step']} steps of {cfg.objective}/{cfg.encoder} {shown}; "
+    return last_log
+
+
+def _after_step(job: _Job, done: int, interval: _Interval, last_log: dict, bar) -> dict:
+    """Log the interval's means, validate, checkpoint: each when ``done`` steps call for it. Returns the last log."""
+    cfg = job.cfg
+    if done % cfg.log_every == 0 or done == cfg.steps:
+        last_log = interval.means(job.dist, cfg.batch)
+        last_log["lr"] = job.sched.get_last_lr()[0]
+        if job.run is not None:
+            job.run.log(done, **last_log)
+        acc = f" acc {last_log['acc']:.3f}" if "acc" in last_log else ""
+        bar.set_postfix_str(f"loss {last_log['loss']:.4f}{acc}")
+        interval.reset()
+    if (cfg.val_every and done % cfg.val_every == 0) or done == cfg.steps:
+        if job.val_windows is not None and job.dist.main:
+            val = validate(job.objective, job.val_windows, cfg, job.device, job.autocast)
+            job.run.log(done, **val)
+            last_log.update(val)
+        interval.restart_clock()
+    if (cfg.checkpoint_every and done % cfg.checkpoint_every == 0) or done == cfg.steps:
+        _save(job, done)
+        interval.restart_clock()
+    return last_log
+
+
+def _save(job: _Job, done: int) -> None:
+    """Checkpoint ``done`` (main process; the others wait for it)."""
+    from ma2cl.core.runs import save_checkpoint
+
+    if job.dist.main:
+        job.ckpt.step = done
+        job.ckpt.module_meta = {"encoder": job.objective.encoder.describe()}
+        job.ckpt.state = {"objective": job.cfg.objective, "world_size": job.dist.world}
+        save_checkpoint(job.cfg.out, job.ckpt, keep=job.cfg.keep_checkpoints or None)
+    if job.dist.world > 1:
+        torch.distributed.barrier()
+
+
+def _close(job: _Job) -> None:
+    if job.run is not None:
+        job.run.close()
+    if job.dist.world > 1 and torch.distributed.is_initialized():
+        torch.distributed.destroy_process_group()
+
+
+def _summary(job: _Job, last_log: dict) -> dict:
+    """The job's return value; rank 0 also prints it as one line."""
+    cfg = job.cfg
+    summary = {"run": str(cfg.out), "step": max(job.start, cfg.steps), **last_log}
+    if job.dist.rank == 0:
+        shown = " ".join(f"{k} {float(v):.4g}" for k, v in last_log.items()
+                         if k in ("loss", "acc", "val_loss", "val_acc"))
+        print(f"pretrain: {summary['step']} steps of {cfg.objective}/{cfg.encoder.kind} {shown}; "
               f"encoder in {cfg.out / 'checkpoints' / 'last'}", flush=True)
     return summary
+
+
+class _Interval:
+    """Sums of the step metrics since the last log line, kept on the device (one sync per log line)."""
+
+    def __init__(self, device: torch.device):
+        self.device = device
+        self.reset()
+
+    def reset(self) -> None:
+        self.sums: dict[str, torch.Tensor] = {}
+        self.count = 0
+        self.restart_clock()
+
+    def restart_clock(self) -> None:
+        """Start timing anew (after validation or a checkpoint, which samples_per_s does not count)."""
+        self.t0 = time.perf_counter()
+
+    def add(self, metrics: dict) -> None:
+        for name, v in metrics.items():
+            v = v.detach().float() if torch.is_tensor(v) else torch.tensor(float(v), device=self.device)
+            self.sums[name] = self.sums[name] + v if name in self.sums else v
+        self.count += 1
+
+    def means(self, dist_info: Dist, batch: int) -> dict[str, float]:
+        """Interval means (averaged over processes) and samples_per_s of the interval."""
+        out = _reduce_log(self.sums, self.count, dist_info)
+        out["samples_per_s"] = self.count * batch / max(time.perf_counter() - self.t0, 1e-9)
+        return out
 
 
 def _reduce_log(sums: dict[str, torch.Tensor], count: int, dist_info: Dist) -> dict[str, float]:
@@ -382,15 +559,20 @@ def _reduce_log(sums: dict[str, torch.Tensor], count: int, dist_info: Dist) -> d
 
 
 @torch.no_grad()
-def validate(objective, windows, cfg: PretrainConfig, n_agents: int, masked: int, device, autocast) -> dict:
-    """Mean loss and accuracy over ``val_batches`` fixed batches of the val split."""
-    batches = StepBatches(windows, cfg.batch, cfg.seed + VAL_SEED_OFFSET, masked_agents=masked, n_agents=n_agents)
+def validate(objective: Objective, windows, cfg: PretrainConfig, device: torch.device, autocast) -> dict:
+    """Mean loss (and accuracy, if the objective reports one) over ``val_batches`` fixed batches of the val split."""
+    batches = StepBatches(windows, cfg.batch, validation_seed(cfg.seed), masked_agents=objective.masked_agents,
+                          n_agents=objective.spec.n_agents)
     loss, acc = [], []
     with torch.random.fork_rng(devices=[device] if device.type == "cuda" else []):
-        torch.manual_seed(cfg.seed + VAL_SEED_OFFSET)            # the same noise at every validation
+        torch.manual_seed(validation_seed(cfg.seed))            # the same noise at every validation
         for i in range(max(1, cfg.val_batches)):
             with autocast:
                 l_, m = objective.loss(_to_device(batches[i], device))
             loss.append(l_.float())
-            acc.append(m["acc"].float())
-    return {"val_loss": float(torch.stack(loss).mean()), "val_acc": float(torch.stack(acc).mean())}
+            if "acc" in m:
+                acc.append(m["acc"].float())
+    out = {"val_loss": float(torch.stack(loss).mean())}
+    if acc:
+        out["val_acc"] = float(torch.stack(acc).mean())
+    return out

@@ -7,3 +7,19 @@ os.environ.setdefault("HF_DATASETS_OFFLINE", "1")
 import torch  # noqa: E402
 
 torch.set_num_threads(1)
+
+
+import pytest  # noqa: E402
+
+
+@pytest.fixture(scope="session")
+def team_data(tmp_path_factory):
+    """A pretraining dataset whose agents are identifiable by a fixed signature: 30 episodes x 40 steps,
+    4 agents, obs 6 (shared by the pretraining tests)."""
+    from ma2cl.datasets.writer import write_dataset
+    from ma2cl.pretrain.synthetic import drone_like_spec, linear_team_episodes
+
+    path = tmp_path_factory.mktemp("data") / "team"
+    spec = drone_like_spec(n_agents=4)
+    write_dataset(path, spec, linear_team_episodes(spec, 30, 40, noise=0.1, seed=0))
+    return path

@@ -14,13 +14,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from ma2cl.collect.collector import CollectConfig, collect, episode_seed
-from ma2cl.collect.registry import EnvConfig
+from ma2cl.collect.collector import CollectConfig, collect
+from ma2cl.core.seeds import collection_episode_seed as episode_seed
+from ma2cl.collect.registry import MamujocoOptions
 from ma2cl.core.errors import UserError
 from ma2cl.datasets.reader import open_dataset
 
 ROOT = Path(__file__).resolve().parents[1]
-ENV = EnvConfig(env="mamujoco/HalfCheetah-6x1", episode_steps=30)
+ENV = MamujocoOptions(env="mamujoco/HalfCheetah-6x1", episode_steps=30)
 
 
 def _cfg(out, **kw):
@@ -30,14 +31,17 @@ def _cfg(out, **kw):
 def test_collect_matches_the_env_and_is_independent_of_workers(tmp_path):
     one = collect(_cfg(tmp_path / "one", episodes=4, workers=1, seed=5))
     assert one["episodes"] == 4 and one["steps"] == 120
-    (worker,) = one["workers"]  # the rollouts' share of the worker's time (what bench collect compares)
-    assert worker["steps"] == 120 and 0 < worker["stepping_seconds"] < worker["seconds"]
+    (worker,) = one["workers"]
+    assert worker["steps"] == 120 and worker["seconds"] > 0
     collect(_cfg(tmp_path / "two", episodes=4, workers=2, seed=5))
-    a, b = open_dataset(tmp_path / "one"), open_dataset(tmp_path / "two")
-    assert len(b.shards) == 2 and len(a.shards) == 1
+    here = collect(_cfg(tmp_path / "here", episodes=4, workers=0, seed=5))   # in this process
+    assert here["steps"] == 120 and [w["shard"] for w in here["workers"]] == ["shard-00-000.h5"]
+    a, b, c = open_dataset(tmp_path / "one"), open_dataset(tmp_path / "two"), open_dataset(tmp_path / "here")
+    assert len(b.shards) == 2 and len(a.shards) == 1 and len(c.shards) == 1
     np.testing.assert_array_equal(a.episode_seed, [episode_seed(5, e) for e in range(4)])
     for field in ("obs", "actions", "reward", "global_state", "truncated", "labels/root_pos"):
         np.testing.assert_array_equal(a.read(field), b.read(field), err_msg=field)
+        np.testing.assert_array_equal(a.read(field), c.read(field), err_msg=field)
     assert a.read("truncated").sum() == 4 and a.read("truncated")[29]
     assert a.meta["policy"] == {"name": "random"} and a.meta["collector"]["seed"] == 5
     assert a.meta["env_options"]["episode_steps"] == 30 and "h5py" in a.meta["versions"]
@@ -117,7 +121,7 @@ def test_vec_env_results_do_not_depend_on_the_number_of_workers():
 
     from ma2cl.collect.vec import TeamBatch, VecTeamEnv
 
-    cfg = EnvConfig(env="mamujoco/Hopper-3x1", episode_steps=4)
+    cfg = MamujocoOptions(env="mamujoco/Hopper-3x1", episode_steps=4)
     rng = np.random.default_rng(0)
     actions = rng.uniform(-1, 1, size=(9, 5, 3, 1)).astype(np.float32)
     runs = {}

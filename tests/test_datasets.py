@@ -161,6 +161,7 @@ def test_dataloader_workers_give_the_same_stream(tmp_path):
 
 # ----------------------------------------------------------------------------- validation
 
+
 def test_bad_episodes_are_rejected(tmp_path):
     spec = synthetic_spec("state")
     ep = synthetic_episode(spec, 5, 0)
@@ -173,6 +174,32 @@ def test_bad_episodes_are_rejected(tmp_path):
     write_dataset(tmp_path / "c", spec, [ep])
     with pytest.raises(UserError, match="already holds a dataset"):
         write_dataset(tmp_path / "c", spec, [ep])
+
+
+@pytest.mark.parametrize("field", ["obs", "reward", "global_state", "labels", "final_obs"])
+def test_non_finite_values_are_refused_naming_episode_step_and_field(tmp_path, field):
+    spec = synthetic_spec("state")
+    good, ep = synthetic_episodes(spec, [6, 5])
+    arrays = {
+        "obs": ep.obs,
+        "reward": ep.reward,
+        "global_state": ep.global_state,
+        "labels": ep.labels["position"],
+        "final_obs": ep.final_obs,
+    }
+    where = {"obs": (3, 1, 2), "reward": (2,), "global_state": (4, 0), "labels": (1, 2, 0), "final_obs": (0, 0)}
+    bad = np.array(arrays[field], dtype=np.float32)
+    bad[where[field]] = np.nan if field != "reward" else np.inf
+    if field == "labels":
+        ep.labels = {**ep.labels, "position": bad}
+    else:
+        setattr(ep, field, bad)
+    name = {"labels": "labels/position"}.get(field, field)
+    step = {"obs": "step 3", "reward": "step 2", "global_state": "step 4", "labels": "step 1", "final_obs": "entry"}
+    with pytest.raises(UserError, match=rf"episode 1: field '{name}' is .* at {step[field]}"):
+        write_dataset(tmp_path / "d", spec, [good, ep])
+    ds = open_dataset(tmp_path / "d")  # what was committed before the bad episode is kept
+    assert ds.n_episodes == 1 and np.isfinite(ds.read("obs")).all()
 
 
 @pytest.fixture()
@@ -213,8 +240,11 @@ def test_corrupt_manifest_and_wrong_version(small_dataset):
 def test_corrupt_and_truncated_shards(small_dataset, tmp_path):
     shard = small_dataset / shard_name(0, 0)
     raw = shard.read_bytes()
-    for name, content in [("garbage", b"not an hdf5 file at all" * 100), ("truncated", raw[: len(raw) // 2]),
-                          ("empty", b"")]:
+    for name, content in [
+        ("garbage", b"not an hdf5 file at all" * 100),
+        ("truncated", raw[: len(raw) // 2]),
+        ("empty", b""),
+    ]:
         d = tmp_path / name
         shutil.copytree(small_dataset, d)
         (d / shard.name).write_bytes(content)
@@ -232,7 +262,9 @@ def test_shard_of_a_wrong_version_or_other_dataset(small_dataset, tmp_path):
     with pytest.raises(UserError, match="attribute 'schema_version' is 7"):
         open_dataset(d)
     other = tmp_path / "other"
-    write_dataset(other, synthetic_spec("state", n_agents=5), synthetic_episodes(synthetic_spec("state", n_agents=5), [4]))
+    write_dataset(
+        other, synthetic_spec("state", n_agents=5), synthetic_episodes(synthetic_spec("state", n_agents=5), [4])
+    )
     d2 = tmp_path / "mixed"
     shutil.copytree(small_dataset, d2)
     shutil.copy(other / shard_name(0, 0), d2 / shard_name(1, 0))
@@ -275,7 +307,7 @@ def test_sigkill_during_writing_keeps_every_committed_episode(tmp_path, kind):
         env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(ROOT.parent)}
         p = subprocess.Popen([sys.executable, str(script), str(out), kind], stdout=subprocess.PIPE, env=env, text=True)
         committed = -1
-        while committed < 3:          # wait for a few committed episodes, then kill at a random moment
+        while committed < 3:  # wait for a few committed episodes, then kill at a random moment
             line = p.stdout.readline()
             assert line, "writer exited early"
             committed = int(line)

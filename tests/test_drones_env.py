@@ -6,14 +6,15 @@ import pytest
 
 from ma2cl.collect.drones import tasks
 from ma2cl.collect.drones.env import ids
-from ma2cl.collect.registry import EnvConfig, make_env
+from ma2cl.collect.drones.options import DronesOptions
+from ma2cl.collect.registry import make_env
 from ma2cl.core.errors import UserError
 
 
 def _env(**kw):
     kw.setdefault("agents", 3)
     kw.setdefault("episode_steps", 20)
-    return make_env(EnvConfig(kw.pop("env", "drones/flock"), **kw))
+    return make_env(kw.pop("env", "drones/flock"), **kw)
 
 
 def test_ids_and_spec():
@@ -73,6 +74,23 @@ def test_teammates_relative_positions_in_index_order():
 POS = np.array([[0.5, -0.2, 0.7], [1.0, 0.3, 1.1], [0.2, -0.4, 0.2]])
 
 
+def _reward_oracle(task, variant, pos):
+    """The reward formulas of docs/drones.md written directly in NumPy (independent of RewardFunction's
+    term lists): pos [N, 3] -> [N] individual rewards."""
+    n = pos.shape[0]
+    out = np.empty(n)
+    d = tasks.TARGET[task] - pos[0]
+    out[0] = -(d @ d)
+    if task == "flock":
+        axis = 1 if variant == "paper" else 2
+        out[1:] = -np.square(pos[1:, axis] - pos[:-1, axis])
+    elif variant == "paper":
+        out[1:] = -np.square(pos[1:] - pos[0]).sum(axis=1) / n
+    else:
+        out[1:] = -np.square(pos[1:, 2] - pos[0, 2]) / n
+    return out
+
+
 @pytest.mark.parametrize("task,variant,expected", [
     # r_0 = -||p - x_0||^2 with p = (0, 0, 1): 0.25 + 0.04 + 0.09 = 0.38
     ("flock", "paper", [-0.38, -(0.3 + 0.2) ** 2, -(-0.4 - 0.3) ** 2]),
@@ -82,14 +100,16 @@ POS = np.array([[0.5, -0.2, 0.7], [1.0, 0.3, 1.1], [0.2, -0.4, 0.2]])
     ("leader_follower", "original", [-0.33, -(0.4 ** 2) / 3, -(0.5 ** 2) / 3]),
 ])
 def test_reward_formulas(task, variant, expected):
-    np.testing.assert_allclose(tasks.individual_rewards(task, variant, POS), expected, rtol=1e-12)
+    rewards, team = tasks.RewardFunction(task, variant, 3)(POS)
+    np.testing.assert_allclose(rewards, expected, rtol=1e-12)
+    assert team == pytest.approx(sum(expected), rel=1e-12)
 
 
 def test_team_reward_is_the_sum_of_individual_rewards_from_the_stepped_state():
     env = _env(env="drones/leader_follower", reward="original", random_init=True)
     env.reset(3)
     step = env.step(np.zeros((3, 3)))
-    r = tasks.individual_rewards("leader_follower", "original", env.world.pos)
+    r = _reward_oracle("leader_follower", "original", env.world.pos)
     np.testing.assert_allclose(step.info["agent_rewards"], r, rtol=1e-12)
     assert step.reward == pytest.approx(r.sum())
     env.close()
@@ -164,6 +184,9 @@ def test_render_returns_the_chase_view():
     (dict(physics_hz=240, control_hz=50), "--physics-hz 240"),
     (dict(frame_every=0), "--frame-every 0"),
     (dict(env="drones/hover"), "drones/hover"),
+    (dict(agents=2.0), "--agents 2.0: expected an integer"),
+    (dict(agent_obsk=2), "^agent_obsk is an option of mamujoco/... environments, not of drones/flock$"),
+    (dict(frames=2), "^frames: unknown option for drones/flock; its options are episode_steps, obs, act"),
 ])
 def test_bad_options_raise_user_errors(kw, match):
     with pytest.raises(UserError, match=match):
@@ -193,12 +216,12 @@ def test_pettingzoo_parallel_api():
 
     from ma2cl.collect.drones.pettingzoo_env import DronesParallelEnv
 
-    env = DronesParallelEnv(EnvConfig("drones/leader_follower", agents=3, episode_steps=15))
+    env = DronesParallelEnv(DronesOptions("drones/leader_follower", agents=3, episode_steps=15))
     parallel_api_test(env, num_cycles=40)
     obs, _ = env.reset(seed=0)
     assert set(obs) == {"drone_0", "drone_1", "drone_2"} and env.state().shape == (36,)
     _, rewards, _, trunc, _ = env.step({a: np.zeros(3, np.float32) for a in env.agents})
-    team = tasks.individual_rewards("leader_follower", "paper", env.team.world.pos)
+    team = _reward_oracle("leader_follower", "paper", env.team.world.pos)
     np.testing.assert_allclose([rewards[f"drone_{i}"] for i in range(3)], team)
     env.close()
 
@@ -208,22 +231,22 @@ def test_pettingzoo_parallel_api():
 def test_reward_function_matches_the_formulas(task, variant):
     pos = np.random.default_rng(0).normal(size=(5, 3))
     rewards, team = tasks.RewardFunction(task, variant, 5)(pos)
-    expected = tasks.individual_rewards(task, variant, pos)
+    expected = _reward_oracle(task, variant, pos)
     np.testing.assert_allclose(rewards, expected, rtol=1e-12, atol=1e-14)
     assert team == pytest.approx(expected.sum(), rel=1e-12)
 
 
 @pytest.mark.parametrize("task", tasks.TASKS)
 @pytest.mark.parametrize("variant", tasks.REWARDS)
-def test_reward_function_on_the_flat_state_list_equals_the_array_form(task, variant):
+def test_reward_function_on_the_flat_state_list_matches_the_formulas(task, variant):
     rng = np.random.default_rng(3)
     fn = tasks.RewardFunction(task, variant, 4)
     for stride in (12, 3, 12):  # the offsets are remade when the stride changes
         rows = rng.normal(size=(4, stride))
         rewards, team = fn.of_flat(rows.reshape(-1).tolist(), stride)
-        ref, ref_team = fn(rows[:, :3])
-        np.testing.assert_array_equal(rewards, ref)
-        assert team == ref_team
+        expected = _reward_oracle(task, variant, rows[:, :3])
+        np.testing.assert_allclose(rewards, expected, rtol=1e-12, atol=1e-14)
+        assert team == pytest.approx(expected.sum(), rel=1e-12)
 
 
 @pytest.mark.parametrize("act,agents", [("rpm", 2), ("pid", 2), ("pid", 3), ("rpm", 5)])
@@ -254,6 +277,7 @@ def test_plain_float_step_paths_give_the_generic_paths_trajectory(act, agents):
 
 def test_returned_steps_are_not_changed_by_later_steps():
     env = _env(act="pid", agents=2)
+    env.reset(0)
     first = env.step(np.full((2, 3), 0.5, np.float32))
     kept = (first.obs.copy(), {k: v.copy() for k, v in first.labels.items()}, first.info["agent_rewards"].copy())
     for _ in range(3):
@@ -284,6 +308,7 @@ def test_action_rows_equal_check_actions_and_raise_the_same_errors():
 
 def test_world_state_arrays_are_made_from_the_pybullet_state():
     env = _env(act="pid", agents=3)
+    env.reset(0)
     env.step(np.random.default_rng(6).uniform(-1, 1, (3, 3)))
     w = env.world
     for i, body in enumerate(w.ids):

@@ -79,19 +79,32 @@ def test_wrench_equals_sum_of_per_propeller_forces(world):
         np.testing.assert_allclose(wrench[i], [0, 0, f.sum(), *torque], rtol=1e-12, atol=1e-15)
 
 
-def test_plain_float_base_wrench_equals_the_numpy_wrench(world):
-    rpm = np.random.default_rng(1).uniform(0, 22000, (2, 4))
-    np.testing.assert_allclose(world.base_wrench_lists(rpm.tolist()), world.wrench(rpm), rtol=1e-12, atol=1e-18)
-
-
-def test_plain_float_base_wrench_is_exact_at_equal_rpm(world):
+def test_wrench_is_exact_at_equal_rpm(world):
     # equal motor speeds: exactly zero torque and exactly the per-propeller thrust sum (what the bare
     # loop's hover wrench and the environment's zero rpm actions rely on)
-    from ma2cl.collect.drones.sim import WRENCH_FROM_SQUARED_RPM
     for rpm in (v.HOVER_RPM, 12345.678, 21000.5):
-        row = world.base_wrench_lists([[rpm] * 4])[0]
+        row = world.wrench([[rpm] * 4, [rpm] * 4])[0].tolist()
         assert row[:2] == [0.0, 0.0] and row[3:] == [0.0, 0.0, 0.0]
-        assert row[2] == sum([c * (rpm * rpm) for c in WRENCH_FROM_SQUARED_RPM[:, 2].tolist()], 0.0)
+        assert row[2] == sum([v.KF * (rpm * rpm)] * 4, 0.0)
+
+
+def test_ground_effect_wrench_equals_the_per_propeller_formula():
+    # tilted drones close to the ground: each propeller gets its own extra thrust at its own height
+    w = DroneWorld(2, ground_effect=True)
+    try:
+        quat = np.array([p.getQuaternionFromEuler([0.3, -0.2, 0.5]), p.getQuaternionFromEuler([0.1, 0.4, 0.0])])
+        w.place(np.array([[0.0, 0.0, 0.06], [1.0, 1.0, 0.1]]), quat=quat)
+        rpm = np.random.default_rng(5).uniform(12000, 20000, (2, 4))
+        for i in range(2):
+            rot = np.array(p.getMatrixFromQuaternion(quat[i])).reshape(3, 3)
+            f = v.KF * rpm[i] ** 2
+            h = np.maximum(w.pos[i, 2] + np.array([rot[2, :2] @ xy for xy in v.PROP_XY]), v.GND_EFF_H_CLIP)
+            f = f + f * v.GND_EFF_COEFF * (v.PROP_RADIUS / (4 * h)) ** 2
+            torque = sum(np.cross([x, y, 0.0], [0.0, 0.0, fj]) for (x, y), fj in zip(v.PROP_XY, f))
+            torque[2] += v.KM * (-rpm[i, 0] ** 2 + rpm[i, 1] ** 2 - rpm[i, 2] ** 2 + rpm[i, 3] ** 2)
+            np.testing.assert_allclose(w.wrench(rpm)[i], [0, 0, f.sum(), *torque], rtol=1e-12, atol=1e-15)
+    finally:
+        w.close()
 
 
 def test_rpm_step_on_plain_floats_matches_action_to_rpm():
@@ -141,9 +154,10 @@ def _reference_pid(state, pos, rot, rpy, vel, target, dt, scale, target_vel=None
     return np.array(out)
 
 
-def test_vectorised_pid_equals_per_drone_reference():
+@pytest.mark.parametrize("n", [2, 5, 17])
+def test_pid_equals_per_drone_reference(n):
     rng = np.random.default_rng(3)
-    n, dt = 5, 1 / 48
+    dt = 1 / 48
     pid = C.CascadedPID(n, dt)
     state = {"pi": np.zeros((n, 3)), "ai": np.zeros((n, 3)), "last": None}
     for _ in range(4):
@@ -154,16 +168,16 @@ def test_vectorised_pid_equals_per_drone_reference():
         np.testing.assert_allclose(pid.rpm(pos, rot, rpy, vel, target),
                                    _reference_pid(state, pos, rot, rpy, vel, target, dt, C.ATTITUDE_GAIN_SCALE),
                                    rtol=1e-12)
+    np.testing.assert_allclose(pid.pos_integral, state["pi"], rtol=1e-12, atol=1e-15)
+    np.testing.assert_allclose(pid.att_integral, state["ai"], rtol=1e-12, atol=1e-15)
 
 
-@pytest.mark.parametrize("plain_floats", [False, True])
-def test_pid_equals_per_drone_reference_with_target_yaw_and_velocity(plain_floats):
-    # the scalar-yaw path (yaw folded into the gains) and the per-drone-yaw path (velocity mode), in
-    # the vectorised controller and in its plain-float path
+def test_pid_equals_per_drone_reference_with_target_yaw_and_velocity():
+    # one target yaw for all drones, and per-drone yaws with a target velocity (vel mode)
     rng = np.random.default_rng(4)
     n, dt = 3, 1 / 48
     for scalar in (True, False):
-        pid = C.CascadedPID(n, dt, scalar=plain_floats)
+        pid = C.CascadedPID(n, dt)
         state = {"pi": np.zeros((n, 3)), "ai": np.zeros((n, 3)), "last": None}
         for _ in range(4):
             rpy = rng.uniform(-0.5, 0.5, (n, 3))
@@ -178,26 +192,19 @@ def test_pid_equals_per_drone_reference_with_target_yaw_and_velocity(plain_float
                 rtol=1e-12)
 
 
-@pytest.mark.parametrize("n", [2, 3, 5])
-def test_plain_float_pid_path_gives_the_vectorised_rpm(n):
-    # the plain-float path (default up to SCALAR_MAX_DRONES drones) against the vectorised one, on
-    # random states over several calls (integrals and rate memory), for all three target kinds
-    rng = np.random.default_rng(n)
-    assert C.CascadedPID(2, 1 / 48).scalar and not C.CascadedPID(C.SCALAR_MAX_DRONES + 1, 1 / 48).scalar
-    for kind in ("hold", "scalar_yaw", "velocity"):
-        fast, vectorised = C.CascadedPID(n, 1 / 48, scalar=True), C.CascadedPID(n, 1 / 48, scalar=False)
-        for _ in range(6):
-            rpy = rng.uniform([-0.8, -0.8, -3.1], [0.8, 0.8, 3.1], (n, 3))
-            rot = C.rpy_to_matrix(rpy)
-            pos, vel = rng.normal(size=(n, 3)), rng.normal(size=(n, 3))
-            target = pos + rng.uniform(-1.0, 1.0, (n, 3))
-            kwargs = {"hold": {}, "scalar_yaw": {"target_yaw": 0.7},
-                      "velocity": {"target_vel": rng.uniform(-0.3, 0.3, (n, 3)), "target_yaw": rpy[:, 2]}}[kind]
-            a, b = fast.rpm(pos, rot, rpy, vel, target, **kwargs), vectorised.rpm(pos, rot, rpy, vel, target, **kwargs)
-            np.testing.assert_allclose(a, b, rtol=0, atol=1e-9)
-        np.testing.assert_allclose(fast.pos_integral, vectorised.pos_integral, rtol=0, atol=1e-12)
-        np.testing.assert_allclose(fast.att_integral, vectorised.att_integral, rtol=0, atol=1e-12)
-        np.testing.assert_allclose(fast.last_rpy_shifted, vectorised.last_rpy_shifted, rtol=0, atol=1e-15)
+def test_pid_on_the_simulator_state_list_gives_the_array_rpm():
+    # the environment's call (rpm_flat on the world's 12-float rows and matrix rows) against rpm on arrays
+    rng = np.random.default_rng(6)
+    n = 4
+    flat_pid, array_pid = C.CascadedPID(n, 1 / 48), C.CascadedPID(n, 1 / 48)
+    for _ in range(5):
+        rpy = rng.uniform([-0.8, -0.8, -3.1], [0.8, 0.8, 3.1], (n, 3))
+        rot = C.rpy_to_matrix(rpy)
+        pos, vel, ang = rng.normal(size=(n, 3)), rng.normal(size=(n, 3)), rng.normal(size=(n, 3))
+        target = pos + rng.uniform(-1.0, 1.0, (n, 3))
+        kin = np.concatenate([pos, rpy, vel, ang], axis=1).reshape(-1).tolist()
+        rows = flat_pid.rpm_flat(kin, 12, rot.reshape(n, 9).tolist(), target.tolist())
+        np.testing.assert_array_equal(rows, array_pid.rpm(pos, rot, rpy, vel, target))
 
 
 def test_rotation_helpers_agree_with_pybullet():

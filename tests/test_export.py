@@ -26,11 +26,18 @@ COLLECTION_INDICES = (4, 0, 9)
 """Not 0..E-1 (as after a resumed collection with gaps): an import must keep them."""
 
 
-def _native(path: Path, kind: str = "state", act_kind: str = "continuous", lengths=(5, 1, 6), shards: int = 1,
-            options: dict | None = None) -> Path:
+def _native(
+    path: Path,
+    kind: str = "state",
+    act_kind: str = "continuous",
+    lengths=(5, 1, 6),
+    shards: int = 1,
+    options: dict | None = None,
+) -> Path:
     """A native dataset whose episodes have collection indices COLLECTION_INDICES, split over ``shards``."""
-    spec = synthetic_spec(kind, n_agents=2 if kind == "image" else 3, act_kind=act_kind,
-                          act_size=4 if act_kind == "discrete" else 2)
+    spec = synthetic_spec(
+        kind, n_agents=2 if kind == "image" else 3, act_kind=act_kind, act_size=4 if act_kind == "discrete" else 2
+    )
     if options:
         spec = dataclasses.replace(spec, options=options)
     write_manifest(path, spec, {"policy": {"name": "random"}})
@@ -45,7 +52,7 @@ def _native(path: Path, kind: str = "state", act_kind: str = "continuous", lengt
 
 def _assert_same_dataset(a_path: Path, b_path: Path) -> None:
     a, b = open_dataset(a_path), open_dataset(b_path)
-    assert a.manifest == b.manifest              # spec, meta, created: the import rebuilds them exactly
+    assert a.manifest == b.manifest  # spec, meta, created: the import rebuilds them exactly
     for name in ("episode_index", "episode_seed", "episode_length", "episode_return"):
         np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
     for field in [*FIELDS, *(f"labels/{k}" for k in a.spec.labels)]:
@@ -57,10 +64,10 @@ def _assert_same_dataset(a_path: Path, b_path: Path) -> None:
 @pytest.mark.parametrize("kind,act_kind", [("state", "continuous"), ("image", "continuous"), ("state", "discrete")])
 def test_hf_round_trip_is_exact(tmp_path, kind, act_kind):
     src = _native(tmp_path / "native", kind, act_kind, shards=2)
-    summary = export_hf(src, tmp_path / "hf", show_progress=False, rows_bytes=1)   # one file per episode
+    summary = export_hf(src, tmp_path / "hf", show_progress=False, rows_bytes=1)  # one file per episode
     assert summary["episodes"] == 3 and summary["steps"] == 12
     assert len(list((tmp_path / "hf" / "data").glob("*.parquet"))) == 3
-    export(ExportConfig(tmp_path / "hf", to="native", out=tmp_path / "back", progress=False))   # auto-detected
+    export(ExportConfig(tmp_path / "hf", to="native", out=tmp_path / "back", progress=False))  # auto-detected
     _assert_same_dataset(src, tmp_path / "back")
 
 
@@ -96,11 +103,12 @@ def test_lerobot_windows_match_the_native_sampler(tmp_path):
     ds = open_dataset(src)
     fps = ds.spec.control_hz
     keys = ["observation.images.agent_1", "observation.images.agent_1_ch3", "action", "next.reward"]
-    lr = LeRobotDataset("test/windows", root=tmp_path / "lr", video_backend="pyav",
-                        delta_timestamps={k: [-1 / fps, 0.0] for k in keys})
+    lr = LeRobotDataset(
+        "test/windows", root=tmp_path / "lr", video_backend="pyav", delta_timestamps={k: [-1 / fps, 0.0] for k in keys}
+    )
     assert len(lr) == ds.n_steps == 8
     windows = ds.windows(k=1, split="all", fields=("obs", "actions", "reward"), cache=True)
-    assert len(windows) == 8 - 3                    # one fewer window per episode
+    assert len(windows) == 8 - 3  # one fewer window per episode
     for w in range(len(windows)):
         item = windows[w]
         row = int(ds.episode_start[item["episode"]] + item["t"])
@@ -111,11 +119,11 @@ def test_lerobot_windows_match_the_native_sampler(tmp_path):
         rgb = torch.round(got["observation.images.agent_1"] * 255).to(torch.uint8).permute(0, 2, 3, 1).numpy()
         np.testing.assert_array_equal(rgb, item["obs"][:, 1, :, :, :3])
         fourth = torch.round(got["observation.images.agent_1_ch3"] * 255).to(torch.uint8).numpy()
-        for c in range(3):                          # the 4th channel, replicated into 3
+        for c in range(3):  # the 4th channel, replicated into 3
             np.testing.assert_array_equal(fourth[:, c], item["obs"][:, 1, :, :, 3])
         np.testing.assert_array_equal(got["action"].numpy(), item["actions"].reshape(2, -1))
         np.testing.assert_array_equal(got["next.reward"].numpy(), item["reward"])
-    for e in range(ds.n_episodes):                  # t = 0: t-1 is clamped to t and flagged as padding
+    for e in range(ds.n_episodes):  # t = 0: t-1 is clamped to t and flagged as padding
         got = lr[int(ds.episode_start[e])]
         assert got["action_is_pad"].tolist() == [True, False]
         np.testing.assert_array_equal(got["action"][0].numpy(), got["action"][1].numpy())
@@ -127,8 +135,12 @@ def test_hf_export_loads_with_datasets_offline(tmp_path):
     src = _native(tmp_path / "native", "image")
     export_hf(src, tmp_path / "hf", show_progress=False)
     ds = open_dataset(src)
-    steps = datasets.load_dataset("parquet", data_files=str(tmp_path / "hf" / "data" / "*.parquet"), split="train",
-                                  cache_dir=str(tmp_path / "cache"))
+    steps = datasets.load_dataset(
+        "parquet",
+        data_files=str(tmp_path / "hf" / "data" / "*.parquet"),
+        split="train",
+        cache_dir=str(tmp_path / "cache"),
+    )
     assert isinstance(steps.features["obs"], datasets.Array4D) and steps.features["obs"].shape == (2, 48, 64, 4)
     assert len(steps) == ds.n_steps
     arr = steps.with_format("numpy")
@@ -139,33 +151,44 @@ def test_hf_export_loads_with_datasets_offline(tmp_path):
     np.testing.assert_array_equal(arr["labels.position"], ds.read("labels/position"))
     np.testing.assert_array_equal(arr["episode_index"], np.repeat(np.arange(3), ds.episode_length))
     np.testing.assert_array_equal(arr["step_index"], np.concatenate([np.arange(n) for n in ds.episode_length]))
-    episodes = datasets.load_dataset("parquet", data_files=str(tmp_path / "hf" / "episodes" / "*.parquet"),
-                                     split="train", cache_dir=str(tmp_path / "cache")).with_format("numpy")
+    episodes = datasets.load_dataset(
+        "parquet",
+        data_files=str(tmp_path / "hf" / "episodes" / "*.parquet"),
+        split="train",
+        cache_dir=str(tmp_path / "cache"),
+    ).with_format("numpy")
     np.testing.assert_array_equal(episodes["index"], ds.episode_index)
     assert ds.episode_index.tolist() == sorted(COLLECTION_INDICES)
     np.testing.assert_array_equal(episodes["seed"], ds.episode_seed)
     # every column of every file is zstd-compressed (Dataset.to_parquet would leave nested lists plain)
     for f in (tmp_path / "hf").rglob("*.parquet"):
         meta = pq.ParquetFile(f).metadata
-        codecs = {meta.row_group(g).column(c).compression for g in range(meta.num_row_groups)
-                  for c in range(meta.num_columns)}
+        codecs = {
+            meta.row_group(g).column(c).compression for g in range(meta.num_row_groups) for c in range(meta.num_columns)
+        }
         assert codecs == {"ZSTD"}, f
     card = (tmp_path / "hf" / "README.md").read_text()
     assert card.startswith("---\n") and "config_name: steps" in card and "array4_d" in card
-    assert "load_dataset(\"parquet\"" in card and "upload_folder" in card and '"env_id": "synthetic/image"' in card
+    assert 'load_dataset("parquet"' in card and "upload_folder" in card and '"env_id": "synthetic/image"' in card
 
 
-@pytest.mark.parametrize("env,options,fps,image_keys", [
-    ("mamujoco/HalfCheetah-2x3", {}, 20, []),
-    ("drones/flock", {"obs": "rgb", "agents": 2}, 48, ["agent_0", "agent_0_depth", "agent_1", "agent_1_depth"]),
-])
+@pytest.mark.parametrize(
+    "env,options,fps,image_keys",
+    [
+        ("mamujoco/HalfCheetah-2x3", {}, 20, []),
+        ("drones/flock", {"obs": "rgb", "agents": 2}, 48, ["agent_0", "agent_0_depth", "agent_1", "agent_1_depth"]),
+    ],
+)
 def test_real_collected_dataset_round_trips(tmp_path, env, options, fps, image_keys):
     from ma2cl.collect.collector import CollectConfig, collect
     from ma2cl.collect.registry import EnvConfig
 
     src = tmp_path / "collected"
-    collect(CollectConfig(env=EnvConfig(env=env, episode_steps=8, **options), policy="random", episodes=2, out=src,
-                          progress=False))
+    collect(
+        CollectConfig(
+            env=EnvConfig(env=env, episode_steps=8, **options), policy="random", episodes=2, out=src, progress=False
+        )
+    )
     export_lerobot(src, tmp_path / "lr", show_progress=False)
     import_lerobot(tmp_path / "lr", tmp_path / "from_lr", show_progress=False)
     _assert_same_dataset(src, tmp_path / "from_lr")
@@ -174,8 +197,10 @@ def test_real_collected_dataset_round_trips(tmp_path, env, options, fps, image_k
     _assert_same_dataset(src, tmp_path / "from_hf")
     info = json.loads((tmp_path / "lr" / "meta" / "info.json").read_text())
     assert info["fps"] == fps
-    assert sorted(k[len("observation.images."):] for k in info["features"]
-                  if k.startswith("observation.images.")) == image_keys
+    assert (
+        sorted(k[len("observation.images.") :] for k in info["features"] if k.startswith("observation.images."))
+        == image_keys
+    )
 
 
 def test_command_line_export_and_errors(tmp_path, capsys):
@@ -218,7 +243,9 @@ def test_parquet_row_groups_and_episode_regrouping(tmp_path):
     """Small row groups read back whole; rows regroup into episodes across chunk boundaries."""
     rows = np.arange(7 * 2 * 3, dtype=np.float32).reshape(7, 2, 3)
     layout = {"x": ((2, 3), np.dtype(np.float32)), "flag": ((), np.dtype(bool))}
-    write_table(tmp_path / "t.parquet", {"x": rows, "flag": rows[:, 0, 0] > 10}, layout, group_bytes=2 * 25)   # rows of 24 + 1 bytes
+    write_table(
+        tmp_path / "t.parquet", {"x": rows, "flag": rows[:, 0, 0] > 10}, layout, group_bytes=2 * 25
+    )  # rows of 24 + 1 bytes
     assert pq.ParquetFile(tmp_path / "t.parquet").metadata.num_row_groups == 4
     back = read_table(tmp_path / "t.parquet", layout)
     np.testing.assert_array_equal(back["x"], rows)
@@ -230,3 +257,18 @@ def test_parquet_row_groups_and_episode_regrouping(tmp_path):
         list(split_episodes([(np.array([0, 2]), {"v": np.array([1, 2])})], "t"))
     with pytest.raises(UserError, match="not ordered by episode_index"):
         list(split_episodes([(np.array([1, 0]), {"v": np.array([1, 2])})], "t"))
+
+
+@pytest.mark.parametrize("damage", ["garbled", "truncated"])
+def test_a_failed_import_leaves_nothing_that_looks_like_a_dataset(tmp_path, damage):
+    src = _native(tmp_path / "native", lengths=(5, 1, 6))
+    export_lerobot(src, tmp_path / "lr", show_progress=False)
+    (data,) = sorted((tmp_path / "lr" / "data").glob("*/*.parquet"))
+    raw = data.read_bytes()
+    data.write_bytes(raw[: len(raw) // 2] if damage == "truncated" else raw[:4] + b"\0" * (len(raw) - 8) + raw[-4:])
+    with pytest.raises(UserError, match=rf"{data.name}: cannot be read as parquet"):
+        import_lerobot(tmp_path / "lr", tmp_path / "back", show_progress=False)
+    assert not (tmp_path / "back").exists()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["lr", "native"]  # no half-written folder either
+    with pytest.raises(UserError, match="dataset directory not found"):
+        open_dataset(tmp_path / "back")

@@ -12,10 +12,12 @@ import torch
 from ma2cl.collect.registry import EnvConfig
 from ma2cl.core.errors import UserError
 from ma2cl.core.runs import Checkpoint, save_checkpoint
+from ma2cl.finetune import algorithms
+from ma2cl.finetune.algorithms import ALGORITHMS, Algorithm, get_algorithm
 from ma2cl.finetune.buffer import RolloutBuffer
-from ma2cl.finetune.policy import build_policy
+from ma2cl.finetune.policy import POLICY_MEMBERS, build_policy, describe_policy
 from ma2cl.finetune.ppo import ValueNorm, gae, normalize_advantages, policy_loss, value_loss
-from ma2cl.finetune.train import FinetuneConfig, resolve
+from ma2cl.finetune.train import FinetuneConfig, Learner, resolve
 from ma2cl.pretrain.encoders import EncoderConfig, build_encoder
 from ma2cl.pretrain.synthetic import image_spec, state_spec
 
@@ -127,7 +129,8 @@ def test_mat_teacher_forced_log_probs_equal_autoregressive_sampler(kind):
     lp2, ent, values2 = policy.evaluate_actions(obs, torch.zeros(6, 5), actions)
     torch.testing.assert_close(lp2, log_prob, rtol=1e-5, atol=1e-5)
     torch.testing.assert_close(values2, values)
-    assert ent.shape == (6, 3) and torch.isfinite(ent).all()
+    per_agent = (6, 3) if kind == "discrete" else (6, 3, 3)       # continuous: per action dimension
+    assert log_prob.shape == ent.shape == per_agent and torch.isfinite(ent).all()
     # the decoder really is autoregressive: agent 2's distribution changes with agent 0's action
     other = actions.clone()
     other[:, 0] = (other[:, 0] + 1) % 4 if kind == "discrete" else other[:, 0] + 1.0
@@ -151,9 +154,95 @@ def test_padded_action_entries_do_not_count():
     junk[:, 1, 1:] = 5.0                    # agent 1 has one real action entry
     lp, ent, _ = policy.evaluate_actions(obs, torch.randn(4, 5), junk)
     torch.testing.assert_close(lp, log_prob)
-    # entropy of a Gaussian per real entry: 0.5 + 0.5 log(2 pi) + log std
+    # entropy of a Gaussian per real entry: 0.5 + 0.5 log(2 pi) + log std; 0 at padded entries
     per = 0.5 + 0.5 * np.log(2 * np.pi) + np.log(0.5)
-    torch.testing.assert_close(ent[0], torch.tensor([3 * per, per, 2 * per], dtype=torch.float32))
+    real = torch.tensor([[1.0, 1, 1], [1, 0, 0], [1, 1, 0]])
+    torch.testing.assert_close(ent[0], per * real)
+    assert (lp[:, 1, 1:] == 0).all() and (lp[:, 2, 2:] == 0).all()
+
+
+def _fill_rollout(learner: Learner, spec, steps: int, n_envs: int) -> RolloutBuffer:
+    """A rollout of the learner's policy on random observations (a truncation in env 0)."""
+    buf = RolloutBuffer(spec, steps=steps, n_envs=n_envs)
+    buf.obs.copy_(torch.randn(buf.obs.shape))
+    buf.global_state.copy_(torch.randn(buf.global_state.shape))
+    buf.rewards.copy_(torch.randn(buf.rewards.shape))
+    buf.truncated[1, 0] = True
+    with torch.no_grad():
+        for t in range(steps):
+            buf.actions[t], buf.log_prob[t], buf.values[t] = learner.policy.act(buf.obs[t], buf.global_state[t])
+        buf.values[steps] = learner.policy.values(buf.obs[steps], buf.global_state[steps])
+    buf.compute_returns(learner.raw_values(buf.values), 0.99, 0.95)
+    return buf
+
+
+@pytest.mark.parametrize("name,act_kind", [(a.name, kind) for a in ALGORITHMS.values() for kind in a.action_kinds])
+def test_every_registered_algorithm_builds_acts_evaluates_and_updates(name, act_kind):
+    """The contract of the Policy protocol, for every entry of the registry and each action kind it supports."""
+    torch.manual_seed(0)
+    spec = _padded_spec(act_kind)
+    cfg = resolve(FinetuneConfig(env=EnvConfig(env="mamujoco/HalfCheetah-2x3"), algo=name, preset="default", envs=2,
+                                 rollout=4, epochs=1, minibatches=2, hidden=16, embed_dim=16, workers=0))
+    learner = Learner(cfg, spec)
+    policy = learner.policy
+    assert all(hasattr(policy, m) for m in POLICY_MEMBERS) and describe_policy(policy)["algo"] == name
+    assert policy.encoder.cfg.kind in get_algorithm(name).encoder_kinds
+    buf = _fill_rollout(learner, spec, steps=4, n_envs=2)
+    actions_shape = (2, 3) if act_kind == "discrete" else (2, 3, spec.act_size)
+    assert buf.actions[0].shape == buf.log_prob[0].shape == actions_shape and buf.values[0].shape == (2, 3)
+    # the training pass scores the rollout's actions as the rollout did, with the same values
+    log_prob, entropy, values = policy.evaluate_actions(buf.obs[2], buf.global_state[2], buf.actions[2])
+    torch.testing.assert_close(log_prob, buf.log_prob[2], rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(values, buf.values[2], rtol=1e-5, atol=1e-5)
+    assert entropy.shape == actions_shape and torch.isfinite(entropy).all()
+    before = {n: p.detach().clone() for n, p in policy.named_parameters()}
+    metrics = learner.update(buf)
+    assert {"policy_loss", "value_loss", "entropy"} <= set(metrics) and all(np.isfinite(list(metrics.values())))
+    moved = {id(p) for n, p in policy.named_parameters() if not torch.equal(p, before[n])}
+    assert moved & {id(p) for p in policy.actor_parameters()}
+    critic = {id(p) for p in policy.critic_parameters()}
+    assert not critic or moved & critic
+
+
+def test_fresh_encoder_kind_follows_the_observation_kind_not_the_env_id():
+    """The config names a state-vector env; the spec (what the env gives) decides, whatever its id."""
+    state, image = state_spec(n_agents=2, obs_size=7, act_size=2), image_spec(n_agents=2, act_size=2)
+    assert not image.env_id.startswith("drones/")
+    assert build_policy(_cfg("mappo"), image).encoder.cfg.kind == "cnn"
+    assert build_policy(_cfg("mappo"), state).encoder.cfg.kind == "mlp"
+    assert build_policy(_cfg("mat"), image).encoder.cfg.kind == "mat"
+    assert build_policy(_cfg("mat"), state).encoder.cfg.kind == "mat"
+    with pytest.raises(UserError, match="--encoder-kind: encoder kind 'mat' cannot be the encoder of --algo mappo"):
+        build_policy(_cfg("mappo", encoder_kind="mat"), state)
+
+
+def test_capabilities_of_an_entry_are_checked_before_building(monkeypatch):
+    """A toy algorithm registered from the test: continuous actions only, mlp encoders only."""
+    toy = Algorithm(name="toy", summary="MAPPO's policy, continuous actions only", build=algorithms.MAPPO.build,
+                    presets={"maqc": {"envs": 3}}, encoder_kinds=("mlp",), default_encoder={"state": "mlp"},
+                    action_kinds=("continuous",), needs_global_state=True)
+    monkeypatch.setitem(ALGORITHMS, "toy", toy)
+    cfg = _cfg("toy")
+    assert cfg.preset == "default" and cfg.envs == 8         # auto: it has no mamujoco preset
+    assert resolve(FinetuneConfig(env=EnvConfig(env="drones/flock"), algo="toy")).envs == 3
+    with pytest.raises(UserError, match="--preset mamujoco: unknown for --algo toy; expected one of default, maqc"):
+        _cfg("toy", preset="mamujoco")
+    assert build_policy(cfg, _padded_spec()).algo == "mappo"
+    with pytest.raises(UserError, match="--algo toy: .* discrete actions"):
+        build_policy(cfg, _padded_spec("discrete"))
+    with pytest.raises(UserError, match="--algo toy: needs a global state"):
+        build_policy(cfg, dataclasses.replace(_padded_spec(), global_state_size=0))
+    with pytest.raises(UserError, match="--algo toy: synthetic/rgb has image observations"):
+        build_policy(cfg, image_spec(n_agents=3))
+    with pytest.raises(UserError, match="kind 'cnn' cannot be the encoder of --algo toy .* use --algo mappo"):
+        build_policy(dataclasses.replace(cfg, encoder_kind="cnn"), image_spec(n_agents=3))
+    with pytest.raises(ValueError, match="default encoder kinds"):
+        dataclasses.replace(toy, default_encoder={"state": "cnn"})
+    monkeypatch.setitem(ALGORITHMS, "bad", dataclasses.replace(toy, name="bad", build=lambda *_: torch.nn.Linear(1, 1)))
+    with pytest.raises(TypeError, match="algorithm 'bad': .* Linear, .*missing: act, actor_parameters, algo"):
+        build_policy(_cfg("bad"), _padded_spec())
+    with pytest.raises(UserError, match="--algo nope: unknown; expected one of mappo, mat, toy"):
+        _cfg("nope")
 
 
 def test_mappo_critic_uses_global_state_only():
@@ -203,7 +292,7 @@ def test_loaded_image_encoder_outputs_equal_pretrained(tmp_path):
 def test_encoder_mismatch_is_a_user_error(tmp_path):
     state = state_spec(n_agents=3, obs_size=7, act_size=2, global_state_size=5)
     run, _ = _save_pretrained(tmp_path, EncoderConfig(kind="mlp"), state)
-    with pytest.raises(UserError, match="MAT"):                         # wrong architecture
+    with pytest.raises(UserError, match="kind 'mlp' cannot be the encoder of --algo mat"):   # wrong architecture
         build_policy(dataclasses.replace(_cfg("mat"), encoder=run), state)
     with pytest.raises(UserError, match="obs_shape"):                   # wrong observation size
         build_policy(dataclasses.replace(_cfg("mappo"), encoder=run), dataclasses.replace(state, obs_shape=(9,)))

@@ -16,8 +16,9 @@ from ma2cl.collect.registry import EnvConfig, make_env
 from ma2cl.core.cli import main
 from ma2cl.core.errors import UserError
 from ma2cl.core.runs import Checkpoint, read_metrics, save_checkpoint
+from ma2cl.finetune.algorithms import algorithm_names, get_algorithm
 from ma2cl.finetune.policy import load_policy
-from ma2cl.finetune.train import FinetuneConfig, finetune
+from ma2cl.finetune.train import PRESET_FIELDS, FinetuneConfig, finetune
 from ma2cl.pretrain.encoders import EncoderConfig, build_encoder
 
 torch.set_num_threads(1)
@@ -38,7 +39,7 @@ def drones(obs: str) -> EnvConfig:
 
 @pytest.mark.parametrize("aux", ["none", "ma2cl", "major"])
 @pytest.mark.parametrize("obs", ["kin", "rgb"])
-@pytest.mark.parametrize("algo", ["mappo", "mat"])
+@pytest.mark.parametrize("algo", algorithm_names())
 def test_every_algorithm_encoder_and_aux_runs_end_to_end(tmp_path, algo, obs, aux):
     run = finetune(tiny(drones(obs), tmp_path / "run", algo=algo, aux=aux))
     rows = read_metrics(run)
@@ -50,10 +51,12 @@ def test_every_algorithm_encoder_and_aux_runs_end_to_end(tmp_path, algo, obs, au
     assert any("eval/mean_return" in r for r in rows)
     enc = json.loads((run / "checkpoints" / "last" / "encoder.json").read_text())
     expected = {("mappo", "kin"): "mlp", ("mappo", "rgb"): "cnn", ("mat", "kin"): "mat", ("mat", "rgb"): "mat"}
-    assert enc["config"]["kind"] == expected[(algo, obs)]
+    if (algo, obs) in expected:
+        assert enc["config"]["kind"] == expected[(algo, obs)]
+    assert enc["config"]["kind"] in get_algorithm(algo).encoder_kinds
     # the saved config is fully resolved (no preset placeholders left)
     cfg = json.loads((run / "config.json").read_text())
-    assert cfg["preset"] == "maqc" and cfg["lr"] == 5e-4 and None not in (cfg["envs"], cfg["clip"], cfg["aux_tau"])
+    assert cfg["preset"] == "maqc" and all(cfg[k] is not None for k in PRESET_FIELDS)
 
 
 def _pretrained(tmp_path: Path, kind: str, env: EnvConfig) -> tuple[Path, torch.nn.Module]:
@@ -65,15 +68,27 @@ def _pretrained(tmp_path: Path, kind: str, env: EnvConfig) -> tuple[Path, torch.
     return run, enc
 
 
-def test_frozen_pretrained_encoder_stays_fixed(tmp_path):
+def test_frozen_pretrained_encoder_stays_fixed_while_the_rest_trains(tmp_path, monkeypatch):
+    import ma2cl.finetune.train as train
+
+    initial: dict[str, torch.Tensor] = {}          # the run's own weights before its first update
+    real_init = train.Learner.__init__
+    def recording_init(self, *args, **kwargs):
+        real_init(self, *args, **kwargs)
+        initial.update({k: v.detach().clone() for k, v in self.policy.state_dict().items()})
+    monkeypatch.setattr(train.Learner, "__init__", recording_init)
     env = drones("kin")
     pre, enc = _pretrained(tmp_path, "mlp", env)
     run = finetune(tiny(env, tmp_path / "run", algo="mappo", encoder=pre, encoder_mode="frozen"))
     after = load_file(str(run / "checkpoints" / "last" / "encoder.safetensors"))
     for k, v in enc.state_dict().items():
         torch.testing.assert_close(after[k], v)
+        torch.testing.assert_close(initial[f"encoder.{k}"], v)         # the pretrained weights were loaded
     policy = load_file(str(run / "checkpoints" / "last" / "policy.safetensors"))
-    assert not torch.allclose(policy["action_head.weight"], torch.zeros(1)) 
+    assert policy.keys() == initial.keys()
+    for k in ("action_head.weight", "log_std"):
+        assert not torch.allclose(policy[k], initial[k]), k
+    assert any(not torch.allclose(policy[k], initial[k]) for k in policy if k.startswith("critic."))
 
 
 def test_finetuned_encoder_moves_and_lr_scale_zero_keeps_it(tmp_path):
@@ -99,7 +114,8 @@ def _weights(run: Path) -> dict[str, torch.Tensor]:
     last = run / "checkpoints" / "last"
     out = {f"policy.{k}": v for k, v in load_file(str(last / "policy.safetensors")).items()}
     out.update({f"vn.{k}": v for k, v in load_file(str(last / "value_norm.safetensors")).items()})
-    out.update({f"opt.{k}": v for k, v in load_file(str(last / "training_state" / "optimizer_actor.safetensors")).items()})
+    optimizer = load_file(str(last / "training_state" / "optimizer_actor.safetensors"))
+    out.update({f"opt.{k}": v for k, v in optimizer.items()})
     return out
 
 
@@ -141,9 +157,21 @@ def test_resume_with_other_options_is_refused(tmp_path):
         finetune(tiny(env, run))
 
 
+def _assert_phase_timings_fit_between_log_rows(run: Path) -> None:
+    """perf/rollout_s + perf/update_s of an update lie inside the wall time between its metrics row and the
+    previous one (recovered from the cumulative perf/steps_per_s): a timer that accumulated across updates,
+    counted a phase twice or used other units would not; the env wait is a part of the rollout."""
+    rows = [r for r in read_metrics(run) if "perf/rollout_s" in r]
+    elapsed = [r["step"] / r["perf/steps_per_s"] for r in rows]         # seconds since the first rollout began
+    for r, begin, end in zip(rows, [0.0] + elapsed[:-1], elapsed):
+        assert 0 < r["perf/env_s"] < r["perf/rollout_s"]
+        assert r["perf/rollout_s"] + r["perf/update_s"] <= end - begin + 1e-9
+
+
 def test_worker_processes_eval_cli_plot_and_behaviour_policy(tmp_path, capsys):
     env = EnvConfig(env="mamujoco/HalfCheetah-2x3", episode_steps=8)
     run = finetune(tiny(env, tmp_path / "run", algo="mat", workers=1))
+    _assert_phase_timings_fit_between_log_rows(run)
     with pytest.raises(SystemExit) as e:
         main(["eval", str(run), "--episodes", "2", "--json"])
     assert e.value.code == 0

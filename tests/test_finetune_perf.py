@@ -4,12 +4,14 @@ incremental decoding, the per-epoch minibatch gathers; and the throughput benchm
 from __future__ import annotations
 
 import dataclasses
+import json
 
 import pytest
 import torch
 
+from ma2cl.bench.finetune import FinetuneBenchConfig, bench_finetune, bench_shape, time_shares
 from ma2cl.collect.registry import EnvConfig
-from ma2cl.finetune.bench import FinetuneBenchConfig, bench_finetune, bench_shape
+from ma2cl.finetune.algorithms import algorithm_names
 from ma2cl.finetune.mat import Attention, DecodeBlock
 from ma2cl.finetune.policy import build_policy
 from ma2cl.finetune.train import FinetuneConfig, resolve
@@ -72,12 +74,24 @@ def test_bench_shape_keeps_the_presets_batch():
     assert bench_shape(EnvConfig(env="drones/leader_follower"), "mappo", FinetuneBenchConfig(vec_envs=8)) == (8, 500)
 
 
-def test_bench_reports_shares_that_add_up(tmp_path):
+def test_time_shares_drop_the_warm_up_update_and_rows_without_timings():
+    rows = [{"step": 40, "perf/rollout_s": 50.0, "perf/env_s": 1.0, "perf/update_s": 50.0},   # warm-up
+            {"step": 80, "perf/rollout_s": 2.0, "perf/env_s": 1.5, "perf/update_s": 2.0},
+            {"step": 80, "eval/mean_return": 3.0},
+            {"step": 120, "perf/rollout_s": 1.0, "perf/env_s": 0.5, "perf/update_s": 3.0}]
+    got = time_shares(rows, batch=40)
+    # 2 timed updates x 40 steps in (2 + 2) + (1 + 3) = 8 s; env 2 s, rest of the rollouts 1 s, updates 5 s
+    assert got == pytest.approx({"train_sps": 10.0, "rollout_sps": 80 / 3, "env_share": 0.25, "act_share": 0.125,
+                                 "update_share": 0.625, "timed_s": 8.0})
+
+
+def test_bench_runs_every_algorithm_and_writes_json(tmp_path):
     out = tmp_path / "bench.json"
-    rows = bench_finetune(FinetuneBenchConfig(envs=["mamujoco/HalfCheetah-2x3"], algos=["mappo", "mat"], workers=1,
-                                              vec_envs=2, rollout=20, updates=2, raw_steps=100, preset="default", json_out=out))
-    assert [r["algo"] for r in rows] == ["mappo", "mat"] and out.is_file()
+    algos = list(algorithm_names())
+    rows = bench_finetune(FinetuneBenchConfig(envs=["mamujoco/HalfCheetah-2x3"], algos=algos, workers=1, vec_envs=2,
+                                              rollout=20, updates=2, raw_steps=100, preset="default", json_out=out))
+    assert [r["algo"] for r in rows] == algos
+    assert json.loads(out.read_text()) == rows
     for r in rows:
         assert r["batch"] == 40 and r["raw_sps"] > 0 and r["train_sps"] > 0
-        assert r["env_share"] + r["act_share"] + r["update_share"] == pytest.approx(1.0)
-        assert r["learner_share"] == pytest.approx(1 - r["train_sps"] / r["raw_sps"])
+        assert 0 < r["env_share"] < 1 and 0 < r["act_share"] < 1 and 0 < r["update_share"] < 1

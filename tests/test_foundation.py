@@ -6,7 +6,6 @@ import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import numpy as np
 import pytest
 import torch
 
@@ -53,20 +52,25 @@ def _cli(*args, check=False):
     return subprocess.run(MA2CL + list(args), capture_output=True, text=True, cwd=ROOT, check=check)
 
 
-def test_cli_help_and_every_subcommand_help():
+def _main(argv, capsys) -> tuple[int, str, str]:
+    """Run the command line in-process: (exit code, stdout, stderr)."""
+    from ma2cl.core.cli import main
+
+    with pytest.raises(SystemExit) as e:
+        main(list(argv))
+    out = capsys.readouterr()
+    return e.value.code, out.out, out.err
+
+
+def test_cli_help_and_every_subcommand_help(capsys):
     from ma2cl.core.cli import BENCHES, JOBS
 
-    top = _cli("--help")
-    assert top.returncode == 0 and all(name in top.stdout for name in JOBS)
-    for name in JOBS:
-        r = _cli(name, "--help")
-        assert r.returncode == 0 or ("not available" in r.stderr and len(r.stderr.strip().splitlines()) == 1), (
-            name, r.returncode, r.stderr[-2000:])
-        if r.returncode == 0:
-            assert "default" in r.stdout, name
-    for name in BENCHES:
-        r = _cli("bench", name, "--help")
-        assert r.returncode == 0 or "not available" in r.stderr, (name, r.stderr[-2000:])
+    code, out, _ = _main(["--help"], capsys)
+    assert code == 0 and all(name in out for name in JOBS)
+    for argv in [[name, "--help"] for name in JOBS] + [["bench", name, "--help"] for name in BENCHES]:
+        code, out, err = _main(argv, capsys)
+        assert code == 0, (argv, err[-2000:])
+        assert "--" in out and "default" in out, argv  # tyro's option list with defaults
 
 
 def test_cli_user_errors_are_one_line_exit_2():
@@ -115,13 +119,13 @@ def test_config_errors_name_file_and_field(tmp_path):
 
 # ---------------------------------------------------------------------------------- resume
 
+
 def _train(run: Path, steps: int, resume: bool, stop_at: int | None = None) -> tuple[list[float], float]:
     """Train a tiny regression model with AdamW + a LambdaLR schedule, checkpointing each step."""
     rng = seed_everything(0)
     model = torch.nn.Sequential(torch.nn.Linear(4, 8), torch.nn.Tanh(), torch.nn.Linear(8, 1))
     opt = torch.optim.AdamW(model.parameters(), lr=1e-2)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: 1.0 / (1 + s))
-    cfg = {"steps": steps}
     run_dir = RunDir(run, _Job(), resume=resume, tensorboard=False)
     ckpt = Checkpoint(0, {"model": model}, {"model": opt}, {"model": sched}, {})
     start = 0
@@ -163,3 +167,70 @@ def test_run_dir_refuses_to_overwrite_and_resume_needs_a_run(tmp_path):
         RunDir(tmp_path / "new", _Job(), resume=True, tensorboard=False)
     with pytest.raises(UserError, match="differs"):
         RunDir(tmp_path / "r", _Job(name="other"), resume=True, tensorboard=False)
+
+
+@pytest.mark.parametrize("damage", ["garbled", "truncated", "empty", "not_safetensors"])
+def test_a_damaged_safetensors_file_is_a_one_line_error_naming_it(tmp_path, damage):
+    from safetensors.torch import save_file
+
+    from ma2cl.core.runs import load_module
+
+    model = torch.nn.Linear(3, 2)
+    f = tmp_path / "policy.safetensors"
+    save_file({k: v.contiguous() for k, v in model.state_dict().items()}, str(f))
+    data = f.read_bytes()
+    f.write_bytes(
+        {
+            "garbled": data[:8] + b"\xff" * 24 + data[32:],
+            "truncated": data[: len(data) - 9],
+            "empty": b"",
+            "not_safetensors": b'{"a": 1}',
+        }[damage]
+    )
+    with pytest.raises(UserError, match=r"policy\.safetensors: not a valid safetensors file") as e:
+        load_module(tmp_path, "policy", torch.nn.Linear(3, 2))
+    assert "\n" not in str(e.value)
+
+
+def test_metrics_never_hold_bare_nan(tmp_path):
+    run = RunDir(tmp_path / "r", _Job(), tensorboard=False)
+    run.log(1, loss=float("nan"), grad=float("inf"), lr=1e-3, note="x")
+    run.close()
+    text = (tmp_path / "r" / "metrics.jsonl").read_text()
+    assert "NaN" not in text and "Infinity" not in text
+    (row,) = [json.loads(line) for line in text.splitlines()]
+    assert row == {"step": 1, "loss": None, "grad": None, "lr": 1e-3, "note": "x"}
+
+
+def test_a_run_is_never_written_into_a_dataset_directory(tmp_path):
+    from ma2cl.core.runs import DATASET_MANIFEST
+    from ma2cl.datasets.format import MANIFEST
+    from ma2cl.datasets.synthetic import synthetic_episodes, synthetic_spec
+    from ma2cl.datasets.writer import write_dataset
+
+    assert DATASET_MANIFEST == MANIFEST
+    spec = synthetic_spec("state")
+    write_dataset(tmp_path / "ds", spec, synthetic_episodes(spec, [5]))
+    before = sorted(p.name for p in (tmp_path / "ds").iterdir())
+    for resume in (False, True):
+        with pytest.raises(UserError, match=r"--out .*ds: is a dataset directory"):
+            RunDir(tmp_path / "ds", _Job(), resume=resume, tensorboard=False)
+    assert sorted(p.name for p in (tmp_path / "ds").iterdir()) == before
+
+
+def test_resume_drops_later_tensorboard_events_as_it_drops_metric_rows(tmp_path):
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    run = RunDir(tmp_path / "r", _Job(), tensorboard=True)
+    for step in range(1, 6):
+        run.log(step, loss=float(step))
+    run.close()
+    run = RunDir(tmp_path / "r", _Job(), resume=True, tensorboard=True)
+    run.truncate_metrics(3)  # resumed from the checkpoint of step 3
+    run.log(4, loss=40.0)
+    run.close()
+    acc = EventAccumulator(str(tmp_path / "r" / "tb"))
+    acc.Reload()
+    assert [(e.step, e.value) for e in acc.Scalars("loss")] == [(1, 1.0), (2, 2.0), (3, 3.0), (4, 40.0)]
+    rows = [json.loads(line) for line in (tmp_path / "r" / "metrics.jsonl").read_text().splitlines()]
+    assert [(r["step"], r["loss"]) for r in rows] == [(1, 1.0), (2, 2.0), (3, 3.0), (4, 40.0)]

@@ -10,6 +10,7 @@ import pytest
 
 from ma2cl.collect.mamujoco.env import DEFAULT_EPISODE_STEPS, _partition, ids, make, quiet_model_compiler
 from ma2cl.collect.mamujoco.layouts import LAYOUTS
+from ma2cl.collect.mamujoco.options import MamujocoOptions
 from ma2cl.collect.registry import EnvConfig, make_env
 from ma2cl.core.errors import UserError
 
@@ -62,7 +63,7 @@ def test_ids_cover_the_required_layouts():
 
 @pytest.mark.parametrize("env_id", REQUIRED_IDS)
 def test_observations_equal_gymnasium_robotics(env_id):
-    env = make(EnvConfig(env=env_id))
+    env = make(MamujocoOptions(env=env_id))
     ref = reference_env(env_id)
     n, spec = env.spec.n_agents, env.spec
     assert spec.obs_valid_size == tuple(ref.observation_space(a).shape[0] for a in ref.possible_agents)
@@ -72,7 +73,7 @@ def test_observations_equal_gymnasium_robotics(env_id):
     assert_same_obs(step, ref_obs, ref, n)
     np.testing.assert_array_equal(step.global_state, ref.state().astype(np.float32))
     rng = np.random.default_rng(0)
-    for t in range(STEPS):
+    for _ in range(STEPS):
         actions = rng.uniform(-1, 1, size=(n, spec.act_size)).astype(np.float32)
         step = env.step(actions)
         ref_obs, rewards, terms, truncs, _ = ref.step(raw_actions(ref, actions))
@@ -91,7 +92,7 @@ def test_observations_equal_gymnasium_robotics(env_id):
 @pytest.mark.parametrize("env_id,agent_obsk", [("mamujoco/Ant-4x2", 0), ("mamujoco/Walker2d-3x2", 2),
                                                ("mamujoco/Hopper-3x1", 2), ("mamujoco/Humanoid-9|8", 0)])
 def test_observations_equal_for_other_depths_without_ids(env_id, agent_obsk):
-    env = make(EnvConfig(env=env_id, agent_obsk=agent_obsk, agent_id=False))
+    env = make(MamujocoOptions(env=env_id, agent_obsk=agent_obsk, agent_id=False))
     ref = reference_env(env_id, agent_obsk)
     step, (ref_obs, _) = env.reset(seed=3), ref.reset(seed=3)
     assert_same_obs(step, ref_obs, ref, 0)
@@ -104,7 +105,7 @@ def test_observations_equal_for_other_depths_without_ids(env_id, agent_obsk):
 
 @pytest.mark.parametrize("env_id", REQUIRED_IDS)
 def test_every_joint_is_driven_by_exactly_one_agent(env_id):
-    env = make(EnvConfig(env=env_id))
+    env = make(MamujocoOptions(env=env_id))
     act_ids = sorted(j.act_ids for part in env.ma_env.agent_action_partitions for j in part)
     assert act_ids == list(range(env.ma_env.single_agent_env.action_space.shape[0]))
     assert [len(g) for g in env.joint_groups] == list(env.spec.act_valid_size)
@@ -119,7 +120,7 @@ def test_every_joint_is_driven_by_exactly_one_agent(env_id):
 def test_action_mapping_round_trips_and_matches_gymnasium_robotics():
     rng = np.random.default_rng(0)
     for env_id in ("mamujoco/Humanoid-9|8", "mamujoco/Ant-8x1", "mamujoco/HalfCheetah-3x2"):
-        env = make(EnvConfig(env=env_id))
+        env = make(MamujocoOptions(env=env_id))
         ref = env.ma_env
         space = ref.single_agent_env.action_space
         a = rng.uniform(-1, 1, size=(env.spec.n_agents, env.spec.act_size)).astype(np.float32)
@@ -135,7 +136,7 @@ def test_action_mapping_round_trips_and_matches_gymnasium_robotics():
 
 
 def test_padded_action_entries_are_ignored():
-    env = make(EnvConfig(env="mamujoco/Humanoid-9|8"))
+    env = make(MamujocoOptions(env="mamujoco/Humanoid-9|8"))
     assert env.spec.act_valid_size == (9, 8)
     a = np.random.default_rng(0).uniform(-1, 1, size=(2, 9)).astype(np.float32)
     b = a.copy()
@@ -149,7 +150,7 @@ def test_padded_action_entries_are_ignored():
 
 def test_same_seed_same_trajectory_other_seed_differs():
     def rollout(seed):
-        env = make(EnvConfig(env="mamujoco/Ant-4x2"))
+        env = make(MamujocoOptions(env="mamujoco/Ant-4x2"))
         rng = np.random.default_rng(5)
         steps = [env.reset(seed=seed)]
         for _ in range(15):
@@ -165,26 +166,26 @@ def test_same_seed_same_trajectory_other_seed_differs():
 
 
 def test_truncation_and_termination_are_separate():
-    env = make(EnvConfig(env="mamujoco/HalfCheetah-6x1", episode_steps=5))
+    env = make(MamujocoOptions(env="mamujoco/HalfCheetah-6x1", episode_steps=5))
     assert env.spec.max_steps == 5
     env.reset(seed=0)
     flags = [(s.terminated, s.truncated) for s in (env.step(np.zeros((6, 1))) for _ in range(5))]
     assert flags == [(False, False)] * 4 + [(False, True)]
     with pytest.raises(UserError, match="reset"):
         env.step(np.zeros((6, 1)))
-    assert make(EnvConfig(env="mamujoco/HalfCheetah-6x1")).spec.max_steps == DEFAULT_EPISODE_STEPS
+    assert make(MamujocoOptions(env="mamujoco/HalfCheetah-6x1")).spec.max_steps == DEFAULT_EPISODE_STEPS
 
-    hopper = make(EnvConfig(env="mamujoco/Hopper-3x1"))
+    hopper = make(MamujocoOptions(env="mamujoco/Hopper-3x1"))
     hopper.reset(seed=0)
-    for t in range(1, 300):
+    for _ in range(300):
         step = hopper.step(np.array([[1.0], [-1.0], [1.0]]))  # a full push makes the hopper fall
         if step.terminated:
             break
-    assert step.terminated and not step.truncated and t < 300
+    assert step.terminated and not step.truncated and hopper._t < 300
 
 
 def test_labels_are_the_agents_joint_states():
-    env = make(EnvConfig(env="mamujoco/Walker2d-3x2"))
+    env = make(MamujocoOptions(env="mamujoco/Walker2d-3x2"))
     env.reset(seed=0)
     step = env.step(np.random.default_rng(0).uniform(-1, 1, size=(3, 2)))
     data = env._data
@@ -199,12 +200,12 @@ def test_labels_are_the_agents_joint_states():
     np.testing.assert_array_equal(mates[0, 1], np.concatenate([step.labels["joint_pos"][2],
                                                                step.labels["joint_vel"][2]]))
     # heterogeneous joint counts are padded with 0
-    het = make(EnvConfig(env="mamujoco/Humanoid-9|8"))
+    het = make(MamujocoOptions(env="mamujoco/Humanoid-9|8"))
     assert het.reset(seed=0).labels["joint_pos"][1, 8] == 0.0
 
 
 def test_obs_norm_state_round_trips_through_json():
-    cfg = EnvConfig(env="mamujoco/HalfCheetah-2x3", obs_norm=True)
+    cfg = MamujocoOptions(env="mamujoco/HalfCheetah-2x3", obs_norm=True)
     env = make(cfg)
     rng = np.random.default_rng(0)
     env.reset(seed=0)
@@ -227,20 +228,24 @@ def test_obs_norm_state_round_trips_through_json():
     with pytest.raises(UserError, match="mean"):
         other.set_obs_norm_state({**state, "mean": [[0.0]]})
     with pytest.raises(UserError, match="enabled"):
-        make(EnvConfig(env="mamujoco/HalfCheetah-2x3")).set_obs_norm_state(state)
+        make(MamujocoOptions(env="mamujoco/HalfCheetah-2x3")).set_obs_norm_state(state)
 
 
 def test_bad_input_gives_user_errors():
     with pytest.raises(UserError, match="HalfCheetah.*Walker2d"):
-        make_env(EnvConfig(env="mamujoco/Cheetah-2x3"))
+        make_env("mamujoco/Cheetah-2x3")
     with pytest.raises(UserError, match="mamujoco/Ant-2x4, mamujoco/Ant-4x2, mamujoco/Ant-8x1"):
-        make_env(EnvConfig(env="mamujoco/Ant-3x3"))
-    with pytest.raises(UserError, match="--obs"):
-        make_env(EnvConfig(env="mamujoco/Ant-4x2", obs="rgb"))
+        make_env("mamujoco/Ant-3x3")
+    with pytest.raises(UserError, match=r"^obs is an option of drones/\.\.\. environments, not of mamujoco/Ant-4x2$"):
+        make_env("mamujoco/Ant-4x2", obs="rgb")
     with pytest.raises(UserError, match="agent-obsk"):
-        make_env(EnvConfig(env="mamujoco/Ant-4x2", agent_obsk=-1))
-    env = make_env(EnvConfig(env="mamujoco/Ant-4x2", act="rpm", agents=7))  # drone options are ignored
-    assert env.spec.n_agents == 4
+        make_env("mamujoco/Ant-4x2", agent_obsk=-1)
+    # the former flat options: another family's option is accepted at its default only
+    with pytest.raises(UserError, match="agents is an option of drones/"):
+        EnvConfig(env="mamujoco/Ant-4x2", act="pid", agents=7)
+    env = make_env(EnvConfig(env="mamujoco/Ant-4x2", act="pid", agents=4))
+    assert env.spec.n_agents == 4 and env.spec.options == {"env": "mamujoco/Ant-4x2", "episode_steps": 1000,
+                                                           "agent_obsk": 1, "agent_id": True, "obs_norm": False}
     with pytest.raises(UserError, match="before reset"):
         env.step(np.zeros((4, 2)))
     env.reset(seed=0)
@@ -255,12 +260,12 @@ def test_bad_input_gives_user_errors():
 
 
 def test_spec_round_trips_and_rebuilds_the_env():
-    env = make(EnvConfig(env="mamujoco/Swimmer-2x1", agent_obsk=2, episode_steps=0))
-    from ma2cl.collect.env import TeamSpec
+    env = make(MamujocoOptions(env="mamujoco/Swimmer-2x1", agent_obsk=2, episode_steps=0))
+    from ma2cl.core.env import TeamSpec
 
     spec = TeamSpec.from_json(json.loads(json.dumps(env.spec.to_json())))
     assert spec == env.spec
-    rebuilt = make(EnvConfig(**spec.options))
+    rebuilt = make_env(MamujocoOptions(**spec.options))
     assert rebuilt.spec == env.spec
     assert spec.control_hz == pytest.approx(25.0)  # Swimmer: 0.01 s x 4 frames
 
@@ -269,27 +274,18 @@ def test_worker_processes_build_and_auto_reset():
     from ma2cl.collect.vec import VecTeamEnv
 
     # ManySegmentSwimmer generates its model file: two workers building it at once must not collide
-    cfg = EnvConfig(env="mamujoco/ManySegmentSwimmer-10x2", episode_steps=3)
+    cfg = MamujocoOptions(env="mamujoco/ManySegmentSwimmer-10x2", episode_steps=3)
     with VecTeamEnv(cfg, n_envs=2, seed=0, workers=2) as vec:
         batch = vec.reset()
         assert batch.obs.shape == (2, 10, 16) and batch.global_state.shape == (2, 44)
-        for t in range(3):
+        for _ in range(3):
             batch = vec.step(np.zeros((2, 10, 2), np.float32))
         assert batch.truncated.all() and not batch.terminated.any()
         assert (batch.episode_length == 3).all()
 
 
-def test_bare_steps_per_s_runs_the_raw_loop_through_resets():
-    from ma2cl.collect.mamujoco.env import bare_steps_per_s
-
-    rate = bare_steps_per_s(EnvConfig(env="mamujoco/Hopper-3x1"), steps=200, seed=0)  # Hopper falls: resets
-    assert rate > 0 and np.isfinite(rate)
-    with pytest.raises(UserError, match="layout"):
-        bare_steps_per_s(EnvConfig(env="mamujoco/Hopper-2x1"), steps=10, seed=0)
-
-
 def test_obs_norm_statistics_are_the_mean_and_variance_of_the_stream():
-    env = make(EnvConfig(env="mamujoco/Hopper-3x1", obs_norm=True, agent_id=False))
+    env = make(MamujocoOptions(env="mamujoco/Hopper-3x1", obs_norm=True, agent_id=False))
     rng = np.random.default_rng(2)
     raws = []
     env.reset(seed=0)

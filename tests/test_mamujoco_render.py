@@ -10,9 +10,10 @@ import pytest
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 from ma2cl.collect.mamujoco.env import RENDER_HEIGHT, RENDER_WIDTH, make  # noqa: E402
-from ma2cl.collect.mamujoco.video import main, record_episode, write_video  # noqa: E402
+from ma2cl.collect.mamujoco.video import main, record_episode  # noqa: E402
 from ma2cl.collect.registry import EnvConfig  # noqa: E402
 from ma2cl.core.errors import UserError  # noqa: E402
+from ma2cl.core.video import write_video  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -40,20 +41,17 @@ def test_render_returns_an_rgb_frame_that_follows_the_state(cheetah):
 def test_episode_videos_are_written_as_mp4_and_gif(cheetah, tmp_path):
     frames, ret = record_episode(cheetah, seed=1, steps=6)
     assert len(frames) == 7 and np.isfinite(ret)
-    import cv2
-    from PIL import Image
+    import imageio.v3 as iio
 
-    mp4 = write_video(frames, tmp_path / "ep.mp4", fps=20)
-    cap = cv2.VideoCapture(str(mp4))
-    n, (ok, frame) = int(cap.get(cv2.CAP_PROP_FRAME_COUNT)), cap.read()
-    cap.release()
-    assert n == 7 and ok and frame.shape == (RENDER_HEIGHT, RENDER_WIDTH, 3)
-    gif = write_video(frames, tmp_path / "ep.gif", fps=20)
-    assert Image.open(gif).n_frames == 7
-    with pytest.raises(UserError, match=".mp4 or .gif"):
-        write_video(frames, tmp_path / "ep.avi", fps=20)
+    mp4 = iio.imread(write_video(tmp_path / "ep.mp4", frames, fps=20), plugin="pyav", index=None)
+    assert mp4.shape == (7, RENDER_HEIGHT, RENDER_WIDTH, 3)
+    gif = iio.imread(write_video(tmp_path / "ep.gif", frames, fps=20), index=None)
+    assert gif.shape == (7, RENDER_HEIGHT, RENDER_WIDTH, 3)
 
 
 def test_video_command_line(cheetah, tmp_path):
     out = main(["mamujoco/Swimmer-2x1", "--out", str(tmp_path / "s.gif"), "--steps", "3", "--zero-actions"])
     assert out.exists() and out.stat().st_size > 0
+    with pytest.raises(UserError, match="--out .*s.avi: expected a file name ending in .gif or .mp4"):
+        main(["mamujoco/Swimmer-2x1", "--out", str(tmp_path / "s.avi"), "--steps", "3"])
+    assert not (tmp_path / "s.avi").exists()

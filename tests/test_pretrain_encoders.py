@@ -10,8 +10,7 @@ import torch
 
 from ma2cl.core.errors import UserError
 from ma2cl.core.runs import Checkpoint, save_checkpoint
-from ma2cl.pretrain.encoders import (EncoderConfig, build_encoder, check_encoder_fits, load_encoder,
-                                     sinusoidal_embedding)
+from ma2cl.pretrain.encoders import EncoderConfig, build_encoder, check_encoder_fits, load_encoder, sinusoidal_embedding
 from ma2cl.pretrain.synthetic import image_spec, random_batch, state_spec
 
 torch.set_num_threads(1)
@@ -118,3 +117,36 @@ def test_sinusoidal_embedding_rows_differ():
     assert p.shape == (6, 68)
     assert np.linalg.matrix_rank(p.numpy()) == 6
     torch.testing.assert_close(p[0, 1::2], torch.ones(34))
+
+
+# Safetensors keys are how encoders and policies are reused: these are the names checkpoints hold.
+SAVED_KEYS = {
+    "mlp": ["base.net.0.bias", "base.net.0.weight", "base.net.1.bias", "base.net.1.weight", "base.net.3.bias",
+            "base.net.3.weight", "base.net.4.bias", "base.net.4.weight", "base.net.6.bias", "base.net.6.weight"],
+    "mat": ["base.0.bias", "base.0.weight", "base.1.bias", "base.1.weight", "blocks.0.attn.proj.bias",
+            "blocks.0.attn.proj.weight", "blocks.0.attn.qkv.bias", "blocks.0.attn.qkv.weight", "blocks.0.ln1.bias",
+            "blocks.0.ln1.weight", "blocks.0.ln2.bias", "blocks.0.ln2.weight", "blocks.0.mlp.0.bias",
+            "blocks.0.mlp.0.weight", "blocks.0.mlp.2.bias", "blocks.0.mlp.2.weight", "ln.bias", "ln.weight"],
+}
+
+
+@pytest.mark.parametrize("kind", ["mlp", "mat"])
+def test_parameter_names_are_those_of_saved_checkpoints(kind):
+    assert sorted(build_encoder(EncoderConfig(kind=kind), state_spec()).state_dict()) == SAVED_KEYS[kind]
+
+
+def test_both_attention_layouts_compute_the_same_function():
+    """The encoders' (qkv / proj) and the MAT decoder's (MultiheadAttention names) parameters hold the same
+    numbers in the same order, so one attention implementation serves both."""
+    from ma2cl.pretrain.layers import Attention
+
+    torch.manual_seed(0)
+    enc_style, torch_style = Attention(8, 2, layout="qkv"), Attention(8, 2, layout="torch")
+    torch_style.load_state_dict({"in_proj_weight": enc_style.qkv.weight, "in_proj_bias": enc_style.qkv.bias,
+                                 "out_proj.weight": enc_style.proj.weight, "out_proj.bias": enc_style.proj.bias})
+    x = torch.randn(3, 5, 8)
+    for causal in (False, True):
+        torch.testing.assert_close(enc_style(x, causal=causal), torch_style(x, causal=causal))
+    ref = torch.nn.MultiheadAttention(8, 2, batch_first=True)
+    ref.load_state_dict(torch_style.state_dict())
+    torch.testing.assert_close(enc_style(x), ref(x, x, x, need_weights=False)[0], rtol=1e-5, atol=1e-5)

@@ -10,7 +10,7 @@ import torch
 
 from ma2cl.core.errors import UserError
 from ma2cl.pretrain.encoders import EncoderConfig, build_encoder
-from ma2cl.pretrain.objectives import ObjectiveConfig, build_objective, random_shift
+from ma2cl.pretrain.objectives import MA2CLOptions, build_objective, get_objective, random_shift
 from ma2cl.pretrain.synthetic import identifiable_batch, image_spec, random_batch, state_spec
 
 torch.set_num_threads(1)
@@ -19,7 +19,7 @@ torch.set_num_threads(1)
 def _ma2cl(n=3, d=5, a=2, e=8, **cfg):
     spec = state_spec(n_agents=n, obs_size=d, act_size=a)
     enc = build_encoder(EncoderConfig(kind="mlp", embed_dim=e, hidden=8), spec)
-    return spec, build_objective("ma2cl", ObjectiveConfig(projector_hidden=16, **cfg), enc, spec)
+    return spec, build_objective("ma2cl", MA2CLOptions(projector_hidden=16, **cfg), enc, spec)
 
 
 @pytest.mark.parametrize("negatives", ["team", "batch"])
@@ -129,7 +129,9 @@ def test_window_batch_shape_is_checked_and_options_validated():
     with pytest.raises(UserError, match="recon_heads"):
         _ma2cl(e=8, a=2, recon_heads=4)                                                      # 10 % 4 != 0
     with pytest.raises(UserError, match="--objective"):
-        build_objective("simclr", ObjectiveConfig(), build_encoder(EncoderConfig(), spec), spec)
+        build_objective("simclr", None, build_encoder(EncoderConfig(), spec), spec)
+    with pytest.raises(UserError, match="MAJOROptions"):                                   # another objective's options
+        build_objective("major", MA2CLOptions(), build_encoder(EncoderConfig(), spec), spec)
 
 
 def _train(obj, spec, steps, batch, lr=1e-3, seed=0):
@@ -152,7 +154,7 @@ def test_ma2cl_retrieval_goes_from_chance_to_above_09(kind):
     torch.manual_seed(0)
     spec = state_spec(n_agents=4, obs_size=9, act_size=2)
     enc = build_encoder(EncoderConfig(kind=kind, embed_dim=32), spec)
-    obj = build_objective("ma2cl", ObjectiveConfig(), enc, spec)
+    obj = build_objective("ma2cl", None, enc, spec)
     accs = _train(obj, spec, steps=150, batch=64)
     assert np.mean(accs[:3]) < 0.5                         # chance = 1/4
     assert np.mean(accs[-10:]) > 0.9
@@ -163,7 +165,7 @@ def test_baselines_learn_and_only_online_parts_get_gradients(name):
     torch.manual_seed(0)
     spec = state_spec(n_agents=4, obs_size=9, act_size=2)
     enc = build_encoder(EncoderConfig(kind="mlp", embed_dim=32), spec)
-    obj = build_objective(name, ObjectiveConfig(), enc, spec)
+    obj = build_objective(name, None, enc, spec)
     loss, m = obj.loss(identifiable_batch(spec, 8, k=obj.window_k))
     loss.backward()
     assert all(p.grad is not None for p in obj.encoder.parameters())
@@ -189,7 +191,8 @@ def test_image_objectives_run_on_uint8_windows(name):
     torch.manual_seed(0)
     spec = image_spec(n_agents=3, hw=(48, 64), channels=4)
     enc = build_encoder(EncoderConfig(kind="cnn", embed_dim=16), spec)
-    obj = build_objective(name, ObjectiveConfig(projector_hidden=32, mask_strategy="previous_noise"), enc, spec)
+    small = {"ma2cl": {"projector_hidden": 32, "mask_strategy": "previous_noise"}, "major": {"projector_hidden": 32}}
+    obj = build_objective(name, get_objective(name).options(**small.get(name, {})), enc, spec)
     loss, m = obj.loss(random_batch(spec, 4, k=obj.window_k))
     loss.backward()
     assert math.isfinite(float(loss.detach())) and all(p.grad is not None for p in obj.encoder.parameters())

@@ -18,22 +18,12 @@ from ma2cl.core.cli import main
 from ma2cl.core.runs import read_metrics
 from ma2cl.datasets.synthetic import synthetic_episodes, synthetic_spec
 from ma2cl.datasets.writer import write_dataset
-from ma2cl.pretrain.encoders import load_encoder
-from ma2cl.pretrain.objectives import ObjectiveConfig
-from ma2cl.pretrain.synthetic import drone_like_spec, linear_team_episodes
+from ma2cl.pretrain.encoders import EncoderConfig, load_encoder
+from ma2cl.pretrain.objectives import MA2CLOptions
 from ma2cl.pretrain.train import PretrainConfig, StepBatches, lr_factor, pretrain
 
 torch.set_num_threads(1)
 ROOT = Path(__file__).resolve().parents[1]
-
-
-@pytest.fixture(scope="module")
-def team_data(tmp_path_factory):
-    """Agents identifiable by a fixed signature; 30 episodes x 40 steps, 4 agents, obs 6."""
-    path = tmp_path_factory.mktemp("data") / "team"
-    spec = drone_like_spec(n_agents=4)
-    write_dataset(path, spec, linear_team_episodes(spec, 30, 40, noise=0.1, seed=0))
-    return path
 
 
 def _cfg(data, out, **kw):
@@ -56,7 +46,7 @@ def test_cli_run_writes_metrics_and_a_loadable_encoder(team_data, tmp_path):
         assert np.isfinite(train[-1][key]), key
     assert any("val_loss" in r for r in rows)
     cfg = json.loads((out / "config.json").read_text())
-    assert cfg["encoder"] == "mat" and cfg["loss"]["tau"] == 0.01
+    assert cfg["encoder"]["kind"] == "mat" and cfg["objective"] == "ma2cl" and cfg["loss"]["masked_agents"] == 1
     enc = load_encoder(out)
     saved = load_file(str(out / "checkpoints" / "last" / "encoder.safetensors"))
     assert set(saved) == set(enc.state_dict())
@@ -74,10 +64,56 @@ def test_user_errors_exit_2(team_data, tmp_path, capsys):
     assert e.value.code == 2
 
 
+def test_loss_flags_belong_to_the_chosen_objective(capsys):
+    with pytest.raises(SystemExit) as e:
+        main(["pretrain", "data", "--objective", "major", "--loss.masked-agents", "2"])
+    assert e.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == ["ma2cl: error: --loss.masked-agents: an option of --objective ma2cl, not of --objective major"]
+    with pytest.raises(SystemExit) as e:
+        main(["pretrain", "data", "--objective", "major", "--help"])
+    assert e.value.code == 0
+    shown = capsys.readouterr().out
+    assert "--loss.major-steps" in shown and "--loss.masked-agents" not in shown and "{ma2cl,major,curl" in shown
+
+
+# A config.json as written before the encoder options were nested and the objective options split
+# per objective (flat encoder fields, one loss with every objective's options).
+FLAT_LAYOUT = {
+    "objective": "ma2cl", "encoder": "mat", "encoder_base": "auto", "embed_dim": 32, "hidden": 64, "layers": 2,
+    "blocks": 1, "heads": 2,
+    "loss": {"masked_agents": 1, "mask_strategy": "previous", "k": 1, "mask_noise_std": 1.0, "action_tokens": True,
+             "agent_embedding": "sinusoidal", "projector_hidden": 512, "recon_blocks": 1, "recon_heads": 1,
+             "tau": 0.01, "negatives": "batch", "target_projector_init": "copy", "major_steps": 1,
+             "major_blocks": 1, "major_heads": 1, "curl_shift": 4, "curl_noise_std": 0.1},
+    "steps": 5, "batch": 32, "lr": 0.0005, "weight_decay": 0.0, "adam_eps": 1e-06, "warmup": 100,
+    "final_lr_ratio": 0.1, "grad_clip": 1.0, "seed": 0, "workers": 0, "cache": True, "log_every": 5,
+    "val_every": 10, "val_batches": 2, "checkpoint_every": 5, "keep_checkpoints": 0, "resume": False,
+    "device": "auto", "amp": "auto", "compile": "auto", "tensorboard": False, "progress": False}
+
+
+def test_configs_saved_in_the_flat_layout_load_and_resume(team_data, tmp_path):
+    from ma2cl.core.config import load_json, parse
+
+    run = tmp_path / "run"
+    cfg = _cfg(team_data, run, steps=5, checkpoint_every=5, encoder=EncoderConfig(kind="mat", embed_dim=32, heads=2),
+               loss=MA2CLOptions(negatives="batch"))
+    pretrain(cfg)
+    (run / "config.json").write_text(json.dumps({"data": str(team_data), "out": str(run), **FLAT_LAYOUT}))
+    loaded = load_json(PretrainConfig, run / "config.json")
+    assert (loaded.encoder, loaded.loss, loaded.steps) == (cfg.encoder, cfg.loss, 5)
+    again = parse(PretrainConfig, ["--config", str(run / "config.json"), "--steps", "10", "--resume"], prog="x")
+    assert again.loss.negatives == "batch" and again.encoder.heads == 2
+    summary = pretrain(again)                                         # resumes: same options in the current layout
+    assert summary["step"] == 10 and [r["step"] for r in read_metrics(run) if "loss" in r] == [5, 10]
+    assert json.loads((run / "config.json").read_text())["encoder"]["kind"] == "mat"
+    assert load_encoder(run).cfg == cfg.encoder
+
+
 def test_retrieval_accuracy_rises_from_chance_to_above_09(team_data, tmp_path):
     torch.manual_seed(0)
     summary = pretrain(_cfg(team_data, tmp_path / "run", steps=200, batch=64, log_every=10, lr=1e-3,
-                            val_every=0, checkpoint_every=0, embed_dim=32))
+                            val_every=0, checkpoint_every=0, encoder=EncoderConfig(embed_dim=32)))
     rows = [r for r in read_metrics(tmp_path / "run") if "acc" in r]
     assert rows[0]["acc"] < 0.5                           # chance is 1/4
     assert rows[-1]["acc"] > 0.9 and summary["val_acc"] > 0.9
@@ -121,7 +157,9 @@ def test_resume_reproduces_an_uninterrupted_run(team_data, tmp_path, objective):
         b = load_file(str(part / "checkpoints" / "000000020" / f"{name}.safetensors"))
         for key in a:
             assert torch.equal(a[key], b[key]), (name, key)
-    strip = lambda rows: [{k: v for k, v in r.items() if k != "samples_per_s"} for r in rows]
+    def strip(rows):
+        return [{k: v for k, v in r.items() if k != "samples_per_s"} for r in rows]
+
     assert strip(read_metrics(full)) == strip(read_metrics(part))
 
 
@@ -144,10 +182,10 @@ def test_two_process_ddp_matches_one_process(team_data, tmp_path):
     args = ["pretrain", str(team_data), "--objective", "ma2cl", "--encoder", "mat", "--steps", "12",
             "--batch", "32", "--log-every", "1", "--val-every", "0", "--checkpoint-every", "12",
             "--no-progress", "--no-tensorboard"]
+    with pytest.raises(SystemExit) as e:                   # one process: in this one (a subprocess costs an import)
+        main([*args, "--out", str(tmp_path / "one")])
+    assert e.value.code == 0
     env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONPATH=str(ROOT.parent))
-    one = subprocess.run([sys.executable, "-m", "ma2cl.core.cli", *args, "--out", str(tmp_path / "one")],
-                         env=env, capture_output=True, text=True, timeout=300)
-    assert one.returncode == 0, one.stderr[-2000:]
     torchrun = Path(sys.executable).parent / "torchrun"
     two = subprocess.run([str(torchrun), "--standalone", "--nproc-per-node", "2", "-m", "ma2cl.core.cli", *args,
                           "--out", str(tmp_path / "two")], env=env, capture_output=True, text=True, timeout=300)
@@ -165,7 +203,7 @@ def test_two_process_ddp_matches_one_process(team_data, tmp_path):
 def test_datasets_synthetic_images_train_with_cnn(tmp_path):
     spec = synthetic_spec(obs_kind="image", n_agents=2, hw=(48, 64), channels=4)
     write_dataset(tmp_path / "img", spec, synthetic_episodes(spec, [12] * 10))
-    s = pretrain(_cfg(tmp_path / "img", tmp_path / "run", encoder="cnn", steps=3, batch=8, log_every=1,
-                      val_every=0, checkpoint_every=0, embed_dim=16, loss=ObjectiveConfig(projector_hidden=32)))
+    s = pretrain(_cfg(tmp_path / "img", tmp_path / "run", encoder=EncoderConfig(kind="cnn", embed_dim=16), steps=3,
+                      batch=8, log_every=1, val_every=0, checkpoint_every=0, loss=MA2CLOptions(projector_hidden=32)))
     assert np.isfinite(s["loss"])
     assert load_encoder(tmp_path / "run").cfg.kind == "cnn"

@@ -12,6 +12,7 @@ from ma2cl.core.cli import main
 from ma2cl.core.errors import UserError
 from ma2cl.datasets.reader import open_dataset
 from ma2cl.datasets.writer import write_dataset
+from ma2cl.pretrain.encoders import EncoderConfig
 from ma2cl.pretrain.probe import ProbeConfig, label_category, probe, ridge_probe, target_set
 from ma2cl.pretrain.synthetic import drone_like_spec, linear_team_episodes
 from ma2cl.pretrain.train import PretrainConfig, pretrain
@@ -65,8 +66,8 @@ def probe_data(tmp_path_factory):
 
 def test_probe_end_to_end_report(probe_data, tmp_path):
     run = tmp_path / "enc"
-    pretrain(PretrainConfig(data=probe_data, out=run, encoder="mat", steps=5, batch=16, progress=False,
-                            tensorboard=False, val_every=0))
+    pretrain(PretrainConfig(data=probe_data, out=run, encoder=EncoderConfig(kind="mat"), steps=5, batch=16,
+                            progress=False, tensorboard=False, val_every=0))
     out = tmp_path / "report"
     with pytest.raises(SystemExit) as e:
         main(["probe", str(run), "--data", str(probe_data), "--baseline", "random", "--baseline", "raw",

@@ -1,7 +1,7 @@
 """MAQC: multi-quadcopter flocking and leader-following on PyBullet, behind the TeamEnv contract.
 
-    from ma2cl.collect.registry import EnvConfig, make_env
-    env = make_env(EnvConfig("drones/flock", obs="kin", act="pid", agents=4))
+    import ma2cl
+    env = ma2cl.make_env("drones/flock", obs="kin", act="pid", agents=4)   # options: DronesOptions
     step = env.reset(seed=0)                 # step.obs: [4, 12] float32
     step = env.step(np.zeros((4, 3)))        # pid actions: target offsets of 0.1 m * a
 
@@ -23,14 +23,13 @@ Labels (float32, world frame, SI units): position, velocity, attitude (rpy), ang
 from __future__ import annotations
 
 import numpy as np
-import pybullet as p
 
 from ma2cl.collect.drones import tasks
 from ma2cl.collect.drones import vehicle as v
-from ma2cl.collect.drones.control import CascadedPID
-from ma2cl.collect.drones.sim import BODY_TORQUE_FLAG, IMAGE_H, IMAGE_W, DroneWorld
-from ma2cl.collect.env import TeamEnv, TeamSpec, TeamStep
-from ma2cl.collect.registry import EnvConfig
+from ma2cl.collect.drones.control import ATTITUDE_GAIN_SCALE, CascadedPID
+from ma2cl.collect.drones.sim import IMAGE_H, IMAGE_W, PHYSICS_MODELS, DroneWorld
+from ma2cl.core.env import TeamEnv, TeamSpec, TeamStep
+from ma2cl.collect.drones.options import DronesOptions, ids
 from ma2cl.core.config import to_dict
 from ma2cl.core.errors import UserError
 
@@ -52,16 +51,12 @@ RANDOM_INIT_MIN_SEPARATION = 0.25
 """m between any two drones' random start positions."""
 
 
-def ids() -> list[str]:
-    return [f"drones/{t}" for t in tasks.TASKS]
-
-
 def _choice(name: str, value, allowed) -> None:
     if value not in allowed:
         raise UserError(f"--{name.replace('_', '-')} {value!r}: expected one of {', '.join(map(str, allowed))}")
 
 
-def check_config(cfg: EnvConfig) -> str:
+def check_config(cfg: DronesOptions) -> str:
     """Validate the drone options; return the task name."""
     task = cfg.env.split("/", 1)[1] if cfg.env.startswith("drones/") else ""
     if task not in tasks.TASKS:
@@ -70,6 +65,7 @@ def check_config(cfg: EnvConfig) -> str:
     _choice("act", cfg.act, ("rpm", "pid", "vel"))
     _choice("reward", cfg.reward, tasks.REWARDS)
     _choice("rgb_fourth", cfg.rgb_fourth, ("depth", "alpha"))
+    _choice("physics_model", cfg.physics_model, PHYSICS_MODELS)
     if not isinstance(cfg.agents, int) or cfg.agents < 2:
         raise UserError(f"--agents {cfg.agents}: expected an integer >= 2 (the tasks need a leader and a follower)")
     if cfg.episode_steps < 0:
@@ -80,6 +76,13 @@ def check_config(cfg: EnvConfig) -> str:
     if cfg.frame_every < 1:
         raise UserError(f"--frame-every {cfg.frame_every}: expected >= 1")
     return task
+
+
+def attitude_gain_scale(physics_model: str) -> np.ndarray | float:
+    """The PID's attitude gain scale for a physics model: the published gains (1.0) for the original,
+    whose cylinder inertia they were tuned on; for ours scaled by real / cylinder inertia
+    (control.ATTITUDE_GAIN_SCALE), which gives the same closed loop."""
+    return 1.0 if physics_model == "original" else ATTITUDE_GAIN_SCALE
 
 
 OBS_INV_SCALE = (1.0 / OBS_SCALE).astype(np.float32)
@@ -110,16 +113,17 @@ def _random_positions(rng: np.random.Generator, n: int) -> np.ndarray:
 class DroneTeamEnv(TeamEnv):
     """N drones, one task, one PyBullet client. See the module docstring for spaces and labels."""
 
-    def __init__(self, cfg: EnvConfig):
+    def __init__(self, cfg: DronesOptions):
         self.task = check_config(cfg)
         self.cfg = cfg
         n = cfg.agents
         self.n = n
         self.max_steps = cfg.episode_steps or int(round(DEFAULT_EPISODE_SECONDS * cfg.control_hz))
-        self.world = DroneWorld(n, cfg.physics_hz, cfg.control_hz, cfg.ground_effect, cfg.drag, cfg.downwash)
+        self.world = DroneWorld(n, cfg.physics_hz, cfg.control_hz, cfg.ground_effect, cfg.drag, cfg.downwash,
+                                cfg.physics_model)
         # rpm actions with kin observations need rotation matrices only for videos: computed on demand
         self.world.keep_rot = cfg.act != "rpm" or cfg.obs == "rgb" or self.world.effects
-        self.pid = CascadedPID(n, 1.0 / cfg.control_hz)
+        self.pid = CascadedPID(n, 1.0 / cfg.control_hz, attitude_gain_scale(cfg.physics_model))
         act_size = 4 if cfg.act == "rpm" else 3
         obs_shape = (OBS_SIZE,) if cfg.obs == "kin" else (IMAGE_H, IMAGE_W, 4)
         options = to_dict(cfg)
@@ -143,9 +147,9 @@ class DroneTeamEnv(TeamEnv):
         self._rpm_lists = cfg.act == "rpm" and not self.world.effects
         """Step rpm actions as plain floats: the same rpm as action_to_rpm (hover + scale a, the same
         float operations), without its NumPy calls, whose fixed cost is most of it at a few drones."""
-        self._pid_lists = cfg.act == "pid" and self.pid.scalar and not self.world.effects
+        self._pid_lists = cfg.act == "pid" and not self.world.effects
         """Step pid actions on plain floats: target = pos + 0.1 a from the world's state lists into
-        the PID's plain-float path (the same float operations as action_to_rpm's)."""
+        the PID's ``rpm_flat`` (the same float operations as action_to_rpm's)."""
         self._act_shape = (n, act_size)
         # teammates_rel_position = x_j - x_i from one gather of the [N, 12] float32 state: [2, N, N-1, 3]
         # flat indices of x_j and of x_i per (i, k-th teammate j, axis)
@@ -155,7 +159,7 @@ class DroneTeamEnv(TeamEnv):
         self.t = 0
 
     # contract ----------------------------------------------------------------------------------
-    def reset(self, seed: int | None = None) -> TeamStep:
+    def _reset(self, seed: int | None) -> TeamStep:
         """Start an episode. ``seed`` reseeds the start-position generator (used with random_init);
         ``None`` continues it (it starts from seed 0, so runs are reproducible)."""
         if seed is not None:
@@ -166,17 +170,18 @@ class DroneTeamEnv(TeamEnv):
         self.t = 0
         return self._observe(0.0, np.zeros(self.n), truncated=False)
 
-    def step(self, actions: np.ndarray) -> TeamStep:
+    def _step(self, actions: np.ndarray) -> TeamStep:
         """actions: [N, 4] (rpm) or [N, 3] (pid, vel) in [-1, 1]."""
         w = self.world
         if self._rpm_lists:  # rpm actions, base model: rpm and wrench on plain floats (no NumPy calls)
             scale, hover = self._rpm_scale, v.HOVER_RPM
             w.step([[x * scale + hover for x in row] for row in self._action_rows(actions)])
-        elif self._pid_lists:  # the PID's plain-float path on the world's state lists
-            scale, kin = PID_ACTION_SCALE, w.kin_list
+        elif self._pid_lists:  # the PID on the world's state lists
+            scale, kin, rot = PID_ACTION_SCALE, w.kin_list, w.rot_rows
+            assert rot is not None  # the world keeps the matrices for pid actions (keep_rot)
             target = [[kin[12 * i + k] + x * scale for k, x in enumerate(row)]
                       for i, row in enumerate(self._action_rows(actions))]
-            w.step(self.pid.rpm_flat(kin, 12, w.rot_rows, target))
+            w.step(self.pid.rpm_flat(kin, 12, rot, target))
         else:
             w.step(self.action_to_rpm(self.check_actions(actions), rows=True))  # float32 [N, A] in [-1, 1]
         self.t += 1
@@ -196,17 +201,17 @@ class DroneTeamEnv(TeamEnv):
             return rows
         return self.check_actions(actions).tolist()
 
-    def render(self) -> np.ndarray:
+    def _render(self) -> np.ndarray:
         """The chase view: [240, 320, 3] uint8."""
         return self.world.chase_image()
 
-    def close(self) -> None:
+    def _close(self) -> None:
         self.world.close()
 
     # internals -------------------------------------------------------------------------------
     def action_to_rpm(self, a: np.ndarray, rows: bool = False) -> np.ndarray | list[list[float]]:
         """Clipped actions [N, A] -> motor speeds [N, 4] (runs the PID for pid/vel); ``rows``: as N
-        lists of 4 floats (DroneWorld.step takes either; the PID's plain-float path makes lists)."""
+        lists of 4 floats (DroneWorld.step takes either; the PID makes lists)."""
         w = self.world
         scaled = a * self._act_scale  # rpm offsets, position offsets (m) or velocities (m/s)
         if self.cfg.act == "rpm":
@@ -243,56 +248,6 @@ class DroneTeamEnv(TeamEnv):
                         {"agent_rewards": agent_rewards, "t": self.t})
 
 
-def make(cfg: EnvConfig) -> DroneTeamEnv:
+def make(cfg: DronesOptions) -> DroneTeamEnv:
+    """Build ``cfg.env`` (registered in ``ma2cl.collect.registry`` for the drones/... ids)."""
     return DroneTeamEnv(cfg)
-
-
-class BareLoop:
-    """A bare PyBullet loop over the same world as the environment: per physics step the same two
-    force calls per drone (the hover wrench) and ``stepSimulation``; per control step the drones'
-    states read as PyBullet returns them; for rgb the same camera images at the same rate. No
-    controller, NumPy state, observations, labels or rewards. ``run(steps)`` advances it (the
-    benchmark interleaves it with the environment); deterministic, so ``seed`` is accepted for the
-    common benchmark interface only."""
-
-    def __init__(self, cfg: EnvConfig, seed: int = 0):
-        check_config(cfg)
-        self.cfg = cfg
-        self.world = DroneWorld(cfg.agents, cfg.physics_hz, cfg.control_hz, cfg.ground_effect, cfg.drag,
-                                cfg.downwash)
-        self.world.place(v.start_positions(cfg.agents))
-        # hover wrench as the environment computes it (without effects: on plain floats, which gives
-        # exactly zero torque at hover, where the NumPy form leaves ~1e-19 N m that sets the drones
-        # slowly turning and costs Bullet more work per step)
-        hover = np.full((cfg.agents, 4), v.HOVER_RPM)
-        w = self.world
-        rows = w.wrench(hover).tolist() if w.effects else w.base_wrench_lists(hover.tolist())
-        self.calls = [(body, r[:3], r[3:]) for body, r in zip(w.ids, rows)]
-        self.images = np.zeros((cfg.agents, IMAGE_H, IMAGE_W, 4), dtype=np.uint8)
-        self.t = 0
-
-    def run(self, steps: int) -> None:
-        """``steps`` control steps."""
-        # the same (body, force, torque) list and bound PyBullet functions as DroneWorld.step, so that
-        # the two loops differ by the environment's own work only (module attribute lookups in
-        # the inner loop cost the bare loop about 7% at 8 drones)
-        world, cfg, calls = self.world, self.cfg, self.calls
-        apply_force, apply_torque, step_simulation = p.applyExternalForce, p.applyExternalTorque, p.stepSimulation
-        get_pose, get_vel, frame = p.getBasePositionAndOrientation, p.getBaseVelocity, p.LINK_FRAME
-        rgb, c, zero, bodies, substeps = cfg.obs == "rgb", world.cid, [0.0, 0.0, 0.0], world.ids, world.substeps
-        for t in range(self.t, self.t + steps):
-            for _ in range(substeps):
-                for body, force, torque in calls:
-                    apply_force(body, -1, force, zero, frame, physicsClientId=c)
-                    apply_torque(body, -1, torque, BODY_TORQUE_FLAG, physicsClientId=c)
-                step_simulation(physicsClientId=c)
-            for body in bodies:
-                get_pose(body, physicsClientId=c)
-                get_vel(body, physicsClientId=c)
-            if rgb and t % cfg.frame_every == 0:
-                world.read_state()
-                world.onboard_images(self.images, cfg.rgb_fourth)
-        self.t += steps
-
-    def close(self) -> None:
-        self.world.close()

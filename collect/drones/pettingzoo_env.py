@@ -1,7 +1,7 @@
 """A PettingZoo ``ParallelEnv`` over the same drone simulator (for code that expects that API).
 
     from ma2cl.collect.drones.pettingzoo_env import DronesParallelEnv
-    env = DronesParallelEnv(EnvConfig("drones/flock", agents=4))
+    env = DronesParallelEnv(DronesOptions("drones/flock", agents=4))
     obs, infos = env.reset(seed=0)                  # {"drone_0": [12] float32, ...}
     obs, rewards, terminations, truncations, infos = env.step({a: env.action_space(a).sample() for a in env.agents})
 
@@ -11,22 +11,20 @@ is the global state. All agents finish together at the time limit.
 
 from __future__ import annotations
 
-import functools
-
 import numpy as np
 from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
 from ma2cl.collect.drones.env import DroneTeamEnv
-from ma2cl.collect.registry import EnvConfig
+from ma2cl.collect.drones.options import DronesOptions
 from ma2cl.core.errors import UserError
 
 
 class DronesParallelEnv(ParallelEnv):
     metadata = {"name": "ma2cl_drones_v0", "render_modes": ["rgb_array"]}
 
-    def __init__(self, cfg: EnvConfig | None = None, render_mode: str | None = None):
-        self.team = DroneTeamEnv(cfg or EnvConfig())
+    def __init__(self, cfg: DronesOptions | None = None, render_mode: str | None = None):
+        self.team = DroneTeamEnv(cfg or DronesOptions())
         spec = self.team.spec
         self.render_mode = render_mode
         self.possible_agents = [f"drone_{i}" for i in range(spec.n_agents)]
@@ -40,11 +38,9 @@ class DronesParallelEnv(ParallelEnv):
         self._act_spaces = {a: act_space for a in self.possible_agents}
         self._state = np.zeros(spec.global_state_size, np.float32)
 
-    @functools.lru_cache(maxsize=None)
     def observation_space(self, agent: str) -> spaces.Space:
         return self._obs_spaces[agent]
 
-    @functools.lru_cache(maxsize=None)
     def action_space(self, agent: str) -> spaces.Space:
         return self._act_spaces[agent]
 

@@ -27,7 +27,7 @@ from ma2cl.collect.drones import tasks
 from ma2cl.collect.drones import vehicle as v
 from ma2cl.collect.drones.control import CascadedPID, rpy_to_matrix
 from ma2cl.collect.drones.env import PID_ACTION_SCALE, RPM_ACTION_SCALE, SPEED_LIMIT
-from ma2cl.collect.env import TeamSpec, TeamStep
+from ma2cl.core.env import TeamSpec, TeamStep
 from ma2cl.core.errors import UserError
 
 AVOID_RADIUS = 0.18
@@ -59,15 +59,16 @@ leaves little torque, and gentler tilt commands keep the attitude loop out of sa
 
 
 class ScriptedPolicy:
-    """Formation flight with tunable noise for any drones TeamSpec (act pid, vel or rpm)."""
+    """Formation flight with tunable noise for any drones TeamSpec (act pid, vel or rpm); a
+    ``BehaviourPolicy`` (``ma2cl.collect.policies``): ``--policy scripted``."""
 
     def __init__(self, spec: TeamSpec, noise: float, seed: int):
         task = spec.env_id.split("/", 1)[-1]
         if not spec.env_id.startswith("drones/") or task not in tasks.TASKS:
-            raise UserError(f"ScriptedPolicy: environment '{spec.env_id}' is not a drones task "
+            raise UserError(f"--policy scripted: environment '{spec.env_id}' is not a drones task "
                             f"(expected drones/flock or drones/leader_follower)")
         if not np.isfinite(noise) or noise < 0:
-            raise UserError(f"ScriptedPolicy: noise {noise}: expected a finite number >= 0")
+            raise UserError(f"--noise {noise}: expected a finite number >= 0 (the scripted policy's exploration noise)")
         self.spec, self.task, self.noise = spec, task, float(noise)
         self.act_mode = spec.options.get("act", "pid")
         self.n = spec.n_agents
@@ -77,8 +78,12 @@ class ScriptedPolicy:
         self.spacing = 0.3
         self.wander = np.zeros((self.n, 3))
 
-    def reset(self, step: TeamStep) -> None:
-        """Start of an episode: draw its exploration parameters and clear the controller state."""
+    def reset(self, step: TeamStep, seed: int | None = None) -> None:
+        """Start of an episode: reseed with the episode's ``seed`` (None: continue the generator),
+        draw its exploration parameters and start a fresh controller."""
+        if seed is not None:
+            self.rng = np.random.default_rng(int(seed))
+        self.pid = CascadedPID(self.n, 1.0 / self.spec.control_hz)
         self.pid.reset()
         self.goal_offset = self.noise * self.rng.uniform(-1, 1, 3) * np.array([0.5, 0.5, 0.3])
         self.spacing = float(self.rng.uniform(0.2, 0.4))
@@ -124,5 +129,9 @@ class ScriptedPolicy:
             a = desaturate((rpm / v.HOVER_RPM - 1.0) / RPM_ACTION_SCALE)
             a += (RPM_MOTOR_NOISE * self.noise) * self.rng.standard_normal((self.n, 4))
         else:
-            raise UserError(f"ScriptedPolicy: act mode {self.act_mode!r}: expected pid, vel or rpm")
+            raise UserError(f"--act {self.act_mode}: the scripted policy flies pid, vel or rpm actions")
         return np.clip(a, -1.0, 1.0).astype(np.float32)
+
+    def describe(self) -> dict:
+        """What a dataset records as its behaviour policy."""
+        return {"name": "scripted", "noise": self.noise}

@@ -1,10 +1,23 @@
 """The PyBullet world of N quadcopters: bodies, propeller forces, optional aerodynamic effects,
 stepping, state read-out and cameras. No task logic lives here (see ``env.py``).
 
-Forces: every physics step each drone gets its total propeller thrust along body z at its centre
-of mass and the resulting body torque (per-propeller thrusts at the propeller positions plus the
-motors' yaw reaction torque), i.e. exactly the net wrench of four per-propeller forces, in two
-PyBullet calls instead of five. External forces are cleared by Bullet after every step.
+Two physics models (``physics_model``, PHYSICS_MODELS):
+
+- ``ours`` (default): the URDF inertia (``URDF_USE_INERTIA_FROM_FILE``), no numerical damping, and
+  every physics step each drone gets its total propeller thrust along body z at its centre of mass
+  and the resulting body torque (per-propeller thrusts at the propeller positions plus the motors'
+  yaw reaction torque), i.e. exactly the net wrench of four per-propeller forces, in two PyBullet
+  calls instead of five, in the body frame of the current step.
+- ``original``: the original simulator's base physics: the inertia Bullet computes from the collision
+  cylinder (the URDF loaded without the flag), Bullet's default damping (linear and angular 0.04),
+  and every physics step the thrust kf rpm_j^2 of each propeller on its own link and the yaw torque
+  on the centre-of-mass link, in LINK_FRAME, five calls per drone. PyBullet rotates a link's
+  LINK_FRAME force with that link's transform from the previous step, so the thrust direction lags
+  the body by one physics step (from rest with a torque, the first control step's lateral velocity
+  is half the base wrench's).
+
+The optional aerodynamic effects are the same in both: their wrench goes to the base in the current
+body frame. External forces are cleared by Bullet after every step.
 """
 
 from __future__ import annotations
@@ -24,38 +37,53 @@ DEPTH_MAX = 5.0
 
 LANDMARKS = (("block.urdf", (1.0, 0.0)), ("cube_small.urdf", (0.0, 1.0)),
              ("duck_vhacd.urdf", (-1.0, 0.0)), ("teddy_vhacd.urdf", (0.0, -1.0)))
-"""pybullet_data objects placed (fixed, resting on the ground) around the origin."""
+"""pybullet_data objects around the origin: fixed, URDF base frame at (x, y), lowest point on the ground."""
 
 DRONE_COLOURS = ((0.9, 0.2, 0.2, 1), (0.2, 0.5, 0.9, 1), (0.2, 0.8, 0.3, 1), (0.95, 0.75, 0.1, 1),
                  (0.7, 0.3, 0.8, 1), (0.1, 0.8, 0.8, 1), (0.95, 0.5, 0.1, 1), (0.5, 0.5, 0.5, 1))
+
+PHYSICS_MODELS = ("ours", "original")
+"""Base physics models (see the module docstring); ``ours`` is the default."""
 
 # The flag under which applyExternalTorque on a base takes the torque in the body frame (some
 # Bullet versions swapped the two frames); tests/test_drones_physics.py checks it.
 BODY_TORQUE_FLAG = p.LINK_FRAME
 
-# [4, 6]: body wrench (force x, y, z; torque x, y, z) of one newton of thrust along body z at each
-# propeller: force (0, 0, 1), torque (y_j, -x_j, 0).
-WRENCH_FROM_THRUST = np.zeros((4, 6))
-WRENCH_FROM_THRUST[:, 2] = 1.0
-WRENCH_FROM_THRUST[:, 3] = v.PROP_XY[:, 1]
-WRENCH_FROM_THRUST[:, 4] = -v.PROP_XY[:, 0]
-# [4, 6]: body wrench = rpm^2 @ this: thrust KF rpm^2 per propeller plus the yaw reaction torque.
-WRENCH_FROM_SQUARED_RPM = v.KF * WRENCH_FROM_THRUST
-WRENCH_FROM_SQUARED_RPM[:, 5] = v.KM * v.YAW_SIGN
-_WRENCH_SIGNS = ((1, 1, 1, 1), (1, 1, -1, -1), (-1, 1, 1, -1), (-1, 1, -1, 1))
-"""Signs of propellers 0-3 in force z and torque x, y, z (X configuration, motor order and spin
-directions of the cf2x); force x and y are zero. Checked against the matrix below."""
-_WRENCH_SCALES = tuple(float(abs(WRENCH_FROM_SQUARED_RPM[0, k])) for k in (2, 3, 4, 5))
-assert np.array_equal(WRENCH_FROM_SQUARED_RPM[:, :2], np.zeros((4, 2)))
-assert np.array_equal(WRENCH_FROM_SQUARED_RPM[:, 2:].T, np.array(_WRENCH_SIGNS) * np.array(_WRENCH_SCALES)[:, None])
+# The net body wrench of thrusts f_j along body z at the four propellers (x_j, y_j, 0) of the X
+# layout: force (0, 0, sum f_j), torque (sum y_j f_j, -sum x_j f_j, 0); with f_j = KF rpm_j^2 the
+# motors add the yaw reaction torque KM sum(YAW_SIGN_j rpm_j^2). Every component is one magnitude
+# times a signed sum over the propellers, computed so from pair sums (see _wrench_calls).
+WRENCH_SIGNS = ((1, 1, 1, 1), (1, 1, -1, -1), (-1, 1, 1, -1), (-1, 1, -1, 1))
+"""Signs of propellers 0-3 in force z and torque x, y, z (motor order and spin directions of the
+cf2x); force x and y are zero."""
+_ARM_Y, _ARM_X = float(abs(v.PROP_XY[0, 1])), float(abs(v.PROP_XY[0, 0]))
+THRUST_WRENCH_SCALES = (1.0, _ARM_Y, _ARM_X, 0.0)
+"""Magnitudes of force z and torque x, y, z per newton of thrust at a propeller (no yaw torque)."""
+RPM_WRENCH_SCALES = (v.KF, v.KF * _ARM_Y, v.KF * _ARM_X, v.KM)
+"""Magnitudes of force z and torque x, y, z per rpm^2 of a motor (thrust plus yaw reaction)."""
+assert np.array_equal(np.sign(v.PROP_XY[:, 1]), WRENCH_SIGNS[1]) and np.array_equal(-np.sign(v.PROP_XY[:, 0]),
+                                                                                     WRENCH_SIGNS[2])
+assert np.array_equal(v.YAW_SIGN, WRENCH_SIGNS[3]) and np.array_equal(np.abs(v.PROP_XY), np.full((4, 2), _ARM_X))
 
 
 class DroneWorld:
-    """N cf2x drones over a ground plane with four landmarks, in its own DIRECT client."""
+    """N cf2x drones over a ground plane with four landmarks, in its own DIRECT client.
+    ``physics_model``: ``ours`` or ``original`` (PHYSICS_MODELS, see the module docstring)."""
+
+    _kin: np.ndarray | None
+    _state: np.ndarray | None
+    _rot: np.ndarray | None
+    _quat: np.ndarray | None
 
     def __init__(self, n_drones: int, physics_hz: int = 240, control_hz: int = 48,
-                 ground_effect: bool = False, drag: bool = False, downwash: bool = False):
+                 ground_effect: bool = False, drag: bool = False, downwash: bool = False,
+                 physics_model: str = "ours"):
+        if physics_model not in PHYSICS_MODELS:
+            raise ValueError(f"physics_model {physics_model!r}: expected one of {', '.join(PHYSICS_MODELS)}")
         self.n = n_drones
+        self.physics_model = physics_model
+        self.original = physics_model == "original"
+        """Per-link forces, cylinder inertia and Bullet's damping (the original simulator's physics)."""
         self.physics_hz, self.control_hz = physics_hz, control_hz
         self.substeps = physics_hz // control_hz
         self.ground_effect, self.drag, self.downwash = ground_effect, drag, downwash
@@ -71,13 +99,15 @@ class DroneWorld:
         self.plane = p.loadURDF("plane.urdf", physicsClientId=c)
         self.landmarks = [self._load_landmark(f, xy) for f, xy in LANDMARKS]
         urdf = v.urdf_path()
+        # the original: no flag, so Bullet computes the inertia from the collision cylinder
+        flags = 0 if self.original else p.URDF_USE_INERTIA_FROM_FILE
         self.ids = []
         for i, pos in enumerate(v.start_positions(n_drones)):
-            body = p.loadURDF(urdf, pos.tolist(), [0, 0, 0, 1], flags=p.URDF_USE_INERTIA_FROM_FILE,
-                              physicsClientId=c)
+            body = p.loadURDF(urdf, pos.tolist(), [0, 0, 0, 1], flags=flags, physicsClientId=c)
             p.changeVisualShape(body, -1, rgbaColor=DRONE_COLOURS[i % len(DRONE_COLOURS)], physicsClientId=c)
-            # no numerical damping (Bullet's default 0.04): air drag is the optional `drag` effect
-            p.changeDynamics(body, -1, linearDamping=0.0, angularDamping=0.0, physicsClientId=c)
+            if not self.original:
+                # no numerical damping (Bullet's default 0.04): air drag is the optional `drag` effect
+                p.changeDynamics(body, -1, linearDamping=0.0, angularDamping=0.0, physicsClientId=c)
             # a flying drone is never put to sleep: Bullet deactivates bodies that stay (near) still for
             # 2 s, which at an exact hover made stepping ~30% cheaper and benchmarks depend on it
             p.changeDynamics(body, -1, activationState=p.ACTIVATION_STATE_DISABLE_SLEEPING, physicsClientId=c)
@@ -87,10 +117,15 @@ class DroneWorld:
         self.read_state()
 
     def _load_landmark(self, filename: str, xy: tuple[float, float]) -> int:
+        """Load a fixed landmark with its URDF base frame at (x, y) and its lowest point on the ground.
+        ``loadURDF`` places the base frame, but PyBullet's base pose (get/reset) is the centre-of-mass
+        frame, which some objects offset from the base frame (the duck by 2 cm, the teddy by
+        (7, 5, 3) cm): the body is lifted by moving that frame straight up."""
         c = self.cid
         body = p.loadURDF(filename, [xy[0], xy[1], 0.0], useFixedBase=True, physicsClientId=c)
+        com, orn = p.getBasePositionAndOrientation(body, physicsClientId=c)
         lowest = p.getAABB(body, -1, physicsClientId=c)[0][2]
-        p.resetBasePositionAndOrientation(body, [xy[0], xy[1], -lowest], [0, 0, 0, 1], physicsClientId=c)
+        p.resetBasePositionAndOrientation(body, [com[0], com[1], com[2] - lowest], orn, physicsClientId=c)
         return body
 
     # state ---------------------------------------------------------------------------------
@@ -182,18 +217,28 @@ class DroneWorld:
         return self._rot
 
     # forces and stepping ----------------------------------------------------------------------
-    def wrench(self, rpm: np.ndarray) -> np.ndarray:
-        """[N, 6] body-frame force (3) and torque (3) on each drone, from rpm [N, 4] and the state."""
-        sq = rpm * rpm
-        out = sq @ WRENCH_FROM_SQUARED_RPM
+    def wrench(self, rpm: np.ndarray | list[list[float]]) -> np.ndarray:
+        """[N, 6] body-frame force (3) and torque (3) on each drone, from rpm [N, 4] (or N lists of 4)
+        and the state: the base model's net wrench (as ``ours`` applies it; the ``original`` model
+        applies the same forces and torque on the propeller and centre-of-mass links), plus the
+        switched-on effects."""
+        rows = rpm if isinstance(rpm, list) else rpm.tolist()
+        out = np.array([force + torque for _, force, torque in _wrench_calls(range(self.n), rows)])
         if not self.effects:
             return out
-        if self.ground_effect:
+        self._add_effects(out, np.asarray(rpm, dtype=np.float64))
+        return out
+
+    def _add_effects(self, out: np.ndarray, rpm: np.ndarray) -> None:
+        """Add the switched-on effects' body-frame wrench [N, 6] to ``out``, from rpm [N, 4] and the state."""
+        sq = rpm * rpm
+        if self.ground_effect:  # extra thrust at each propeller, no extra yaw torque
             prop_z = self.pos[:, 2:3] + self.rot[:, 2, :2] @ v.PROP_XY.T  # [N, 4] propeller heights
             h = np.maximum(prop_z, v.GND_EFF_H_CLIP)
             level = (np.abs(self.rpy[:, 0]) < np.pi / 2) & (np.abs(self.rpy[:, 1]) < np.pi / 2)
             boost = (v.KF * v.GND_EFF_COEFF) * sq * np.square(v.PROP_RADIUS / (4 * h)) * level[:, None]
-            out += boost @ WRENCH_FROM_THRUST  # extra thrust at each propeller, no extra yaw torque
+            out += [force + torque for _, force, torque in _wrench_calls(range(self.n), boost.tolist(),
+                                                                         THRUST_WRENCH_SCALES, square=False)]
         if self.drag:
             spin = (2 * np.pi / 60) * rpm.sum(axis=1, keepdims=True)
             body_vel = np.einsum("nji,nj->ni", self.rot, self.vel)
@@ -202,7 +247,6 @@ class DroneWorld:
             world = np.zeros((self.n, 3))
             world[:, 2] = self._downwash()
             out[:, :3] += np.einsum("nji,nj->ni", self.rot, world)
-        return out
 
     def _downwash(self) -> np.ndarray:
         """[N] vertical (world) force on each drone from the drones above it."""
@@ -215,19 +259,16 @@ class DroneWorld:
         beta = np.where(np.abs(beta) < 1e-6, 1e-6, beta)
         return -(above * alpha * np.exp(-0.5 * np.square(dxy / beta))).sum(axis=1)
 
-    def base_wrench_lists(self, rpm: list[list[float]]) -> list[list[float]]:
-        """``wrench`` of the base model (no effects) on plain floats: rpm as N lists of 4 -> N lists
-        of 6. At a few drones this costs less than the two NumPy calls and the conversion of
-        ``wrench`` (same numbers to rounding; tested)."""
-        return [force + torque for _, force, torque in _base_wrench_calls(range(len(rpm)), rpm)]
-
     def step(self, rpm: np.ndarray | list[list[float]]) -> None:
         """One control period: ``substeps`` physics steps at constant rpm ([N, 4], or N lists of 4
         floats), then read state."""
+        if self.original:
+            self._step_original(rpm if isinstance(rpm, list) else rpm.tolist())
+            return
         c, zero, frame = self.cid, self._zero, p.LINK_FRAME
         apply_force, apply_torque, step_simulation = p.applyExternalForce, p.applyExternalTorque, p.stepSimulation
         if not self.effects:  # one wrench for all substeps; the same loop as the bare benchmark loop
-            calls = _base_wrench_calls(self.ids, rpm if isinstance(rpm, list) else rpm.tolist())
+            calls = _wrench_calls(self.ids, rpm if isinstance(rpm, list) else rpm.tolist())
             for _ in range(self.substeps):
                 for body, force, torque in calls:
                     apply_force(body, -1, force, zero, frame, physicsClientId=c)
@@ -243,6 +284,32 @@ class DroneWorld:
                 apply_force(body, -1, force, zero, frame, physicsClientId=c)
                 apply_torque(body, -1, torque, BODY_TORQUE_FLAG, physicsClientId=c)
             step_simulation(physicsClientId=c)
+            self.read_state()
+
+    def _step_original(self, rpm: list[list[float]]) -> None:
+        """``step`` of the original model: every physics step each propeller's thrust on its link and
+        the yaw torque on the centre-of-mass link (LINK_FRAME), plus the effects' wrench at the base."""
+        c, zero, frame = self.cid, self._zero, p.LINK_FRAME
+        apply_force, apply_torque, step_simulation = p.applyExternalForce, p.applyExternalTorque, p.stepSimulation
+        (l0, l1, l2, l3), com = v.PROP_LINKS, v.COM_LINK
+        calls = _link_calls(self.ids, rpm)
+        for _ in range(self.substeps):
+            for body, f0, f1, f2, f3, torque in calls:
+                apply_force(body, l0, f0, zero, frame, physicsClientId=c)
+                apply_force(body, l1, f1, zero, frame, physicsClientId=c)
+                apply_force(body, l2, f2, zero, frame, physicsClientId=c)
+                apply_force(body, l3, f3, zero, frame, physicsClientId=c)
+                apply_torque(body, com, torque, frame, physicsClientId=c)
+            if self.effects:  # they depend on the state: computed and the state read every substep
+                extra = np.zeros((self.n, 6))
+                self._add_effects(extra, np.array(rpm))
+                for body, w in zip(self.ids, extra.tolist()):
+                    apply_force(body, -1, w[:3], zero, frame, physicsClientId=c)
+                    apply_torque(body, -1, w[3:], BODY_TORQUE_FLAG, physicsClientId=c)
+            step_simulation(physicsClientId=c)
+            if self.effects:
+                self.read_state()
+        if not self.effects:
             self.read_state()
 
     # cameras -------------------------------------------------------------------------------------
@@ -285,19 +352,35 @@ class DroneWorld:
         self.cid = None
 
 
-def _base_wrench_calls(bodies, rpm: list[list[float]]) -> list[tuple[int, list[float], list[float]]]:
-    """The base-model wrench on plain floats as (body, force, torque) per drone (what DroneWorld.step
-    passes to PyBullet). Every component of WRENCH_FROM_SQUARED_RPM is one magnitude times signs
-    (_WRENCH_SIGNS), so each is that magnitude times a signed sum of squared rpm, from three pair
-    sums: equal to the matrix product to rounding, exactly zero torque at equal rpm, and the thrust
-    at equal rpm exactly 4 KF rpm^2 (as the per-propeller sum gives it)."""
-    kf, cx, cy, cz = _WRENCH_SCALES
+def _wrench_calls(bodies, values: list[list[float]], scales: tuple[float, float, float, float] = RPM_WRENCH_SCALES,
+                  square: bool = True) -> list[tuple[int, list[float], list[float]]]:
+    """The net body wrench per drone as (body, force, torque) lists (what DroneWorld.step passes to
+    PyBullet), from per-propeller values: N rows of 4 rpm (``square``: the values are squared, and
+    the default scales give thrust and yaw reaction torque) or of 4 thrusts (THRUST_WRENCH_SCALES,
+    ``square=False``). Each component is its magnitude times a signed sum (WRENCH_SIGNS) from three
+    pair sums: exactly zero torque at equal values, and at equal rpm the thrust exactly KF times
+    the sum of the four squared rpm."""
+    fz, cx, cy, cz = scales
+    calls = []
+    for body, (r0, r1, r2, r3) in zip(bodies, values):
+        s0, s1, s2, s3 = (r0 * r0, r1 * r1, r2 * r2, r3 * r3) if square else (r0, r1, r2, r3)
+        p01, p23 = s0 + s1, s2 + s3
+        calls.append((body, [0.0, 0.0, fz * (p01 + p23)],
+                      [cx * (p01 - p23), cy * ((s1 + s2) - (s0 + s3)), cz * ((s1 + s3) - (s0 + s2))]))
+    return calls
+
+
+def _link_calls(bodies, rpm: list[list[float]]) -> list[tuple[int, list[float], list[float], list[float],
+                                                               list[float], list[float]]]:
+    """The original model's per-link calls per drone: (body, the thrusts [0, 0, KF rpm_j^2] of
+    propellers 0-3, the yaw torque [0, 0, -t0 + t1 - t2 + t3] with t_j = KM rpm_j^2), in the order
+    and with the operations of the original simulator."""
+    kf, km = v.KF, v.KM
     calls = []
     for body, (r0, r1, r2, r3) in zip(bodies, rpm):
         s0, s1, s2, s3 = r0 * r0, r1 * r1, r2 * r2, r3 * r3
-        p01, p23 = s0 + s1, s2 + s3
-        calls.append((body, [0.0, 0.0, kf * (p01 + p23)],
-                      [cx * (p01 - p23), cy * ((s1 + s2) - (s0 + s3)), cz * ((s1 + s3) - (s0 + s2))]))
+        calls.append((body, [0.0, 0.0, s0 * kf], [0.0, 0.0, s1 * kf], [0.0, 0.0, s2 * kf], [0.0, 0.0, s3 * kf],
+                      [0.0, 0.0, -(s0 * km) + s1 * km - s2 * km + s3 * km]))
     return calls
 
 

@@ -26,11 +26,11 @@ TARGET = {"flock": np.array([0.0, 0.0, 1.0]), "leader_follower": np.array([0.0, 
 
 
 class RewardFunction:
-    """The individual rewards of one task and variant for N drones: per drone the weighted squared
-    differences of individual_rewards, as a precomputed list of terms (drone, partner drone or the
-    target, axis weights). Same numbers as ``individual_rewards`` (to rounding); evaluated on plain
-    floats, which at 2-8 drones costs less than any NumPy form (each NumPy call's fixed cost is about
-    what this whole loop costs)."""
+    """The individual rewards of one task and variant for N drones, the one implementation of the
+    formulas above: per drone a precomputed list of terms (drone, partner drone or the target, axis
+    weights), r_i = -sum weight (x_i[axis] - x_j[axis])^2, evaluated on plain floats, which at 2-8
+    drones costs less than any NumPy form (each NumPy call's fixed cost is about what this whole
+    loop costs). The environment calls ``of_flat`` on the simulator's state list."""
 
     def __init__(self, task: str, variant: str, n: int):
         self.n = n
@@ -46,25 +46,12 @@ class RewardFunction:
                 self.terms.append((i, 0, ((0, 1.0 / n), (1, 1.0 / n), (2, 1.0 / n))))
             else:
                 self.terms.append((i, 0, ((2, 1.0 / n),)))
-        self._flat_stride, self._flat_terms = None, None
+        self._flat_stride: int | None = None
+        self._flat_terms: list[tuple[tuple[int, int, float, float], ...]] = []
 
     def __call__(self, pos: np.ndarray) -> tuple[np.ndarray, float]:
         """pos: [N, 3] -> ([N] individual rewards (float64), team reward = their sum)."""
-        x = pos.tolist()
-        out = []
-        for i, j, axes in self.terms:
-            xi, xj = x[i], (self.target if j < 0 else x[j])
-            s = 0.0
-            for axis, weight in axes:
-                d = xi[axis] - xj[axis]
-                s += weight * (d * d)
-            out.append(-s)
-        return np.array(out), sum(out)
-
-    def of_rows(self, rows: np.ndarray) -> tuple[np.ndarray, float]:
-        """The same from per-drone rows [N, K] whose first three columns are the position (the
-        simulator's state)."""
-        return self(rows[:, 0:3])
+        return self.of_flat(np.asarray(pos, dtype=np.float64).reshape(-1).tolist(), 3)
 
     def of_flat(self, flat: list[float], stride: int) -> tuple[np.ndarray, float]:
         """The same from a flat list with drone i's position at flat[i * stride:][0:3] (the
@@ -81,19 +68,3 @@ class RewardFunction:
                 s += weight * (d * d)
             out.append(-s)
         return np.array(out), sum(out)
-
-
-def individual_rewards(task: str, variant: str, pos: np.ndarray) -> np.ndarray:
-    """pos: [N, 3] world positions -> [N] individual rewards (float64)."""
-    n = pos.shape[0]
-    out = np.empty(n)
-    d = TARGET[task] - pos[0]
-    out[0] = -(d @ d)
-    if task == "flock":
-        axis = 1 if variant == "paper" else 2
-        out[1:] = -np.square(pos[1:, axis] - pos[:-1, axis])
-    elif variant == "paper":
-        out[1:] = -np.square(pos[1:] - pos[0]).sum(axis=1) / n
-    else:
-        out[1:] = -np.square(pos[1:, 2] - pos[0, 2]) / n
-    return out

@@ -1,8 +1,9 @@
 """The Crazyflie 2.x quadcopter in "X" configuration (cf2x): published constants and its URDF.
 
-The URDF is generated from these constants (one source of truth) into a temporary file and
-loaded with ``URDF_USE_INERTIA_FROM_FILE``, so Bullet uses the published inertia instead of
-recomputing it from the collision cylinder.
+The URDF is generated from these constants (one source of truth) into a temporary file. Our
+physics model loads it with ``URDF_USE_INERTIA_FROM_FILE``, so Bullet uses the published inertia;
+the original model (``physics_model="original"``) loads it without, as the original simulator did,
+and Bullet recomputes the inertia from the collision cylinder (BULLET_CYLINDER_INERTIA).
 
 Motor layout (body frame: x forward, y left, z up), fixed by the mixer rows of the published
 controller (columns roll, pitch, yaw torque). A thrust f at (x, y, 0) gives the body torque
@@ -68,6 +69,12 @@ PROP_XY = np.array([[0.028, 0.028], [-0.028, 0.028], [-0.028, -0.028], [0.028, -
 """[4, 2] propeller positions in the body frame, m (motor order of the mixer)."""
 YAW_SIGN = np.array([-1.0, 1.0, -1.0, 1.0])
 """Yaw torque about body z is KM * sum(YAW_SIGN * rpm^2)."""
+PROP_LINKS = (0, 1, 2, 3)
+"""PyBullet link indices of prop0_link .. prop3_link (their joints come first in the URDF, in motor
+order): where the original model applies each propeller's thrust."""
+COM_LINK = 4
+"""PyBullet link index of center_of_mass_link (the URDF's fifth joint): where the original model
+applies the yaw torque."""
 
 START_Z = COLLISION_HEIGHT / 2 + 0.1
 """Published start height (0.1125 m)."""
@@ -79,6 +86,16 @@ def start_positions(n_drones: int) -> np.ndarray:
     return np.stack([4 * ARM * i, 4 * ARM * i, np.full(n_drones, START_Z)], axis=1)
 
 
+def _massless_inertial(xyz: str) -> str:
+    return (f'<inertial><origin xyz="{xyz}"/><mass value="0"/>'
+            '<inertia ixx="0" ixy="0" ixz="0" iyy="0" iyz="0" izz="0"/></inertial>')
+
+
+def _fixed_joint(name: str, child: str) -> str:
+    return (f'<joint name="{name}" type="fixed"><parent link="base_link"/><child link="{child}"/>'
+            '<origin xyz="0 0 0"/></joint>')
+
+
 def urdf_text() -> str:
     """The cf2x URDF: base link (mass, inertia, collision cylinder, a box visual), four zero-mass
     propeller links with small cylinder visuals, and a zero-mass centre-of-mass link."""
@@ -86,11 +103,12 @@ def urdf_text() -> str:
     for j, (x, y) in enumerate(PROP_XY):
         props += f"""
   <link name="prop{j}_link">
-    <inertial><origin xyz="{x} {y} 0"/><mass value="0"/><inertia ixx="0" ixy="0" ixz="0" iyy="0" iyz="0" izz="0"/></inertial>
+    {_massless_inertial(f"{x} {y} 0")}
     <visual><origin xyz="{x} {y} 0.004"/><geometry><cylinder radius="0.022" length="0.002"/></geometry>
       <material name="rotor"><color rgba="0.15 0.15 0.15 1"/></material></visual>
   </link>
-  <joint name="prop{j}_joint" type="fixed"><parent link="base_link"/><child link="prop{j}_link"/><origin xyz="0 0 0"/></joint>"""
+  {_fixed_joint(f"prop{j}_joint", f"prop{j}_link")}"""
+    collision = f'<cylinder radius="{COLLISION_RADIUS}" length="{COLLISION_HEIGHT}"/>'
     return f"""<?xml version="1.0"?>
 <robot name="cf2x">
   <link name="base_link">
@@ -105,12 +123,12 @@ def urdf_text() -> str:
       <material name="arm"><color rgba="0.3 0.3 0.3 1"/></material></visual>
     <visual><origin xyz="0 0 0"/><geometry><box size="0.006 0.08 0.004"/></geometry>
       <material name="arm"><color rgba="0.3 0.3 0.3 1"/></material></visual>
-    <collision><origin xyz="0 0 0"/><geometry><cylinder radius="{COLLISION_RADIUS}" length="{COLLISION_HEIGHT}"/></geometry></collision>
+    <collision><origin xyz="0 0 0"/><geometry>{collision}</geometry></collision>
   </link>{props}
   <link name="center_of_mass_link">
-    <inertial><origin xyz="0 0 0"/><mass value="0"/><inertia ixx="0" ixy="0" ixz="0" iyy="0" iyz="0" izz="0"/></inertial>
+    {_massless_inertial("0 0 0")}
   </link>
-  <joint name="center_of_mass_joint" type="fixed"><parent link="base_link"/><child link="center_of_mass_link"/><origin xyz="0 0 0"/></joint>
+  {_fixed_joint("center_of_mass_joint", "center_of_mass_link")}
 </robot>
 """
 

@@ -2,7 +2,7 @@
 
     python -m ma2cl.collect.drones.video drones/flock --agents 4 --out flock.gif --noise 0.1
 
-Python: ``record_episode(EnvConfig(...), "flock.mp4", seed=0)`` flies the scripted policy (or any
+Python: ``record_episode(DronesOptions(...), "flock.mp4", seed=0)`` flies the scripted policy (or any
 ``act(step) -> [N, A]`` callable) for one episode and writes the file.
 """
 
@@ -10,18 +10,20 @@ from __future__ import annotations
 
 import dataclasses
 import sys
+from collections.abc import Callable
 from pathlib import Path
-from typing import Annotated, Callable
+from typing import Annotated
 
 import numpy as np
 import tyro
 
 from ma2cl.collect.drones.env import DroneTeamEnv
+from ma2cl.collect.drones.options import DronesOptions
 from ma2cl.collect.drones.policy import ScriptedPolicy
 from ma2cl.collect.drones.sim import IMAGE_H, IMAGE_W
-from ma2cl.collect.env import TeamStep
-from ma2cl.collect.registry import EnvConfig
+from ma2cl.core.env import TeamStep
 from ma2cl.core.errors import UserError
+from ma2cl.core.video import check_video_path, write_video
 
 ONBOARD_ZOOM = 3
 """Each 64 x 48 onboard image is shown at 192 x 144."""
@@ -37,35 +39,10 @@ def compose_frame(chase: np.ndarray, onboard: np.ndarray) -> np.ndarray:
     width = row.shape[1]
     height = int(round(chase.shape[0] * width / chase.shape[1]))
     top = cv2.resize(chase, (width, height), interpolation=cv2.INTER_AREA)
-    frame = np.concatenate([top, row], axis=0)
-    # even sizes keep MP4 encoders happy
-    return np.ascontiguousarray(frame[: frame.shape[0] // 2 * 2, : frame.shape[1] // 2 * 2])
+    return np.concatenate([top, row], axis=0)
 
 
-def write_video(frames: list[np.ndarray], path: Path, fps: float) -> None:
-    """Write [H, W, 3] uint8 frames to ``path`` (.gif via imageio, .mp4 via OpenCV)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    suffix = path.suffix.lower()
-    if suffix == ".gif":
-        import imageio.v2 as imageio
-
-        imageio.mimsave(path, frames, duration=1000.0 / fps, loop=0)
-    elif suffix == ".mp4":
-        import cv2
-
-        h, w = frames[0].shape[:2]
-        writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), fps, (w, h))
-        if not writer.isOpened():
-            raise UserError(f"{path}: OpenCV cannot open an MP4 writer here; use a .gif path")
-        for f in frames:
-            writer.write(f[:, :, ::-1])
-        writer.release()
-    else:
-        raise UserError(f"{path}: unknown video format '{suffix}'; expected .gif or .mp4")
-
-
-def record_episode(cfg: EnvConfig, path: Path, seed: int = 0, act: Callable[[TeamStep], np.ndarray] | None = None,
+def record_episode(cfg: DronesOptions, path: Path, seed: int = 0, act: Callable[[TeamStep], np.ndarray] | None = None,
                    noise: float = 0.1, every: int = 2, max_steps: int = 0) -> int:
     """Fly one episode and save it; returns the number of frames written.
 
@@ -75,8 +52,7 @@ def record_episode(cfg: EnvConfig, path: Path, seed: int = 0, act: Callable[[Tea
     """
     if every < 1:
         raise UserError(f"--every {every}: expected >= 1")
-    if Path(path).suffix.lower() not in (".gif", ".mp4"):
-        raise UserError(f"--out {path}: expected a .gif or .mp4 path")
+    path = check_video_path(path, "--out")
     env = DroneTeamEnv(cfg)
     try:
         policy = None
@@ -97,7 +73,7 @@ def record_episode(cfg: EnvConfig, path: Path, seed: int = 0, act: Callable[[Tea
                 break
             step = env.step(act(step))
             t += 1
-        write_video(frames, Path(path), fps=cfg.control_hz / every)
+        write_video(path, frames, fps=cfg.control_hz / every)
         return len(frames)
     finally:
         env.close()
@@ -107,7 +83,7 @@ def record_episode(cfg: EnvConfig, path: Path, seed: int = 0, act: Callable[[Tea
 class VideoConfig:
     """Record one episode of a drones task as a GIF or MP4."""
 
-    env: Annotated[EnvConfig, tyro.conf.OmitArgPrefixes] = dataclasses.field(default_factory=EnvConfig)
+    env: Annotated[DronesOptions, tyro.conf.OmitArgPrefixes] = dataclasses.field(default_factory=DronesOptions)
     out: Path = Path("episode.gif")
     """Output file (.gif or .mp4)."""
     seed: int = 0

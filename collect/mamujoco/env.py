@@ -22,13 +22,13 @@ import io
 import math
 import os
 import tempfile
-import time
 import warnings
 
 import numpy as np
 
-from ma2cl.collect.env import TeamEnv, TeamSpec, TeamStep
+from ma2cl.core.env import TeamEnv, TeamSpec, TeamStep
 from ma2cl.collect.mamujoco.layouts import EACH_JOINT, LAYOUTS, Layout, parse_id
+from ma2cl.collect.mamujoco.options import MamujocoOptions
 from ma2cl.core.errors import UserError
 
 os.environ.setdefault("MUJOCO_GL", "egl")
@@ -69,7 +69,7 @@ def _partition(layout: Layout):
         parts = [(j,) for j in sorted(all_joints, key=lambda j: j.act_ids)]
     else:
         by_label = {j.label: j for j in all_joints}
-        parts = [tuple(by_label[label] for label in group) for group in layout.groups]
+        parts = [tuple(by_label[label] for label in group) for group in layout.groups or ()]
     return {"partition": parts, "edges": edges, "globals": globals_}
 
 
@@ -156,9 +156,30 @@ class MaMuJoCoEnv(TeamEnv):
         parts = self.ma_env.agent_action_partitions
         self.joint_groups: list[tuple[str, ...]] = [tuple(j.label for j in part) for part in parts]
         """Per agent, the Gymnasium-Robotics labels of the joints it drives (= its action entries)."""
-
-        # actions: [N, A] in [-1, 1] -> the global control vector [U] in each actuator's range
         act_sizes = [len(p) for p in parts]
+        a_max = max(act_sizes)
+        self._init_actions(parts, act_sizes)
+        obs_sizes, d_obs = self._init_observations(n, agent_id)
+        self._init_labels(parts, a_max)
+        self._init_obs_norm(obs_norm, obs_sizes, d_obs)
+
+        state_size = int(self.ma_env.single_agent_env.observation_space.shape[0])
+        self.spec = TeamSpec(
+            env_id=layout.env_id, n_agents=n, obs_kind="state", obs_shape=(d_obs,), obs_dtype="float32",
+            obs_valid_size=tuple(obs_sizes), act_kind="continuous", act_size=a_max,
+            act_valid_size=tuple(act_sizes), global_state_size=state_size,
+            labels={"joint_pos": (n, a_max), "joint_vel": (n, a_max), "root_pos": (3,), "root_vel": (3,),
+                    "teammates_joint_state": (n, n - 1, 2 * a_max)},
+            control_hz=1.0 / float(self._inner.dt), max_steps=int(episode_steps),
+            options={"env": layout.env_id, "agent_obsk": int(agent_obsk), "agent_id": bool(agent_id),
+                     "obs_norm": bool(obs_norm), "episode_steps": int(episode_steps)})
+        self._t = 0
+        self._self_check()
+
+    # construction steps ------------------------------------------------------------------------
+    def _init_actions(self, parts, act_sizes: list[int]) -> None:
+        """The map of [N, A] actions in [-1, 1] onto the global control vector [U], in each
+        actuator's range."""
         a_max = max(act_sizes)
         space = self.ma_env.single_agent_env.action_space
         n_ctrl = space.shape[0]
@@ -172,7 +193,9 @@ class MaMuJoCoEnv(TeamEnv):
         self._act_center, self._act_half = (high + low) / 2.0, (high - low) / 2.0  # control = center + a * half
         self._act_valid = np.arange(a_max)[None, :] < np.asarray(act_sizes)[:, None]  # [N, A] bool
 
-        # observations: traced index of every entry into the flat source vector
+    def _init_observations(self, n: int, agent_id: bool) -> tuple[list[int], int]:
+        """The traced gather index (and clip bounds) of every observation entry; returns the
+        agents' own observation sizes and the padded size D."""
         self._obs_fields = self._used_fields()
         probe = _Trace(self._data, self._obs_fields, None)
         traced = [self._build_obs(i, probe) for i in range(n)]
@@ -188,7 +211,7 @@ class MaMuJoCoEnv(TeamEnv):
         for i, (t, up, lo) in enumerate(zip(traced, upper, lower)):
             src = np.rint(t / _TRACE_SCALE) - 1
             if not (np.all(np.abs(src - (t / _TRACE_SCALE - 1)) == 0) and np.all((src >= 0) & (src < source_size))):
-                raise RuntimeError(f"{layout.env_id}: cannot trace the observation of agent {i}")
+                raise RuntimeError(f"{self.layout.env_id}: cannot trace the observation of agent {i}")
             index[i, : len(t)] = src.astype(np.intp)
             high[i, : len(t)] = np.where(up >= _PROBE_BIG, np.inf, up)
             low[i, : len(t)] = np.where(lo <= -_PROBE_BIG, -np.inf, lo)
@@ -197,9 +220,12 @@ class MaMuJoCoEnv(TeamEnv):
         self._obs_index = index
         self._clip = (low, high) if np.isfinite(low).any() or np.isfinite(high).any() else None
         self._tail = np.array([0.0, 1.0])
+        return obs_sizes, d_obs
 
-        # labels: one index into [qpos | qvel | 0] giving each agent's own joint positions then
-        # velocities [N, 2J], padded with 0 to the largest agent
+    def _init_labels(self, parts, a_max: int) -> None:
+        """Gather indices of the labels: one index into [qpos | qvel | 0] gives each agent's own
+        joint positions then velocities [N, 2J], padded with 0 to the largest agent."""
+        n = len(parts)
         nq, nv = self._data.qpos.size, self._data.qvel.size
         self._joint_state_index = np.full((n, 2 * a_max), nq + nv, dtype=np.intp)
         for i, part in enumerate(parts):
@@ -209,6 +235,9 @@ class MaMuJoCoEnv(TeamEnv):
         self._root_index = np.array([0, 1, 2, nq, nq + 1, nq + 2], dtype=np.intp)
         self._teammates = np.array([[k for k in range(n) if k != i] for i in range(n)], dtype=np.intp)
 
+    def _init_obs_norm(self, obs_norm: bool, obs_sizes: list[int], d_obs: int) -> None:
+        """Running observation statistics over each agent's own entries (not padding or id)."""
+        n = len(obs_sizes)
         self.obs_norm = obs_norm
         self.obs_norm_update = True
         """Update the running statistics with every observation (set False to freeze them)."""
@@ -216,23 +245,8 @@ class MaMuJoCoEnv(TeamEnv):
         for i, size in enumerate(obs_sizes):
             self._norm_mask[i, :size] = True
         self._norm_count = 0
-        self._norm_mean = np.zeros((n, d_obs))
-        self._norm_m2 = np.zeros((n, d_obs))
-
-        state_size = int(self.ma_env.single_agent_env.observation_space.shape[0])
-        self.spec = TeamSpec(
-            env_id=layout.env_id, n_agents=n, obs_kind="state", obs_shape=(d_obs,), obs_dtype="float32",
-            obs_valid_size=tuple(obs_sizes), act_kind="continuous", act_size=a_max,
-            act_valid_size=tuple(act_sizes), global_state_size=state_size,
-            labels={"joint_pos": (n, a_max), "joint_vel": (n, a_max), "root_pos": (3,), "root_vel": (3,),
-                    "teammates_joint_state": (n, n - 1, 2 * a_max)},
-            control_hz=1.0 / float(self._inner.dt), max_steps=int(episode_steps),
-            options={"env": layout.env_id, "agent_obsk": int(agent_obsk), "agent_id": bool(agent_id),
-                     "obs_norm": bool(obs_norm), "episode_steps": int(episode_steps)})
-        self._t = 0
-        self._done = True
-        self._started = False
-        self._self_check()
+        self._norm_mean: np.ndarray = np.zeros((n, d_obs))
+        self._norm_m2: np.ndarray = np.zeros((n, d_obs))
 
     # construction helpers ----------------------------------------------------------------------
     def _used_fields(self) -> tuple[str, ...]:
@@ -314,31 +328,26 @@ class MaMuJoCoEnv(TeamEnv):
         return obs.astype(np.float32)
 
     # the contract ----------------------------------------------------------------------------------
-    def reset(self, seed: int | None = None) -> TeamStep:
+    def _reset(self, seed: int | None) -> TeamStep:
         state, info = self._inner.reset(seed=seed)
-        self._t, self._done, self._started = 0, False, True
+        self._t = 0
         return TeamStep(obs=self._obs(), global_state=state.astype(np.float32), labels=self._labels(),
                         reward=0.0, terminated=False, truncated=False, info=info)
 
-    def step(self, actions: np.ndarray) -> TeamStep:
+    def _step(self, actions: np.ndarray) -> TeamStep:
         """actions: [N, A] in [-1, 1]; entries past ``spec.act_valid_size[i]`` are ignored."""
-        if self._done:
-            raise UserError(f"{self.spec.env_id}: step() called "
-                            + ("after the episode ended; call reset() first" if self._started
-                               else "before reset()"))
         control = self._control_from_checked(actions)
         state, reward, terminated, _, info = self._inner.step(control)
         self._t += 1
         truncated = self._t >= self.spec.max_steps
-        self._done = bool(terminated) or truncated
         return TeamStep(obs=self._obs(), global_state=state.astype(np.float32), labels=self._labels(),
                         reward=float(reward), terminated=bool(terminated), truncated=truncated, info=info)
 
-    def render(self) -> np.ndarray:
+    def _render(self) -> np.ndarray:
         """RGB frame [240, 320, 3] uint8 of the current state (headless with MUJOCO_GL=egl)."""
         return np.ascontiguousarray(self._inner.render())
 
-    def close(self) -> None:
+    def _close(self) -> None:
         self.ma_env.close()
 
     # action mapping (public so callers and tests can check it) ----------------------------------
@@ -387,12 +396,9 @@ class MaMuJoCoEnv(TeamEnv):
         self._norm_count, self._norm_mean, self._norm_m2 = count, mean.copy(), var * max(count, 1)
 
 
-def make(cfg) -> MaMuJoCoEnv:
-    """Build ``cfg.env`` (an EnvConfig) as a MaMuJoCoEnv."""
+def make(cfg: MamujocoOptions) -> MaMuJoCoEnv:
+    """Build ``cfg.env`` (registered in ``ma2cl.collect.registry`` for the mamujoco/... ids)."""
     layout = parse_id(cfg.env)
-    if cfg.obs != "kin":
-        raise UserError(f"--obs {cfg.obs}: image observations exist only for drones; "
-                        f"{cfg.env} has state observations (use --obs kin)")
     if cfg.agent_obsk < 0:
         raise UserError(f"--agent-obsk {cfg.agent_obsk}: expected an integer >= 0 (joint hops observed)")
     if cfg.episode_steps < 0:
@@ -400,49 +406,3 @@ def make(cfg) -> MaMuJoCoEnv:
                         f"({DEFAULT_EPISODE_STEPS})")
     return MaMuJoCoEnv(layout, agent_obsk=cfg.agent_obsk, agent_id=cfg.agent_id, obs_norm=cfg.obs_norm,
                        episode_steps=cfg.episode_steps or DEFAULT_EPISODE_STEPS)
-
-
-class BareLoop:
-    """A raw Gymnasium-Robotics ``parallel_env`` loop with random actions (or all actions held at
-    0 with ``zero_actions``, to match a loop that steps the adapter so), resetting when an episode
-    ends. ``run(steps)`` advances it (the benchmark interleaves it with the adapter)."""
-
-    ACTION_CYCLE = 1000
-    """Random actions are drawn up front for this many steps and reused in turn."""
-
-    def __init__(self, cfg, seed: int = 0, zero_actions: bool = False):
-        layout = parse_id(cfg.env)
-        self.env = make_parallel_env(layout, cfg.agent_obsk)
-        rng = np.random.default_rng(seed)
-        agents = self.env.possible_agents
-        spaces = {a: self.env.action_space(a) for a in agents}
-        size = {a: (self.ACTION_CYCLE,) + spaces[a].shape for a in agents}
-        actions = {a: np.zeros(size[a], spaces[a].dtype) if zero_actions
-                   else rng.uniform(spaces[a].low, spaces[a].high, size=size[a]) for a in agents}
-        self.actions = [{a: actions[a][t] for a in agents} for t in range(self.ACTION_CYCLE)]
-        self.env.reset(seed=seed)
-        self.t = 0
-
-    def run(self, steps: int) -> None:
-        env, actions, cycle = self.env, self.actions, self.ACTION_CYCLE
-        for t in range(self.t, self.t + steps):
-            _, _, terminations, truncations, _ = env.step(actions[t % cycle])
-            if any(terminations.values()) or any(truncations.values()):
-                env.reset()
-        self.t += steps
-
-    def close(self) -> None:
-        self.env.close()
-
-
-def bare_steps_per_s(cfg, steps: int, seed: int, cpu_time: bool = False, zero_actions: bool = False) -> float:
-    """Steps/s of ``BareLoop`` run alone for ``steps`` steps (resets included). ``cpu_time``
-    measures this process's CPU time instead of wall time (steadier on a shared machine)."""
-    clock = time.process_time if cpu_time else time.perf_counter
-    loop = BareLoop(cfg, seed, zero_actions)
-    try:
-        start = clock()
-        loop.run(steps)
-        return steps / (clock() - start)
-    finally:
-        loop.close()

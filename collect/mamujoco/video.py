@@ -1,4 +1,4 @@
-"""Render an episode of a MaMuJoCo env to MP4 or GIF, headless.
+"""Render an episode of a MaMuJoCo env to MP4 or GIF (``ma2cl.core.video.write_video``), headless.
 
     MUJOCO_GL=egl python -m ma2cl.collect.mamujoco.video mamujoco/HalfCheetah-6x1 --out cheetah.mp4
 
@@ -14,46 +14,19 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 import dataclasses  # noqa: E402
 import sys  # noqa: E402
+from collections.abc import Callable  # noqa: E402
 from pathlib import Path  # noqa: E402
-from typing import Callable  # noqa: E402
 
 import numpy as np  # noqa: E402
 
-from ma2cl.collect.env import TeamEnv  # noqa: E402
-from ma2cl.collect.registry import EnvConfig, make_env  # noqa: E402
+from ma2cl.collect.mamujoco.options import MamujocoOptions  # noqa: E402
+from ma2cl.collect.registry import make_env  # noqa: E402
+from ma2cl.core.env import TeamEnv  # noqa: E402
 from ma2cl.core.errors import UserError  # noqa: E402
+from ma2cl.core.video import check_video_path, write_video  # noqa: E402
 
 Policy = Callable[[np.ndarray], np.ndarray]
 """obs [N, D] float32 -> actions [N, A] in [-1, 1]."""
-
-
-def write_video(frames: list[np.ndarray], path: Path | str, fps: float) -> Path:
-    """Write RGB frames [H, W, 3] uint8 to ``path``: ``.mp4`` (OpenCV, mp4v) or ``.gif`` (Pillow)."""
-    path = Path(path)
-    if not frames:
-        raise UserError(f"{path}: no frames to write")
-    suffix = path.suffix.lower()
-    if suffix not in (".mp4", ".gif"):
-        raise UserError(f"{path}: video file name must end in .mp4 or .gif")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    if suffix == ".gif":
-        from PIL import Image
-
-        images = [Image.fromarray(f) for f in frames]
-        images[0].save(path, save_all=True, append_images=images[1:], duration=int(round(1000 / fps)), loop=0)
-        return path
-    import cv2
-
-    h, w = frames[0].shape[:2]
-    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), float(fps), (w, h))
-    if not writer.isOpened():
-        raise UserError(f"{path}: OpenCV cannot open an MP4 writer here (try a .gif name)")
-    try:
-        for frame in frames:
-            writer.write(cv2.cvtColor(frame, cv2.COLOR_RGB2BGR))
-    finally:
-        writer.release()
-    return path
 
 
 def record_episode(env: TeamEnv, seed: int, steps: int, policy: Policy | None = None,
@@ -84,7 +57,7 @@ def record_episode(env: TeamEnv, seed: int, steps: int, policy: Policy | None = 
 class VideoConfig:
     """Render one episode of random actions (or zeros) to a video file."""
 
-    env: EnvConfig = dataclasses.field(default_factory=lambda: EnvConfig(env="mamujoco/HalfCheetah-6x1"))
+    env: MamujocoOptions = dataclasses.field(default_factory=MamujocoOptions)
     """The environment and its options."""
     out: Path = Path("episode.mp4")
     """Output file: .mp4 or .gif."""
@@ -104,10 +77,14 @@ def main(argv: list[str] | None = None) -> Path:
     cfg = parse(VideoConfig, sys.argv[1:] if argv is None else argv, prog="python -m ma2cl.collect.mamujoco.video")
     if cfg.steps < 1 or cfg.every < 1:
         raise UserError("--steps and --every must be >= 1")
+    check_video_path(cfg.out, "--out")
     with make_env(cfg.env) as env:
-        policy = (lambda obs: np.zeros((env.spec.n_agents, env.spec.act_size), np.float32)) if cfg.zero_actions else None
+        policy = None
+        if cfg.zero_actions:
+            def policy(obs):
+                return np.zeros((env.spec.n_agents, env.spec.act_size), np.float32)
         frames, ret = record_episode(env, cfg.seed, cfg.steps, policy, cfg.every)
-        path = write_video(frames, cfg.out, fps=env.spec.control_hz / cfg.every)
+        path = write_video(cfg.out, frames, fps=env.spec.control_hz / cfg.every)
     print(f"{path}: {len(frames)} frames, return {ret:.1f}")
     return path
 

@@ -24,8 +24,9 @@ from typing import Literal
 
 import torch
 
+from ma2cl.core.errors import UserError
 from ma2cl.pretrain.encoders import EncoderConfig, build_encoder
-from ma2cl.pretrain.objectives import ObjectiveConfig, build_objective
+from ma2cl.pretrain.objectives import build_objective, objective_names
 from ma2cl.pretrain.synthetic import image_spec, random_batch, state_spec
 
 
@@ -35,8 +36,8 @@ class PretrainBenchConfig:
 
     case: Literal["all", "mlp", "cnn"] = "all"
     """Which case: mlp (HalfCheetah-6x1-sized state), cnn (4-drone RGB), or all."""
-    objective: Literal["ma2cl", "major", "curl"] = "ma2cl"
-    """Objective to time."""
+    objective: str = "ma2cl"
+    """Objective to time (a registered name: ma2cl, major, curl, ...), with its default options."""
     mlp_batches: tuple[int, ...] = (128,)
     """Batches of the mlp case."""
     cnn_batches: tuple[int, ...] = (128, 512)
@@ -81,11 +82,11 @@ def measure(spec, enc_cfg: EncoderConfig, objective: str, batch: int, iters: int
 
     torch.manual_seed(seed)
     encoder = build_encoder(enc_cfg, spec)
-    obj = build_objective(objective, ObjectiveConfig(), encoder, spec).to(device)
+    obj = build_objective(objective, None, encoder, spec).to(device)
     data = random_batch(spec, batch, k=obj.window_k, generator=torch.Generator().manual_seed(seed))
     data = {k: v.to(device) for k, v in data.items()}
     params = [p for p in obj.parameters() if p.requires_grad]
-    opt = make_optimizer(params, PretrainConfig(data=Path(".")))
+    opt = make_optimizer(params, PretrainConfig(data=Path("."), objective=objective))
     autocast = torch.autocast(device_type=device.type, dtype=torch.bfloat16, enabled=device.type == "cuda")
 
     def full():
@@ -116,6 +117,8 @@ def measure(spec, enc_cfg: EncoderConfig, objective: str, batch: int, iters: int
 
 def bench_pretrain(cfg: PretrainBenchConfig) -> dict:
     """Run the cases of ``cfg``; print and return JSON with samples_per_s per case."""
+    if cfg.objective not in objective_names():
+        raise UserError(f"--objective {cfg.objective}: expected one of {', '.join(objective_names())}")
     torch.set_num_threads(cfg.threads)
     kind = "cuda" if cfg.device == "cuda" or (cfg.device == "auto" and torch.cuda.is_available()) else "cpu"
     device = torch.device(kind)
@@ -131,7 +134,8 @@ def bench_pretrain(cfg: PretrainBenchConfig) -> dict:
             r = measure(spec, EncoderConfig(kind="cnn"), cfg.objective, b, cfg.iters, cfg.warmup, device, cfg.seed)
             results.append({"case": "cnn", **r})
     out = {"bench": "pretrain", "objective": cfg.objective, "device": kind,
-           "device_name": torch.cuda.get_device_name(0) if kind == "cuda" else platform.processor() or platform.machine(),
+           "device_name": torch.cuda.get_device_name(0) if kind == "cuda"
+           else platform.processor() or platform.machine(),
            "threads": cfg.threads, "torch": torch.__version__, "results": results}
     text = json.dumps(out, indent=2)
     print(text)

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import tyro
-
+from ma2cl.core.jsonio import write_json
 from ma2cl.datasets.reader import open_dataset
 
 
@@ -56,15 +56,20 @@ def bench_sample(cfg: SampleBenchConfig) -> dict:
         rows = ends[rng.integers(0, len(ends), cfg.batch)][:, None] + offsets
         return {f: a[rows] for f, a in arrays.items()}
 
-    result = {"path": str(cfg.path), "env_id": ds.spec.env_id, "obs_kind": ds.spec.obs_kind, "k": cfg.k,
-              "batch": cfg.batch, "windows": len(cached),
-              "numpy_windows_per_s": _rate(numpy_baseline, cfg.batch, cfg.seconds),
-              "cache_windows_per_s": _rate(lambda: cached.sample(cfg.batch, rng), cfg.batch, cfg.seconds),
-              "disk_windows_per_s": _rate(lambda: disk.sample(cfg.batch, rng), cfg.batch, cfg.seconds)}
+    result: dict = {
+        "path": str(cfg.path),
+        "env_id": ds.spec.env_id,
+        "obs_kind": ds.spec.obs_kind,
+        "k": cfg.k,
+        "batch": cfg.batch,
+        "windows": len(cached),
+        "numpy_windows_per_s": _rate(numpy_baseline, cfg.batch, cfg.seconds),
+        "cache_windows_per_s": _rate(lambda: cached.sample(cfg.batch, rng), cfg.batch, cfg.seconds),
+        "disk_windows_per_s": _rate(lambda: disk.sample(cfg.batch, rng), cfg.batch, cfg.seconds),
+    }
     result["ratio_cache_to_numpy"] = result["cache_windows_per_s"] / result["numpy_windows_per_s"]
     result["ratio_disk_to_numpy"] = result["disk_windows_per_s"] / result["numpy_windows_per_s"]
-    text = json.dumps(result, indent=2)
-    print(text)
+    print(json.dumps(result, indent=2))
     if cfg.out is not None:
-        Path(cfg.out).write_text(text + "\n")
+        write_json(cfg.out, result)
     return result

@@ -2,9 +2,10 @@
 
 For each environment and algorithm: (1) the raw vectorised environment, E environments in W
 worker processes stepped with zero actions, steps/s; (2) a short fine-tuning run with the same E
-environments in the same W workers, steps/s over its rollouts and updates (from the run's ``perf/rollout_s``, ``perf/env_s`` and
-``perf/update_s``, first update dropped as warm-up). ``learner_share`` = 1 - train/raw: the
-fraction of training time that is not environment stepping (acting, GAE, PPO updates). Goal: <= 0.5.
+environments in the same W workers, steps/s over its rollouts and updates (from the run's
+``perf/rollout_s``, ``perf/env_s`` and ``perf/update_s``, first update dropped as warm-up).
+``learner_share`` = 1 - train/raw: the fraction of training time that is not environment stepping
+(acting, GAE, PPO updates). Goal: <= 0.5.
 
 By default E and the rollout length are the preset's (e.g. 40 x 100 = 4000 rows per update), so the
 minibatches have the preset's size and the ratio of gradient steps to environment steps is the one
@@ -22,8 +23,9 @@ from typing import Literal
 
 import numpy as np
 
-from ma2cl.collect.registry import EnvConfig
+from ma2cl.collect.registry import EnvOptions, env_options
 from ma2cl.core.errors import UserError
+from ma2cl.finetune.algorithms import AlgoName, algorithm_names
 
 
 @dataclass
@@ -32,8 +34,8 @@ class FinetuneBenchConfig:
 
     envs: list[str] = field(default_factory=lambda: ["mamujoco/HalfCheetah-6x1", "drones/leader_follower"])
     """Environment ids to measure (default options of each family)."""
-    algos: list[Literal["mappo", "mat"]] = field(default_factory=lambda: ["mappo", "mat"])
-    """Algorithms to measure."""
+    algos: list[AlgoName] = field(default_factory=lambda: list(algorithm_names()))
+    """Algorithms to measure (default: every registered one)."""
     workers: int = 2
     """Environment worker processes W (the same for the raw loop and training)."""
     vec_envs: int | None = None
@@ -52,7 +54,7 @@ class FinetuneBenchConfig:
     """Also write the results as JSON here."""
 
 
-def raw_env_sps(env: EnvConfig, n_envs: int, workers: int, steps: int, seed: int) -> float:
+def raw_env_sps(env: EnvOptions, n_envs: int, workers: int, steps: int, seed: int) -> float:
     """Steps/s of E environments in W workers stepped together with zero actions (all environments)."""
     from ma2cl.collect.vec import VecTeamEnv
 
@@ -70,7 +72,7 @@ def raw_env_sps(env: EnvConfig, n_envs: int, workers: int, steps: int, seed: int
         return n * n_envs / (time.perf_counter() - t0)
 
 
-def bench_shape(env: EnvConfig, algo: str, cfg: FinetuneBenchConfig) -> tuple[int, int]:
+def bench_shape(env: EnvOptions, algo: str, cfg: FinetuneBenchConfig) -> tuple[int, int]:
     """(E environments, rollout steps per environment): the flags, else the preset's batch."""
     from ma2cl.finetune.train import FinetuneConfig, resolve
 
@@ -80,7 +82,7 @@ def bench_shape(env: EnvConfig, algo: str, cfg: FinetuneBenchConfig) -> tuple[in
     return n_envs, rollout
 
 
-def train_sps(env: EnvConfig, algo: str, cfg: FinetuneBenchConfig) -> dict:
+def train_sps(env: EnvOptions, algo: str, cfg: FinetuneBenchConfig) -> dict:
     """A short fine-tuning run with E environments in W workers; steps/s and where the time went."""
     from ma2cl.core.runs import read_metrics
     from ma2cl.finetune.train import FinetuneConfig, finetune
@@ -91,17 +93,30 @@ def train_sps(env: EnvConfig, algo: str, cfg: FinetuneBenchConfig) -> dict:
                                       workers=cfg.workers, steps=cfg.updates * n_envs * rollout, seed=cfg.seed,
                                       out=Path(tmp) / "run", eval_every=0, final_eval=False,
                                       checkpoint_every=10**12, tensorboard=False, progress=False))
-        rows = [r for r in read_metrics(run) if "perf/rollout_s" in r][1:]
+        rows = read_metrics(run)
+    return {"envs": n_envs, "batch": n_envs * rollout, **time_shares(rows, n_envs * rollout)}
+
+
+def time_shares(rows: list[dict], batch: int) -> dict:
+    """Steps/s and where the time went, from a run's metric rows (``perf/*`` of each update), first update dropped.
+
+    env_share = waiting for the environments, act_share = the rest of the rollout (policy, buffer, GAE),
+    update_share = PPO epochs; all three are fractions of rollout + update time.
+    """
+    rows = [r for r in rows if "perf/rollout_s" in r][1:]
+    if not rows:
+        raise UserError("--updates: the run logged no update after the warm-up one")
     rollout_s = sum(r["perf/rollout_s"] for r in rows)
     env_s = sum(r["perf/env_s"] for r in rows)
     update_s = sum(r["perf/update_s"] for r in rows)
     total = rollout_s + update_s
-    steps = len(rows) * n_envs * rollout
-    return {"envs": n_envs, "batch": n_envs * rollout, "train_sps": steps / total, "rollout_sps": steps / rollout_s,
-            "env_share": env_s / total, "act_share": (rollout_s - env_s) / total, "update_share": update_s / total}
+    steps = len(rows) * batch
+    return {"train_sps": steps / total, "rollout_sps": steps / rollout_s, "env_share": env_s / total,
+            "act_share": (rollout_s - env_s) / total, "update_share": update_s / total, "timed_s": total}
 
 
 def bench_finetune(cfg: FinetuneBenchConfig) -> list[dict]:
+    """Measure every env x algorithm of ``cfg``; prints a table, returns its rows (and writes --json-out)."""
     import torch
 
     if cfg.updates < 2:
@@ -115,7 +130,7 @@ def bench_finetune(cfg: FinetuneBenchConfig) -> list[dict]:
     print(f"{'env':<28} {'algo':<6} {'envs':>5} {'batch':>6} {'raw env/s':>10} {'train/s':>8} {'env wait':>9} "
           f"{'act+buf':>8} {'update':>7} {'learner':>8}")
     for env_id in cfg.envs:
-        env = EnvConfig(env=env_id)
+        env = env_options(env_id)
         raws: dict[int, float] = {}
         for algo in cfg.algos:
             t = train_sps(env, algo, cfg)

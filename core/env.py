@@ -6,11 +6,16 @@ A ``TeamEnv`` steps all N agents of a team jointly:
     step = env.step(actions)          # actions: [N, A] float32 in [-1, 1] (or int64 [N] discrete)
 
 ``TeamStep.obs`` is ``[N, D]`` float32 for state observations (padded to a common D; agent i's
-real size is ``spec.obs_valid_size[i]``) or ``[N, H, W, C]`` uint8 for images.
+real size is ``spec.obs_valid_size[i]``) or ``[N, H, W, C]`` uint8 for images. The base class
+guards the episode (``step()`` before ``reset()``, after the episode ended, anything after
+``close()``: a UserError naming the env); a family implements ``_reset`` and ``_step``. Its
+options are a subclass of ``ma2cl.collect.options.EnvOptions``, and ``spec.options`` holds them
+resolved, so a dataset or a policy can rebuild the env.
 """
 
 from __future__ import annotations
 
+import abc
 import math
 from dataclasses import asdict, dataclass, field
 from typing import Any, Literal
@@ -57,14 +62,14 @@ class TeamSpec:
         return d
 
     @classmethod
-    def from_json(cls, d: dict) -> "TeamSpec":
+    def from_json(cls, d: dict) -> TeamSpec:
         d = dict(d)
         for k in ("obs_shape", "obs_valid_size", "act_valid_size"):
             d[k] = tuple(d[k])
         d["labels"] = {k: tuple(v) for k, v in d["labels"].items()}
         return cls(**d)
 
-    def check_compatible(self, other: "TeamSpec", what: str, fields: tuple[str, ...] = (
+    def check_compatible(self, other: TeamSpec, what: str, fields: tuple[str, ...] = (
             "n_agents", "obs_kind", "obs_shape", "obs_dtype", "act_kind", "act_size")) -> None:
         """Raise a UserError naming the first field where ``other`` differs from this spec."""
         for f in fields:
@@ -89,29 +94,75 @@ class TeamStep:
     info: dict = field(default_factory=dict)
 
 
-class TeamEnv:
-    """Base class: a team environment behind the contract. Subclasses set ``self.spec``."""
+_NEW, _RUNNING, _ENDED, _CLOSED = 0, 1, 2, 3
+"""TeamEnv episode stages: before the first reset, in an episode, after it ended, closed."""
+
+
+class TeamEnv(abc.ABC):
+    """Base class of every environment: a family implements ``_reset``, ``_step`` (and ``_close``,
+    ``_render`` where it has them) and sets ``self.spec``; the public methods guard the episode:
+    ``step()`` before ``reset()``, after the episode ended (terminated or truncated) or anything
+    after ``close()`` raises a UserError naming the env."""
 
     spec: TeamSpec
+    _stage: int = _NEW
 
     def reset(self, seed: int | None = None) -> TeamStep:
-        raise NotImplementedError
+        """Start an episode; returns its first step (reward 0). ``seed`` reseeds the env's randomness."""
+        if self._stage == _CLOSED:
+            raise self._misuse("reset()")
+        step = self._reset(seed)
+        self._stage = _RUNNING
+        return step
 
     def step(self, actions: np.ndarray) -> TeamStep:
-        raise NotImplementedError
+        """One joint step: actions [N, A] float32 in [-1, 1] (or int64 [N] discrete)."""
+        if self._stage != _RUNNING:
+            raise self._misuse("step()")
+        step = self._step(actions)
+        if step.terminated or step.truncated:
+            self._stage = _ENDED
+        return step
 
     def render(self) -> np.ndarray:
         """An RGB frame [H, W, 3] uint8 of the current state, for videos."""
-        raise NotImplementedError(f"{self.spec.env_id} cannot render frames")
+        if self._stage == _CLOSED:
+            raise self._misuse("render()")
+        return self._render()
 
     def close(self) -> None:
-        pass
+        """Release the simulator; a second call does nothing."""
+        if self._stage != _CLOSED:
+            self._stage = _CLOSED
+            self._close()
 
     def __enter__(self):
         return self
 
     def __exit__(self, *exc):
         self.close()
+
+    # what a family implements -------------------------------------------------------------------
+    @abc.abstractmethod
+    def _reset(self, seed: int | None) -> TeamStep:
+        """Start an episode (the base class has checked that the env is open)."""
+
+    @abc.abstractmethod
+    def _step(self, actions: np.ndarray) -> TeamStep:
+        """Advance one step (the base class has checked that an episode is running)."""
+
+    def _render(self) -> np.ndarray:
+        """The frame of ``render()`` (families without a renderer keep this)."""
+        raise NotImplementedError(f"{self.spec.env_id} cannot render frames")
+
+    def _close(self) -> None:  # noqa: B027 (optional: a family without resources keeps it)
+        """Release the simulator (called once, by the first ``close()``)."""
+
+    def _misuse(self, call: str) -> UserError:
+        env_id = self.spec.env_id if hasattr(self, "spec") else type(self).__name__
+        why = {_NEW: "before reset()", _ENDED: "after the episode ended; call reset() first",
+               _CLOSED: "after close()"}[self._stage]
+        return UserError(f"{env_id}: {call} called {why}")
 
     # helpers for subclasses -----------------------------------------------------------------
     def check_actions(self, actions: Any) -> np.ndarray:
