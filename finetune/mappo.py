@@ -45,13 +45,13 @@ class MAPPOPolicy(nn.Module):
         return self.critic(global_state).expand(-1, self.spec.n_agents)
 
     def act(self, obs: Tensor, global_state: Tensor, deterministic: bool = False) -> tuple[Tensor, Tensor, Tensor]:
-        """-> actions [B, N, A] (or [B, N] discrete), log_prob [B, N], values [B, N]."""
+        """-> actions [B, N, A] (or [B, N] discrete), log_prob [B, N, A] per dimension (or [B, N]), values [B, N]."""
         dist = self.distribution(obs)
         actions = dist.mode() if deterministic else dist.sample()
         return actions, dist.log_prob(actions), self.values(obs, global_state)
 
     def evaluate_actions(self, obs: Tensor, global_state: Tensor, actions: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-        """Training pass -> log_prob [B, N], entropy [B, N], values [B, N]."""
+        """Training pass -> log_prob, entropy [B, N, A] per dimension (discrete [B, N]), values [B, N]."""
         dist = self.distribution(obs)
         return dist.log_prob(actions), dist.entropy(), self.values(obs, global_state)
 

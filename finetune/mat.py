@@ -140,7 +140,7 @@ class MATPolicy(nn.Module):
 
     @torch.no_grad()
     def act(self, obs: Tensor, global_state: Tensor, deterministic: bool = False) -> tuple[Tensor, Tensor, Tensor]:
-        """Autoregressive decoding -> actions, log_prob [B, N], values [B, N].
+        """Autoregressive decoding -> actions, log_prob ([B, N, A] per dimension; discrete [B, N]), values [B, N].
 
         Agent i's action is drawn given agents 0..i-1's; each of the N steps runs the decoder on
         position i only, reusing the keys/values of the earlier positions and the encoder-side
@@ -163,7 +163,7 @@ class MATPolicy(nn.Module):
                 actions[:, i] = a[:, 0]
                 shifted = nn.functional.one_hot(a + 1, spec.act_size + 1).float()
             return actions, log_prob, self.values_from_rep(rep)
-        # continuous: sample agent by agent, then one log-probability for the whole joint action
+        # continuous: sample agent by agent, then the log-probabilities of the whole joint action at once
         shifted = rep.new_zeros(b, 1, spec.act_size)
         means = rep.new_zeros(b, n, spec.act_size)
         actions = rep.new_zeros(b, n, spec.act_size)
@@ -177,7 +177,7 @@ class MATPolicy(nn.Module):
         return actions, log_prob, self.values_from_rep(rep)
 
     def evaluate_actions(self, obs: Tensor, global_state: Tensor, actions: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-        """Teacher-forced training pass -> log_prob [B, N], entropy [B, N], values [B, N]."""
+        """Teacher-forced training pass -> log_prob, entropy ([B, N, A] per dimension; discrete [B, N]), values."""
         rep = self.encoder(obs)
         dist = self._dist(self.decoder(self.shift_actions(actions), rep))
         return dist.log_prob(actions), dist.entropy(), self.values_from_rep(rep)

@@ -383,7 +383,8 @@ class Learner:
             metrics["critic_grad_norm"] = grad_norm_clip(self.critic_params, given(cfg.max_grad_norm))
         bad = [k for k in ("actor_grad_norm", "critic_grad_norm") if k in metrics and not math.isfinite(metrics[k])]
         if bad:
-            raise NonFiniteUpdate(f"the gradient norm is non-finite ({', '.join(bad)}) at {where}, loss {loss.item():.4g}")
+            raise NonFiniteUpdate(f"the gradient norm is non-finite ({', '.join(bad)}) at {where}, "
+                                  f"loss {loss.item():.4g}")
         for opt in self.optimizers.values():
             opt.step()
         if self.objective is not None:

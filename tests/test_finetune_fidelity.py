@@ -197,7 +197,10 @@ def test_the_auxiliary_loss_sees_the_clipped_actions(monkeypatch):
     assert buf.actions.abs().max() > 1.5
     seen: list[torch.Tensor] = []
     real_loss = learner.objective.loss
-    monkeypatch.setattr(learner.objective, "loss", lambda window: (seen.append(window["actions"]), real_loss(window))[1])
+    def recording_loss(window):
+        seen.append(window["actions"])
+        return real_loss(window)
+    monkeypatch.setattr(learner.objective, "loss", recording_loss)
     learner.update(buf)
     assert seen and all(a.abs().max() <= 1.0 for a in seen)
     assert any((a.abs() == 1.0).any() for a in seen)                 # clipped, not rescaled
