@@ -416,20 +416,26 @@ def _collect_in_workers(cfg: CollectConfig, shards: list[Path], todo: list[int],
         procs.append(p)
     lifeline.close()
     tally.t0 = time.perf_counter()   # throughput from here, as the workers start up
-    finished = 0
+    finished, checked, reported = 0, time.monotonic(), set()
     try:
         while finished < len(procs):
             try:
                 msg = events.get(timeout=1.0)
             except queue.Empty:
-                dead = [w for w, p in enumerate(procs) if not p.is_alive() and p.exitcode not in (0, None)]
+                msg = None
+            if msg is None or time.monotonic() - checked > 1.0:   # (the others' messages may never pause)
+                checked = time.monotonic()
+                dead = [(shard, p.exitcode) for shard, p in zip(shards, procs)
+                        if not p.is_alive() and p.exitcode and shard.name not in reported]
                 if dead:
-                    raise _WorkerDied(shards[dead[0]].name, procs[dead[0]].exitcode) from None
+                    raise _WorkerDied(dead[0][0].name, int(dead[0][1] or 0))
+            if msg is None:
                 continue
             if msg[0] == "episode":
                 tally.episode(msg[2], msg[3])
             elif msg[0] == "done":
                 finished += 1
+                reported.add(msg[1])
                 tally.shard_done(*msg[1:])
             elif msg[0] == "error":
                 raise msg[2]

@@ -42,12 +42,14 @@ def save_json(cfg: Any, path: Path) -> None:
     write_json(path, to_dict(cfg))
 
 
-def from_dict(cls: type[T], data: dict, source: str = "config") -> T:
+def from_dict(cls: type[T], data: dict, source: str = "config", missing: Any = dataclasses.MISSING) -> T:
     """Build ``cls`` from a JSON dict, checking field names and nested dataclasses.
 
     A config whose field types depend on one of its values (the pretraining objective's options)
     has a classmethod ``resolve_config(data, source) -> (cls, data)``: the class to build and the
-    data in the current layout (configs saved by older versions)."""
+    data in the current layout (configs saved by older versions). A required field absent from
+    ``data`` is a UserError, or set to ``missing`` where given (``tyro.MISSING``: the command line
+    must supply it)."""
     if not isinstance(data, dict):
         raise UserError(f"{source}: expected a JSON object for {cls.__name__}, got {type(data).__name__}")
     resolve = getattr(cls, "resolve_config", None)
@@ -64,7 +66,11 @@ def from_dict(cls: type[T], data: dict, source: str = "config") -> T:
         if f.name not in data:
             continue
         kwargs[f.name] = _convert(hints[f.name], data[f.name], f"{source}: field '{f.name}'")
-    return cls(**kwargs)
+    absent = [f.name for f in fields if f.name not in kwargs and f.default is dataclasses.MISSING
+              and f.default_factory is dataclasses.MISSING]
+    if absent and missing is dataclasses.MISSING:
+        raise UserError(f"{source}: missing field(s) {absent} for {cls.__name__}")
+    return cls(**kwargs, **{name: missing for name in absent})
 
 
 def _convert(tp: Any, value: Any, where: str) -> Any:
@@ -98,7 +104,8 @@ def _checked(value: Any, tp: Any, where: str) -> Any:
     return value
 
 
-def load_json(cls: type[T], path: Path) -> T:
+def load_json(cls: type[T], path: Path, missing: Any = dataclasses.MISSING) -> T:
+    """The config ``cls`` saved as JSON in ``path`` (see ``from_dict`` for ``missing``)."""
     path = Path(path)
     if not path.is_file():
         raise UserError(f"{CONFIG_FLAG} {path}: file not found (expected a config.json written by a ma2cl job)")
@@ -106,7 +113,7 @@ def load_json(cls: type[T], path: Path) -> T:
         data = json.loads(path.read_text())
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
         raise UserError(f"{CONFIG_FLAG} {path}: not valid JSON ({e})") from None
-    return from_dict(cls, data, str(path))
+    return from_dict(cls, data, str(path), missing)
 
 
 def parse(cls: type[T], args: list[str], prog: str, description: str | None = None) -> T:
@@ -126,7 +133,7 @@ def parse(cls: type[T], args: list[str], prog: str, description: str | None = No
         i = args.index(CONFIG_FLAG)
         if i + 1 >= len(args):
             raise UserError(f"{CONFIG_FLAG} needs a path to a config.json")
-        default = load_json(cls, Path(args[i + 1]))
+        default = load_json(cls, Path(args[i + 1]), missing=tyro.MISSING)   # flags may supply the rest
         del args[i : i + 2]
     resolve = getattr(cls, "resolve_cli", None)
     if resolve is not None:  # the class depends on a flag (ma2cl pretrain: --objective picks the --loss.* options)

@@ -93,9 +93,9 @@ class DatasetLock:
             try:
                 fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
             except BlockingIOError:
-                holder = _lock_holder(fd)
+                held_by = _lock_holder(fd)
                 os.close(fd)
-                raise UserError(f"{self.flag} {self.path}: is being written by {holder}; wait for it to end "
+                raise UserError(f"{self.flag} {self.path}: is being written by {held_by}; wait for it to end "
                                 f"(or stop it) before writing there") from None
             try:
                 same = os.fstat(fd).st_ino == os.stat(lock_file).st_ino

@@ -11,7 +11,8 @@ SEEDS=${*:-0 1 2}
 ALGOS=${ALGOS:-mappo mat}
 export OMP_NUM_THREADS=1
 MA2CL=${MA2CL:-.venv/bin/ma2cl}
-# MAPPO: the preset except the actor learning rate (5e-4, the MAQC value, instead of 5e-3).
+# MAPPO: actor lr 5e-4 (the MA-MuJoCo preset's since it was corrected; it was 5e-3). The runs in docs/finetune.md
+# predate --ratio and --value-norm-update and used critic lr 5e-3: see there for the flags that repeat them.
 # MAT: the preset except clip / value clip 0.2, lr 5e-4 and 5 epochs (MAPPO's PPO settings); the
 # preset's clip 0.05 and lr 5e-5 are the paper's values for 10M-step runs and barely move in 1M.
 declare -A FLAGS=([mappo]="--lr 5e-4" [mat]="--clip 0.2 --value-clip 0.2 --lr 5e-4 --epochs 5")

@@ -179,9 +179,14 @@ def build_encoder_for(cfg, spec: TeamSpec) -> nn.Module:
     return encoder
 
 
+def nonfinite_keys(module: nn.Module) -> list[str]:
+    """The state-dict keys of ``module``'s floating-point tensors that hold a NaN or infinite entry."""
+    return [k for k, v in module.state_dict().items() if v.is_floating_point() and not bool(torch.isfinite(v).all())]
+
+
 def check_finite_weights(module: nn.Module, file: Path, source: str, cause: str) -> None:
     """UserError naming ``file`` (loaded into ``module``) when one of its weights is NaN or infinite."""
-    bad = [k for k, v in module.state_dict().items() if v.is_floating_point() and not bool(torch.isfinite(v).all())]
+    bad = nonfinite_keys(module)
     if bad:
         more = f" and {len(bad) - 3} more" if len(bad) > 3 else ""
         raise UserError(f"{source}: {file} holds non-finite weights (NaN or Inf in {', '.join(bad[:3])}{more}); "

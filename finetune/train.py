@@ -86,8 +86,7 @@ class FinetuneConfig:
     clip: float | None = None
     """PPO ratio clip epsilon."""
     ratio: Literal["per-dim", "joint"] | None = None
-    """PPO ratio: per-dim = one per action dimension, surrogates summed and entropy averaged over dimensions
-    (MAT's reference; the MAT presets); joint = one per agent from the summed log-probabilities (MAPPO's)."""
+    """PPO ratio: per-dim = one per action dimension (MAT's reference, MAT presets); joint = one per agent (MAPPO's)."""
     value_clip: float | None = None
     """Value clip range (around the rollout's values, in normalised units)."""
     entropy: float | None = None
@@ -107,8 +106,7 @@ class FinetuneConfig:
     value_norm: bool = True
     """Normalise value targets with running statistics (ValueNorm)."""
     value_norm_update: Literal["minibatch", "rollout"] | None = None
-    """When the ValueNorm statistics take in returns: minibatch = each minibatch's, before its value loss (both
-    references; every preset); rollout = the whole rollout's once, before the epochs."""
+    """ValueNorm updates: minibatch = each minibatch's returns before its value loss (references); rollout = once."""
     init_std: float = 0.5
     """Initial standard deviation of continuous actions (state-independent, learned)."""
 
@@ -234,15 +232,15 @@ def _check_numbers(cfg: FinetuneConfig) -> None:
     for name, above in FINITE_NUMBERS.items():
         v = given(getattr(cfg, name))
         if not math.isfinite(v) or (above is not None and v <= above):
-            raise UserError(f"{_flag(name)} {v}: expected a finite number" + (f" > {above:g}" if above is not None
-                                                                             else ""))
+            bound = f" > {above:g}" if above is not None else ""
+            raise UserError(f"{_flag(name)} {v}: expected a finite number{bound}")
     if not 0.0 < given(cfg.gamma) <= 1.0 or not 0.0 <= given(cfg.gae_lambda) <= 1.0:
         raise UserError(f"--gamma {cfg.gamma} / --gae-lambda {cfg.gae_lambda}: expected values in (0, 1]")
     if cfg.encoder_lr_scale < 0:
         raise UserError(f"--encoder-lr-scale {cfg.encoder_lr_scale}: expected >= 0")
 
 
-LEGACY_DEFAULTS = {"ratio": "joint", "value_norm_update": "rollout"}
+LEGACY_DEFAULTS: dict[str, Any] = {"ratio": "joint", "value_norm_update": "rollout"}
 """What a run did before these fields existed: ``--resume`` of a run whose ``config.json`` lacks one keeps
 doing that (unless the command line sets it)."""
 
@@ -270,6 +268,7 @@ class Learner:
     """Policy, value normaliser, optimisers and the optional auxiliary objective; one PPO update."""
 
     def __init__(self, cfg: FinetuneConfig, spec: TeamSpec, policy: Policy | None = None):
+        from ma2cl.finetune.distributions import action_mask
         from ma2cl.finetune.policy import build_policy
         from ma2cl.finetune.ppo import ValueNorm
 
@@ -302,8 +301,6 @@ class Learner:
                                                          fused=True)
         self.actor_params = [p for g in groups for p in g["params"]]
         self.base_lrs = {name: [g["lr"] for g in opt.param_groups] for name, opt in self.optimizers.items()}
-        from ma2cl.finetune.distributions import action_mask
-
         self.dims = action_mask(spec)
         """[N, A] 1 for each agent's real action dimensions (the per-dimension ratios and entropies that count)."""
 
@@ -422,8 +419,9 @@ class NonFiniteUpdate(ValueError):
 
 def nonfinite_tensors(modules: dict[str, torch.nn.Module]) -> list[str]:
     """``module.key`` of every floating-point parameter or buffer with a NaN or infinite entry."""
-    return [f"{name}.{k}" for name, module in modules.items() for k, v in module.state_dict().items()
-            if v.is_floating_point() and not bool(torch.isfinite(v).all())]
+    from ma2cl.finetune.policy import nonfinite_keys
+
+    return [f"{name}.{k}" for name, module in modules.items() for k in nonfinite_keys(module)]
 
 
 def build_aux_objective(cfg: FinetuneConfig, encoder: torch.nn.Module, spec: TeamSpec):
@@ -528,7 +526,7 @@ class FinetuneJob:
                                     self.np_rng)
             self.state.update({k: saved[k] for k in self.state if k in saved})  # type: ignore[typeddict-item]
             run.truncate_metrics(self.state["env_steps"])
-            if not self.state["aligned"]:
+            if not self.state["aligned"] and not self.done:
                 print(f"resume: {ckpt_dir.name} was written mid-episode; the environments start new episodes "
                       f"(training state is restored exactly)")
         elif cfg.resume:
@@ -625,7 +623,7 @@ class FinetuneJob:
         try:
             metrics = self.learner.update(self.buf)
         except NonFiniteUpdate as e:
-            raise UserError(self._nonfinite_message(str(e))) from None
+            raise UserError(self._nonfinite_message(str(e), self.state["update"] + 1)) from None
         times.update_s = time.perf_counter() - t0
         self.state["update"] += 1
         self.state["env_steps"] += self.per_update
@@ -633,13 +631,15 @@ class FinetuneJob:
         self.state["aligned"] = bool((self.episode_step == 0).all())
         return metrics
 
-    def _nonfinite_message(self, what: str) -> str:
-        """One line: which update went non-finite, the likely cause (flags to change), the checkpoint that stays."""
-        cfg, u = self.cfg, self.state["update"]
+    def _nonfinite_message(self, what: str, update: int) -> str:
+        """One line: which update (1-based) went non-finite, the likely cause (flags to change), the checkpoint
+        that stays."""
+        cfg, u = self.cfg, update - 1
         lrs = f"--lr {cfg.lr}" + (f" / --critic-lr {cfg.critic_lr}" if "critic" in self.learner.optimizers else "")
         aux = f", or --aux-weight {cfg.aux_weight}" if cfg.aux != "none" else ""
         last = self.run.last_checkpoint()
-        kept = f"{last} is unchanged" if last is not None else "no checkpoint was written"
+        kept = (f"{last} is unchanged" if last is not None
+                else f"no checkpoint was written (remove --out {self.run.path} to start again with other options)")
         return (f"finetune: update {u + 1} (env steps {u * self.per_update}-{(u + 1) * self.per_update}): {what}; "
                 f"likely a learning rate too high for this model: retry with a smaller {lrs}{aux} "
                 f"(or --max-grad-norm); {kept}")
@@ -685,7 +685,8 @@ class FinetuneJob:
         learner = self.learner
         bad = nonfinite_tensors(learner.modules())
         if bad:     # never replace a good checkpoints/last with NaN weights
-            raise UserError(self._nonfinite_message(f"non-finite weights ({', '.join(bad[:3])}), not checkpointed"))
+            raise UserError(self._nonfinite_message(f"non-finite weights ({', '.join(bad[:3])}), not checkpointed",
+                                                    self.state["update"]))
         meta = {"policy": describe_policy(self.policy), "encoder": self.policy.encoder.describe()}
         save_checkpoint(self.run.path, Checkpoint(self.state["env_steps"], learner.modules(), learner.optimizers, {},
                                                   dict(self.state), module_meta=meta), self.np_rng)

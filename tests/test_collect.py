@@ -72,13 +72,18 @@ def test_collect_errors(tmp_path):
         collect(_cfg(tmp_path / "d", episodes=3, seed=9, resume=True))
 
 
-def _ma2cl(*args, **kw):
-    env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    return subprocess.run([sys.executable, "-m", "ma2cl.core.cli", *args], env=env, capture_output=True, text=True,
-                          **kw)
+def _ma2cl(capsys, *args) -> tuple[int, str, str]:
+    """``ma2cl ARGS`` in this process: (exit code, stdout, stderr)."""
+    from ma2cl.core.cli import main
+
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as e:
+        main(list(args))
+    captured = capsys.readouterr()
+    return e.value.code, captured.out, captured.err
 
 
-def test_sigkill_then_info_then_resume(tmp_path):
+def test_sigkill_then_info_then_resume(tmp_path, capsys):
     out = tmp_path / "d"
     args = ["collect", "mamujoco/HalfCheetah-6x1", "--episode-steps", "40", "--episodes", "400", "--workers", "2",
             "--seed", "3", "--out", str(out), "--no-progress"]
@@ -97,18 +102,20 @@ def test_sigkill_then_info_then_resume(tmp_path):
         time.sleep(0.3)
     os.killpg(p.pid, signal.SIGKILL)   # the parent and both workers, mid-episode
     p.wait()
-    r = _ma2cl("info", str(out), "--json")
-    assert r.returncode == 0, r.stderr
-    summary = json.loads(r.stdout)
+    code, stdout, stderr = _ma2cl(capsys, "info", str(out), "--json")
+    assert code == 0, stderr
+    summary = json.loads(stdout)
     killed_at = summary["episodes"]
     assert 4 <= killed_at < 400 and summary["n_agents"] == 6 and summary["steps"] == 40 * killed_at
     # workers take every W-th index, so a killed run has gaps below its largest index
     top = summary["episode_index_max"]
-    r = _ma2cl(*[a if a != "400" else str(top) for a in args], "--resume")
-    assert r.returncode == 2 and "already holds episode index" in r.stderr
+    code, _, stderr = _ma2cl(capsys, *[a if a != "400" else str(top) for a in args], "--resume")
+    assert code == 2 and "already holds episode index" in stderr and stderr.count("\n") == 1
     final = top + 4
-    r = _ma2cl(*[a if a != "400" else str(final) for a in args], "--resume")
-    assert r.returncode == 0, r.stderr
+    code, stdout, stderr = _ma2cl(capsys, *[a if a != "400" else str(final) for a in args], "--resume")
+    assert code == 0, stderr
+    assert stdout.splitlines()[-1] == f"collect: {out}: {final} episodes, {40 * final} steps " \
+                                      f"({final - killed_at} episodes collected now)"
     ds = open_dataset(out)
     np.testing.assert_array_equal(ds.episode_index, np.arange(final))
     np.testing.assert_array_equal(ds.episode_seed, [episode_seed(3, e) for e in range(final)])

@@ -11,6 +11,7 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -20,9 +21,10 @@ import pytest
 
 from ma2cl.collect.collector import CollectConfig, collect
 from ma2cl.collect.registry import DronesOptions, MamujocoOptions
-from ma2cl.core.config import parse
+from ma2cl.core.config import load_json, parse
 from ma2cl.core.errors import UserError
 from ma2cl.core.seeds import collection_episode_seed
+from ma2cl.datasets.jobs import InfoConfig
 from ma2cl.datasets.reader import open_dataset
 from ma2cl.datasets.writer import LOCK_FILE, ShardWriter
 
@@ -107,7 +109,7 @@ def test_killing_only_the_main_process_stops_its_workers_and_resume_stores_each_
         killed_at, top = ds.n_episodes, int(ds.episode_index.max())
         final = top + 3
         capsys.readouterr()
-        collect(_cfg(out, episodes=final, workers=2, seed=3, resume=True))
+        collect(_cfg(out, episodes=final, seed=3, resume=True))
     finally:
         try:
             os.killpg(main.pid, signal.SIGKILL)
@@ -161,7 +163,44 @@ def test_disk_full_keeps_the_committed_episodes_and_says_so(tmp_path, monkeypatc
     capsys.readouterr()
     collect(_cfg(out, episodes=4, resume=True))
     np.testing.assert_array_equal(open_dataset(out).episode_index, np.arange(4))
-    assert capsys.readouterr().out.splitlines()[-1] == f"collect: {out}: 4 episodes, 80 steps (2 episodes collected now)"
+    last_line = capsys.readouterr().out.splitlines()[-1]
+    assert last_line == f"collect: {out}: 4 episodes, 80 steps (2 episodes collected now)"
+
+
+def _writer_of(shard: Path) -> int | None:
+    """The pid of the process that has ``shard`` open."""
+    for d in PROC.iterdir():
+        try:
+            if d.name.isdigit() and any(os.readlink(fd) == str(shard) for fd in (d / "fd").iterdir()):
+                return int(d.name)
+        except OSError:
+            continue
+    return None
+
+
+@needs_proc
+def test_a_worker_killed_midway_is_one_line_that_counts_what_is_kept(tmp_path):
+    out = tmp_path / "d"
+    shard = out / "shard-00-001.h5"
+
+    def kill_the_second_worker() -> None:
+        deadline = time.time() + 60
+        while time.time() < deadline and (not shard.exists() or shard.stat().st_size < 200_000):
+            time.sleep(0.05)
+        pid = _writer_of(shard)
+        if pid is not None:
+            os.kill(pid, signal.SIGKILL)
+
+    killer = threading.Thread(target=kill_the_second_worker, daemon=True)
+    killer.start()
+    with pytest.raises(UserError) as e:
+        collect(_cfg(out, episodes=5000, workers=2))
+    killer.join()
+    kept = open_dataset(out).n_episodes
+    assert 0 < kept < 5000
+    assert str(e.value) == (f"collect: the worker writing {shard} died (killed by SIGKILL, e.g. out of memory); "
+                            f"the {kept} episodes committed so far are kept: run the same command with --resume "
+                            f"to collect the rest")
 
 
 def test_unusable_out_directories_are_refused_in_one_line(tmp_path):
@@ -229,6 +268,11 @@ def test_bad_config_files_and_flags_are_one_line_errors(tmp_path, capsys):
     bad.write_bytes(b"\xff\xfe\x00garbage")
     code, err = _cli(capsys, "collect", "--config", str(bad))
     assert code == 2 and err.startswith(f"ma2cl: error: --config {bad}: not valid JSON") and err.count("\n") == 1
+    partial = tmp_path / "partial.json"   # a required field missing: from the command line, or named
+    partial.write_text(json.dumps({"json": True}))
+    assert parse(InfoConfig, ["--config", str(partial), "some/dir"], prog="info") == InfoConfig(Path("some/dir"), True)
+    with pytest.raises(UserError, match=rf"^{partial}: missing field\(s\) \['path'\] for InfoConfig$"):
+        load_json(InfoConfig, partial)
     assert _cli(capsys, "collect", ENV.env, "--noise", "nan", "--out", str(tmp_path / "x")) == (
         2, "ma2cl: error: --noise nan: expected a finite number\n")
     assert not (tmp_path / "x").exists()

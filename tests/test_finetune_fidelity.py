@@ -271,6 +271,22 @@ def test_a_non_finite_update_fails_fast_and_keeps_the_good_checkpoint(tmp_path, 
     assert [r["step"] for r in read_metrics(run) if "train/policy_loss" in r] == [16]
 
 
+def test_a_checkpoint_is_never_written_from_non_finite_weights(tmp_path):
+    from ma2cl.finetune.train import FinetuneJob
+
+    job = FinetuneJob(resolve(tiny(tmp_path / "run")))
+    try:
+        job.checkpoint()
+        last, good = _good_last(job.run.path)
+        with torch.no_grad():
+            next(iter(job.policy.parameters())).view(-1)[0] = float("inf")
+        with pytest.raises(UserError, match=f"non-finite weights .*not checkpointed.*{last} is unchanged"):
+            job.checkpoint()
+    finally:
+        job.close()
+    assert _good_last(job.run.path) == (last, good)
+
+
 def test_non_finite_rewards_are_blamed_on_the_environment(tmp_path, monkeypatch):
     from ma2cl.collect.vec import VecTeamEnv
 
