@@ -23,6 +23,7 @@ import multiprocessing as mp
 import os
 import queue
 import re
+import shutil
 import signal
 import threading
 import time
@@ -47,6 +48,8 @@ from ma2cl.datasets.writer import LOCK_FILE, DatasetLock, ShardWriter, shard_nam
 
 RESUME_IGNORED = ("episodes", "workers", "resume", "progress", "out")
 """Options that may change on --resume; everything else must match the dataset's collector config."""
+LOW_DISK_BYTES = 64 * 2**20
+"""A worker that died while its disk had less free space than this is said to have run out of it."""
 RUN_MARKERS = ("config.json", "checkpoints", "metrics.jsonl")
 """Entries of the run directory of a training job (``ma2cl.core.runs``): --out is never one."""
 
@@ -188,6 +191,8 @@ def _worker(cfg: CollectConfig, shard: Path, indices: list[int], events, lifelin
     except BaseException as e:  # the parent raises it
         known = isinstance(e, (UserError, _ShardWriteFailed))
         events.put(("error", shard.name, e if known else RuntimeError(f"{type(e).__name__}: {e}")))
+        events.close()
+        events.join_thread()   # sent before this process exits (HDF5 may crash at exit after a failed write)
 
 
 def _family_options(saved: dict, key: str, source: str) -> dict:
@@ -249,7 +254,7 @@ def collect(cfg: CollectConfig) -> dict:
                 _collect_in_workers(cfg, [out / shard_name(attempt, w) for w in range(min(cfg.workers, len(todo)))],
                                     todo, tally, lock)
         except (_ShardWriteFailed, _WorkerDied) as e:
-            raise UserError(_failure_message(out, e)) from None
+            raise UserError(_failure_message(out, e, len(done) + tally.episodes)) from None
         finally:
             tally.bar.close()
     seconds = time.perf_counter() - tally.t0
@@ -296,10 +301,11 @@ def _committed(out: Path) -> int | None:
         return None
 
 
-def _failure_message(out: Path, e: _ShardWriteFailed | _WorkerDied) -> str:
-    """One line for a collection that failed midway: what happened, and that committed episodes are kept."""
+def _failure_message(out: Path, e: _ShardWriteFailed | _WorkerDied, reported: int) -> str:
+    """One line for a collection that failed midway: what happened, and that committed episodes are kept
+    (as many as the dataset holds now; ``reported``, those this process was told of, if it cannot be read)."""
     n = _committed(out)
-    kept = f"the {n} episodes committed so far are kept" if n is not None else "the episodes committed so far are kept"
+    kept = f"the {reported if n is None else n} episodes committed so far are kept"
     rerun = "run the same command with --resume to collect the rest"
     if isinstance(e, _WorkerDied):
         code = e.exitcode
@@ -307,10 +313,19 @@ def _failure_message(out: Path, e: _ShardWriteFailed | _WorkerDied) -> str:
         if -code in {int(sig) for sig in signal.Signals}:
             how = f"killed by {signal.Signals(-code).name}"
         hint = ", e.g. out of memory" if code == -signal.SIGKILL else ""
-        return f"collect: the worker writing {out / e.shard} died ({how}{hint}); {kept}: {rerun}"
+        return f"collect: the worker writing {out / e.shard} died ({how}{hint}{_low_disk(out)}); {kept}: {rerun}"
     if e.code == errno.ENOSPC or "No space left" in e.reason:
         return f"--out {out}: disk full while writing {e.shard} ({e.reason}); {kept}: free space, then {rerun}"
     return f"--out {out}: writing {e.shard} failed ({e.reason}); {kept}: fix that, then {rerun}"
+
+
+def _low_disk(out: Path) -> str:
+    """', the disk holding --out has 1.2 MiB free' where it has less than LOW_DISK_BYTES free, else ''."""
+    try:
+        free = shutil.disk_usage(out).free
+    except OSError:
+        return ""
+    return f", the disk holding --out has {free / 2**20:.1f} MiB free" if free < LOW_DISK_BYTES else ""
 
 
 def _os_reason(e: OSError) -> str:

@@ -55,6 +55,21 @@ class TeamSpec:
     """Episode step limit (truncation)."""
     options: dict[str, Any] = field(default_factory=dict)
     """The full resolved environment options, so a dataset or policy can rebuild the env."""
+    label_agent_axis: dict[str, int | None] = field(default_factory=dict)
+    """Per label, which axis of its shape is the agent axis (its size is N), or None for a team-level
+    label (e.g. ``position``: 0, ``root_pos``: None). Every label declares one."""
+
+    def __post_init__(self) -> None:
+        if set(self.label_agent_axis) != set(self.labels):
+            missing = sorted(set(self.labels) - set(self.label_agent_axis))
+            extra = sorted(set(self.label_agent_axis) - set(self.labels))
+            raise UserError(f"{self.env_id}: field 'label_agent_axis' must name every label exactly once "
+                            f"(missing {missing}, unknown {extra})")
+        for name, axis in self.label_agent_axis.items():
+            shape = tuple(self.labels[name])
+            if axis is not None and not (0 <= axis < len(shape) and shape[axis] == self.n_agents):
+                raise UserError(f"{self.env_id}: label '{name}' of shape {list(shape)} has no agent axis {axis} "
+                                f"of size {self.n_agents} (field 'label_agent_axis')")
 
     def to_json(self) -> dict:
         d = asdict(self)
@@ -67,7 +82,16 @@ class TeamSpec:
         for k in ("obs_shape", "obs_valid_size", "act_valid_size"):
             d[k] = tuple(d[k])
         d["labels"] = {k: tuple(v) for k, v in d["labels"].items()}
+        if "label_agent_axis" not in d:
+            # written before labels declared their agent axis: the old rule, a leading axis of size N
+            # is the agent axis (this makes [3] labels of 3-agent layouts per-agent, as they were read then)
+            n = int(d["n_agents"])
+            d["label_agent_axis"] = {k: 0 if len(v) >= 1 and v[0] == n else None for k, v in d["labels"].items()}
         return cls(**d)
+
+    def agent_axis(self, label: str) -> int | None:
+        """The declared agent axis of ``label`` (see ``label_agent_axis``)."""
+        return self.label_agent_axis[label]
 
     def check_compatible(self, other: TeamSpec, what: str, fields: tuple[str, ...] = (
             "n_agents", "obs_kind", "obs_shape", "obs_dtype", "act_kind", "act_size")) -> None:

@@ -124,6 +124,12 @@ def save_checkpoint(
     return final
 
 
+def nonfinite_keys(module: torch.nn.Module) -> list[str]:
+    """The state-dict keys of ``module``'s floating-point tensors that hold a NaN or infinite entry (checked before
+    a checkpoint is written: NaN weights never replace a good ``last``)."""
+    return [k for k, v in module.state_dict().items() if v.is_floating_point() and not bool(torch.isfinite(v).all())]
+
+
 def last_checkpoint(run: Path) -> Path | None:
     link = Path(run) / CHECKPOINTS / LAST
     if not link.exists():

@@ -14,9 +14,10 @@ its own camera key. Frame t of episode e holds:
     action                          [N*A] float32   (discrete: [N] int64, names agent_{i}_action)
     next.reward                     [1] float32     team reward after action t
     next.done / next.terminated / next.truncated    [1] bool (done = terminated or truncated)
-    labels.<name>                   spec.labels[name] flattened (names agent_{i}_<name>_{k} when the first
-                                                     axis is the agent; float32, integer/bool labels keep
-                                                     their dtype; LeRobot's stats break on 2-D features)
+    labels.<name>                   spec.labels[name] flattened (names agent_{i}_<name>_{k} when the label
+                                                     declares an agent axis, spec.label_agent_axis; none
+                                                     for team-level labels; float32, integer/bool labels
+                                                     keep their dtype; LeRobot's stats break on 2-D features)
 
 ``meta/ma2cl.json`` (beside LeRobot's meta) holds the native manifest (spec, meta) and this key
 layout; ``meta/ma2cl_episodes.parquet`` the per-episode collection index, seed and final
@@ -119,10 +120,21 @@ def lerobot_features(spec: TeamSpec, labels: dict[str, tuple[tuple, np.dtype]]) 
     for field, (shape, dtype) in labels.items():
         name = field[len("labels/") :]
         size = int(np.prod(shape, dtype=np.int64))
-        per_agent = len(shape) >= 1 and shape[0] == n and size > 0
-        label_names = [f"agent_{j // (size // n)}_{name}_{j % (size // n)}" for j in range(size)] if per_agent else None
-        features[f"labels.{name}"] = {"dtype": np.dtype(dtype).name, "shape": (max(size, 1),), "names": label_names}
+        features[f"labels.{name}"] = {"dtype": np.dtype(dtype).name, "shape": (max(size, 1),),
+                                      "names": label_feature_names(name, tuple(shape), spec.agent_axis(name))}
     return features
+
+
+def label_feature_names(name: str, shape: tuple[int, ...], agent_axis: int | None) -> list[str] | None:
+    """Names of a label's flattened entries (C order of ``shape``): ``agent_{i}_<name>_{k}`` with i the
+    index along the declared agent axis and k the entry's flat index among the agent's own entries;
+    None for a team-level label (agent axis None) or an empty one."""
+    if agent_axis is None or int(np.prod(shape, dtype=np.int64)) == 0:
+        return None
+    coords = np.indices(shape).reshape(len(shape), -1)  # [ndim, size], C order
+    rest = [d for d in range(len(shape)) if d != agent_axis]
+    within = np.ravel_multi_index(tuple(coords[rest]), tuple(shape[d] for d in rest)) if rest else coords[0] * 0
+    return [f"agent_{i}_{name}_{k}" for i, k in zip(coords[agent_axis].tolist(), within.tolist())]
 
 
 def frames_of_episode(spec: TeamSpec, arrays: dict[str, np.ndarray]) -> dict[str, np.ndarray]:

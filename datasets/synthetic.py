@@ -45,6 +45,7 @@ def synthetic_spec(
         control_hz=48.0,
         max_steps=max_steps,
         options={"synthetic": True},
+        label_agent_axis={"position": 0},
     )
 
 

@@ -22,6 +22,7 @@ import importlib.metadata
 import json
 import os
 import platform
+import re
 import socket
 from collections.abc import Iterable
 from pathlib import Path
@@ -243,8 +244,16 @@ class ShardWriter:
         self._final_obs, self._committed = self._f["episodes/final_obs"], self._f["committed"]
 
     def append(self, ep: Episode, index: int) -> None:
-        """Write one finished episode and commit it; ``index`` = its collection index."""
+        """Write one finished episode and commit it; ``index`` = its collection index. Raises OSError
+        (with the OS's errno) when the file cannot be written: disk full, permissions."""
         arrays = check_episode(ep, self.spec, where=f"{self.path.name}: episode {index}")
+        try:
+            self._write(ep, index, arrays)
+        except (OSError, RuntimeError) as e:
+            _raise_as_os_error(e, self.path)
+            raise
+
+    def _write(self, ep: Episode, index: int, arrays: dict[str, np.ndarray]) -> None:
         final_obs = arrays.pop("final_obs")
         if self._f is None:
             self._create(arrays, ep.labels)
@@ -269,9 +278,14 @@ class ShardWriter:
         self.n_episodes, self.n_steps = e + 1, t0 + length
 
     def close(self) -> None:
+        """Close the file (OSError as for ``append`` if what is buffered cannot be written)."""
         if self._f is not None:
-            self._f.close()
-            self._f = None
+            f, self._f = self._f, None
+            try:
+                f.close()
+            except (OSError, RuntimeError) as e:
+                _raise_as_os_error(e, self.path)
+                raise
 
     def __enter__(self):
         return self
@@ -279,9 +293,17 @@ class ShardWriter:
     def __exit__(self, exc_type, *exc):
         try:
             self.close()
-        except OSError:
+        except (OSError, RuntimeError):
             if exc_type is None:
                 raise   # (else the error that stopped the writing is the one to report)
+
+
+def _raise_as_os_error(e: Exception, path: Path) -> None:
+    """Raise an HDF5 error whose message names an errno as that OSError (h5py raises RuntimeError for
+    a failed flush: "... errno = 28, error message = 'No space left on device' ..."); else return."""
+    found = re.search(r"errno = (\d+), error message = '([^']*)'", str(e))
+    if found is not None:
+        raise OSError(int(found.group(1)), found.group(2), str(path)) from e
 
 
 def write_dataset(path, spec: TeamSpec, episodes: Iterable[Episode], meta: dict | None = None) -> None:

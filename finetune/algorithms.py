@@ -32,13 +32,14 @@ def _build_mappo(cfg, spec: TeamSpec, encoder: nn.Module) -> Policy:
     from ma2cl.finetune.mappo import MAPPOPolicy
 
     return MAPPOPolicy(spec, encoder, critic_hidden=cfg.hidden, critic_layers=cfg.layers, gain=cfg.gain,
-                       init_std=cfg.init_std)
+                       init_std=cfg.init_std, init=cfg.init or "ours", fresh_encoder=cfg.encoder is None)
 
 
 def _build_mat(cfg, spec: TeamSpec, encoder: nn.Module) -> Policy:
     from ma2cl.finetune.mat import MATPolicy
 
-    return MATPolicy(spec, encoder, blocks=cfg.blocks, heads=cfg.heads, gain=cfg.gain, init_std=cfg.init_std)
+    return MATPolicy(spec, encoder, blocks=cfg.blocks, heads=cfg.heads, gain=cfg.gain, init_std=cfg.init_std,
+                     init=cfg.init or "ours", fresh_encoder=cfg.encoder is None)
 
 
 MAPPO = Algorithm(

@@ -11,12 +11,16 @@ categorical over ``spec.act_size`` choices, one log-probability per agent ([B, N
 from __future__ import annotations
 
 import math
+from typing import Literal
 
 import torch
 from torch import Tensor
 
 from ma2cl.core.env import TeamSpec
 from ma2cl.pretrain.layers import init_linear  # noqa: F401  (re-exported: the policies' initialisation)
+
+InitName = Literal["ours", "reference"]
+"""``--init``: the policies' initialisation and std parametrisation (finetune/mat.py, finetune/mappo.py)."""
 
 
 def action_mask(spec: TeamSpec) -> Tensor:

@@ -11,8 +11,19 @@ import torch
 from torch import Tensor, nn
 
 from ma2cl.core.env import TeamSpec
-from ma2cl.finetune.distributions import Categorical, Gaussian, action_mask
+from ma2cl.finetune.distributions import Categorical, Gaussian, InitName, action_mask
 from ma2cl.pretrain.layers import init_linear, mlp
+
+
+def reference_init_encoder(encoder: nn.Module) -> None:
+    """MAPPO's reference initialisation of a fresh actor encoder, in place: orthogonal weights with ReLU gain
+    sqrt(2) and zero biases on every ``Linear`` and ``Conv2d`` (LayerNorms keep ones and zeros)."""
+    relu = nn.init.calculate_gain("relu")
+    for m in encoder.modules():
+        if isinstance(m, (nn.Linear, nn.Conv2d)):
+            nn.init.orthogonal_(m.weight, gain=relu)
+            if m.bias is not None:
+                nn.init.zeros_(m.bias)
 
 
 class MAPPOPolicy(nn.Module):
@@ -21,10 +32,17 @@ class MAPPOPolicy(nn.Module):
     algo = "mappo"
 
     def __init__(self, spec: TeamSpec, encoder: nn.Module, critic_hidden: int = 64, critic_layers: int = 2,
-                 gain: float = 0.01, init_std: float = 0.5):
+                 gain: float = 0.01, init_std: float = 0.5, init: InitName = "ours", fresh_encoder: bool = False):
+        """``init``: ours, or reference = MAPPO's reference initialisation: with ``fresh_encoder``, every
+        ``Linear`` and ``Conv2d`` of ``encoder`` orthogonal with ReLU gain sqrt(2) and zero bias
+        (:func:`reference_init_encoder`; a pretrained encoder keeps its weights). The action head (gain
+        ``gain``), the critic and the std parametrisation are the same under both; the reference's initial
+        std 1.0 is the ``--init-std`` the config resolves to."""
         super().__init__()
         self.spec = spec
         self.encoder = encoder
+        if init == "reference" and fresh_encoder:
+            reference_init_encoder(encoder)
         e = encoder.embed_dim
         self.action_head = init_linear(nn.Linear(e, spec.act_size), gain=gain)
         if spec.act_kind == "continuous":

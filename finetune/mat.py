@@ -9,12 +9,19 @@ over the shifted joint action; causal masks make both give the same distribution
 
 from __future__ import annotations
 
+import math
+
 import torch
+import torch.nn.functional as F
 from torch import Tensor, nn
 
 from ma2cl.core.env import TeamSpec
-from ma2cl.finetune.distributions import Categorical, Gaussian, action_mask
-from ma2cl.pretrain.layers import Attention, mlp
+from ma2cl.core.errors import UserError
+from ma2cl.finetune.distributions import Categorical, Gaussian, InitName, action_mask
+from ma2cl.pretrain.layers import Attention, init_attention, init_linear, mlp
+
+REFERENCE_STD_CAP = 0.5
+"""``--init reference``: std = sigmoid(log_std) * this (MAT's reference), so the std never exceeds it."""
 
 
 class DecodeBlock(nn.Module):
@@ -66,9 +73,10 @@ class MATDecoder(nn.Module):
     A' = A for continuous actions (zero start vector), A + 1 for discrete (one-hot, slot 0 = start).
     """
 
-    def __init__(self, spec: TeamSpec, embed_dim: int, blocks: int, heads: int, gain: float, init_std: float):
+    def __init__(self, spec: TeamSpec, embed_dim: int, blocks: int, heads: int, gain: float,
+                 init_std: float | None = None, init: InitName = "ours"):
         super().__init__()
-        self.spec = spec
+        self.spec, self.init = spec, init
         a_in = spec.act_size + 1 if spec.act_kind == "discrete" else spec.act_size
         self.action_embed = mlp([a_in, embed_dim], nn.GELU, activate_last=True, gains=[2**0.5],
                                 bias=spec.act_kind != "discrete")
@@ -76,7 +84,17 @@ class MATDecoder(nn.Module):
         self.blocks = nn.ModuleList(DecodeBlock(embed_dim, heads) for _ in range(blocks))
         self.head = mlp([embed_dim, embed_dim, spec.act_size], nn.GELU, hidden_norm=True, gains=[2**0.5, gain])
         if spec.act_kind == "continuous":
-            self.log_std = nn.Parameter(torch.full((spec.act_size,), float(torch.tensor(init_std).log())))
+            self.log_std = nn.Parameter(torch.full((spec.act_size,), _std_parameter(init_std, init)))
+        if init == "reference":
+            for block in self.blocks:
+                init_attention(block.self_attn, 0.01)
+                init_attention(block.cross_attn, 0.01)
+
+    def action_log_std(self) -> Tensor:
+        """log of the action std [A]: ``log_std`` itself (ours), log(sigmoid(log_std) * 0.5) (reference)."""
+        if self.init == "reference":
+            return F.logsigmoid(self.log_std) + math.log(REFERENCE_STD_CAP)
+        return self.log_std
 
     def forward(self, shifted_actions: Tensor, rep: Tensor) -> Tensor:
         """Teacher-forced pass over all N positions."""
@@ -97,26 +115,59 @@ class MATDecoder(nn.Module):
         return self.head(x)
 
 
+def _std_parameter(init_std: float | None, init: InitName) -> float:
+    """The initial value of ``log_std`` that gives std ``init_std`` under the ``init`` parametrisation
+    (None: 0.5 for ours; the reference's parameter 1.0, std sigmoid(1) * 0.5 = 0.366)."""
+    if init != "reference":
+        return float(torch.tensor(0.5 if init_std is None else init_std).log())
+    if init_std is None:
+        return 1.0
+    if not 0.0 < init_std < REFERENCE_STD_CAP:
+        raise UserError(f"--init-std {init_std}: MAT with --init reference keeps the std below {REFERENCE_STD_CAP} "
+                        f"(sigmoid(log_std) * {REFERENCE_STD_CAP}); expected a value in (0, 0.5)")
+    return math.log(init_std / (REFERENCE_STD_CAP - init_std))   # logit(init_std / 0.5)
+
+
+def reference_init_encoder(encoder: nn.Module) -> None:
+    """MAT's reference initialisation of a fresh MAT encoder, in place: orthogonal, gain 0.01 on every attention
+    projection and on the second layer of each block MLP, ReLU gain sqrt(2) on the first layer and on the
+    state observation embedding (an image base keeps PyTorch's init); zero biases."""
+    relu = nn.init.calculate_gain("relu")
+    if isinstance(encoder.base, nn.Sequential):
+        for layer in encoder.base:
+            if isinstance(layer, nn.Linear):
+                init_linear(layer, relu)
+    for block in encoder.blocks:
+        block.reference_init()
+
+
 class MATPolicy(nn.Module):
     """obs [B, N, ...] -> encoder -> rep [B, N, E] -> per-agent values and the decoder's actions."""
 
     algo = "mat"
 
     def __init__(self, spec: TeamSpec, encoder: nn.Module, blocks: int = 1, heads: int = 1, gain: float = 0.01,
-                 init_std: float = 0.5):
+                 init_std: float | None = None, init: InitName = "ours", fresh_encoder: bool = False):
+        """``init``: ours, or reference = MAT's reference initialisation and std parametrisation
+        (``sigmoid(log_std) * 0.5``); ``init_std`` None = 0.5 (ours), sigmoid(1) * 0.5 (reference); with
+        ``fresh_encoder`` the reference also re-initialises ``encoder`` (:func:`reference_init_encoder`; a
+        pretrained encoder keeps its weights)."""
         super().__init__()
         self.spec = spec
         self.encoder = encoder
+        if init == "reference" and fresh_encoder:
+            reference_init_encoder(encoder)
         e = encoder.embed_dim
-        self.value_head = mlp([e, e, 1], nn.GELU, hidden_norm=True, gains=[2**0.5, 1.0])
-        self.decoder = MATDecoder(spec, e, blocks, heads, gain, init_std)
+        value_gain = 0.01 if init == "reference" else 1.0
+        self.value_head = mlp([e, e, 1], nn.GELU, hidden_norm=True, gains=[2**0.5, value_gain])
+        self.decoder = MATDecoder(spec, e, blocks, heads, gain, init_std, init)
         self.register_buffer("act_mask", action_mask(spec), persistent=False)
 
     # ------------------------------------------------------------------ helpers
     def _dist(self, out: Tensor):
         if self.spec.act_kind == "discrete":
             return Categorical(out)
-        return Gaussian(out, self.decoder.log_std, self.act_mask)
+        return Gaussian(out, self.decoder.action_log_std(), self.act_mask)
 
     def shift_actions(self, actions: Tensor) -> Tensor:
         """Joint action [B, N, A] (or [B, N] int) -> decoder input [B, N, A'] (start token first)."""
@@ -167,13 +218,14 @@ class MATPolicy(nn.Module):
         shifted = rep.new_zeros(b, 1, spec.act_size)
         means = rep.new_zeros(b, n, spec.act_size)
         actions = rep.new_zeros(b, n, spec.act_size)
-        std = self.decoder.log_std.exp()
+        log_std = self.decoder.action_log_std()
+        std = log_std.exp()
         for i in range(n):
             mean = self.decoder.step(shifted, i, caches)                            # [B, 1, A]
             shifted = mean if deterministic else mean + torch.randn_like(mean) * std
             shifted = shifted * self.act_mask[i]
             means[:, i : i + 1], actions[:, i : i + 1] = mean, shifted
-        log_prob = Gaussian(means, self.decoder.log_std, self.act_mask).log_prob(actions)
+        log_prob = Gaussian(means, log_std, self.act_mask).log_prob(actions)
         return actions, log_prob, self.values_from_rep(rep)
 
     def evaluate_actions(self, obs: Tensor, global_state: Tensor, actions: Tensor) -> tuple[Tensor, Tensor, Tensor]:

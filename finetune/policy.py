@@ -23,6 +23,7 @@ from torch import Tensor, nn
 
 from ma2cl.core.env import TeamSpec, TeamStep
 from ma2cl.core.errors import UserError
+from ma2cl.core.runs import nonfinite_keys
 
 POLICY_FORMAT = 1
 
@@ -177,11 +178,6 @@ def build_encoder_for(cfg, spec: TeamSpec) -> nn.Module:
                          "the pretraining run diverged: pretrain again with a smaller --lr, or pass an earlier "
                          "checkpoint directory of that run")
     return encoder
-
-
-def nonfinite_keys(module: nn.Module) -> list[str]:
-    """The state-dict keys of ``module``'s floating-point tensors that hold a NaN or infinite entry."""
-    return [k for k, v in module.state_dict().items() if v.is_floating_point() and not bool(torch.isfinite(v).all())]
 
 
 def check_finite_weights(module: nn.Module, file: Path, source: str, cause: str) -> None:

@@ -7,6 +7,7 @@ entry over it). The resolved values are what the run's ``config.json`` records.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
 
 from ma2cl.core.errors import UserError
@@ -22,7 +23,20 @@ BASE = {
     "ratio": "joint",
     # ValueNorm statistics updated on every minibatch before its value loss (both references)
     "value_norm_update": "minibatch",
+    # the reference codes' initialisation and std parametrisation (MAT: std = sigmoid(log_std) * 0.5)
+    "init": "reference",
 }
+
+INIT_CHOICES = ("ours", "reference")
+"""``--init`` values (``finetune/mat.py``, ``finetune/mappo.py``)."""
+
+
+def initial_std(algo: str, init: str) -> float:
+    """The initial action std an unset ``--init-std`` resolves to: 0.5 with ``ours``; with ``reference`` MAT's
+    sigmoid(1) * 0.5 (its ``log_std`` parameter starts at ones) and MAPPO's 1.0 (``log_std`` at zeros)."""
+    if init != "reference":
+        return 0.5
+    return 0.5 / (1.0 + math.exp(-1.0)) if algo == "mat" else 1.0
 
 # Per algorithm: preset -> values (each algorithm's registry entry carries its table, finetune/algorithms.py).
 # Batch = envs x rollout = 4000 in both benchmarks of the paper.

@@ -32,7 +32,7 @@ from ma2cl.core.errors import UserError
 from ma2cl.core.seeds import EpisodeSeeds
 from ma2cl.finetune.algorithms import AlgoName, algorithm_help, get_algorithm
 from ma2cl.finetune.ppo import RATIO_MODES
-from ma2cl.finetune.presets import DEFAULT_PRESET, auto_preset, preset_values
+from ma2cl.finetune.presets import DEFAULT_PRESET, INIT_CHOICES, auto_preset, initial_std, preset_values
 from ma2cl.pretrain.objectives import build_objective, get_objective, objective_names
 
 if TYPE_CHECKING:
@@ -107,8 +107,12 @@ class FinetuneConfig:
     """Normalise value targets with running statistics (ValueNorm)."""
     value_norm_update: Literal["minibatch", "rollout"] | None = None
     """ValueNorm updates: minibatch = each minibatch's returns before its value loss (references); rollout = once."""
-    init_std: float = 0.5
-    """Initial standard deviation of continuous actions (state-independent, learned)."""
+    init: Literal["ours", "reference"] | None = None
+    """Policy initialisation and std parametrisation: reference = MAT's / MAPPO's reference code (every preset),
+    ours = PyTorch's default encoder init, std = exp(log_std) for MAT too (docs/finetune.md, Initialisation)."""
+    init_std: float | None = None
+    """Initial std of continuous actions (state-independent, learned); unset = 0.5 with --init ours, with
+    --init reference MAT's sigmoid(1) * 0.5 = 0.366 (MAT: must stay below 0.5) and MAPPO's 1.0."""
 
     # --- networks
     hidden: int | None = None
@@ -173,7 +177,7 @@ def given(value: T | None) -> T:
 
 PRESET_FIELDS = ("envs", "rollout", "lr", "critic_lr", "epochs", "minibatches", "clip", "value_clip", "entropy",
                  "gamma", "gae_lambda", "max_grad_norm", "adam_eps", "gain", "hidden", "layers", "aux_batch",
-                 "aux_tau", "ratio", "value_norm_update")
+                 "aux_tau", "ratio", "value_norm_update", "init")
 
 
 def resolve(cfg: FinetuneConfig) -> FinetuneConfig:
@@ -186,6 +190,8 @@ def resolve(cfg: FinetuneConfig) -> FinetuneConfig:
     values = preset_values(preset, algorithm.name, algorithm.presets)
     cfg = dataclasses.replace(cfg, preset=preset,
                               **{k: values[k] for k in PRESET_FIELDS if getattr(cfg, k) is None})
+    if cfg.init_std is None:
+        cfg = dataclasses.replace(cfg, init_std=initial_std(algorithm.name, given(cfg.init)))
     _check_numbers(cfg)
     envs, rows = given(cfg.envs), given(cfg.envs) * given(cfg.rollout)
     if cfg.workers is not None and cfg.workers < 0:
@@ -197,7 +203,8 @@ def resolve(cfg: FinetuneConfig) -> FinetuneConfig:
     if rows < given(cfg.minibatches):
         raise UserError(f"--minibatches {cfg.minibatches}: more than the {rows} rows of a "
                         f"rollout (--envs x --rollout)")
-    for name, choices in (("ratio", RATIO_MODES), ("value_norm_update", ("minibatch", "rollout"))):
+    for name, choices in (("ratio", RATIO_MODES), ("value_norm_update", ("minibatch", "rollout")),
+                          ("init", INIT_CHOICES)):
         if getattr(cfg, name) not in choices:
             raise UserError(f"{_flag(name)} {getattr(cfg, name)}: expected one of {', '.join(choices)}")
     aux_names = objective_names(auxiliary=True)
@@ -240,7 +247,7 @@ def _check_numbers(cfg: FinetuneConfig) -> None:
         raise UserError(f"--encoder-lr-scale {cfg.encoder_lr_scale}: expected >= 0")
 
 
-LEGACY_DEFAULTS: dict[str, Any] = {"ratio": "joint", "value_norm_update": "rollout"}
+LEGACY_DEFAULTS: dict[str, Any] = {"ratio": "joint", "value_norm_update": "rollout", "init": "ours"}
 """What a run did before these fields existed: ``--resume`` of a run whose ``config.json`` lacks one keeps
 doing that (unless the command line sets it)."""
 

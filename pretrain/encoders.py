@@ -72,7 +72,7 @@ class MLPBase(nn.Module):
     def __init__(self, in_size: int, hidden: int, out: int, layers: int):
         super().__init__()
         if layers < 1:
-            raise UserError(f"encoder.layers={layers}: expected at least 1")
+            raise UserError(f"--layers {layers}: expected at least 1")
         self.net = mlp([in_size, *[hidden] * (layers - 1), out], nn.ReLU, input_norm=True, hidden_norm=True,
                        activate_last=True)
 
@@ -163,7 +163,7 @@ class Encoder(nn.Module):
 def _check_config(cfg: EncoderConfig, spec: TeamSpec) -> None:
     image = spec.obs_kind == "image"
     if cfg.embed_dim < 1:
-        raise UserError(f"encoder.embed_dim={cfg.embed_dim}: expected a positive size")
+        raise UserError(f"--embed-dim {cfg.embed_dim}: expected a positive size")
     if cfg.kind == "mlp" and image:
         raise UserError(f"encoder kind 'mlp' needs state observations but {spec.env_id} has images "
                         f"{spec.obs_shape}; use cnn or mat")
@@ -176,9 +176,9 @@ def _check_config(cfg: EncoderConfig, spec: TeamSpec) -> None:
         if cfg.base == "mlp" and image:
             raise UserError(f"encoder base 'mlp' needs state observations ({spec.env_id} has images)")
         if cfg.blocks < 1:
-            raise UserError(f"encoder.blocks={cfg.blocks}: expected at least 1")
+            raise UserError(f"--blocks {cfg.blocks}: expected at least 1")
         if cfg.heads < 1 or cfg.embed_dim % cfg.heads:
-            raise UserError(f"encoder.heads={cfg.heads} must divide encoder.embed_dim={cfg.embed_dim}")
+            raise UserError(f"--heads {cfg.heads}: must divide --embed-dim {cfg.embed_dim}")
     if image and len(spec.obs_shape) != 3:
         raise UserError(f"{spec.env_id}: image observations must be (H, W, C), got {spec.obs_shape}")
     if not image and len(spec.obs_shape) != 1:

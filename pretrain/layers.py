@@ -16,7 +16,7 @@ there), so encoders and policies saved before keep loading.
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
-from typing import Literal
+from typing import Literal, cast
 
 import torch
 import torch.nn.functional as F
@@ -31,6 +31,19 @@ def init_linear(layer: nn.Linear, gain: float) -> nn.Linear:
     if layer.bias is not None:
         nn.init.zeros_(layer.bias)
     return layer
+
+
+def init_attention(attn: Attention, gain: float) -> Attention:
+    """Orthogonal init with ``gain`` of each of the query, key, value ([E, E] blocks of the fused projection,
+    one at a time) and output projections, zero biases (MAT's reference initialisation)."""
+    weight, bias = attn._in_proj()
+    e = attn.embed_dim
+    with torch.no_grad():
+        for i in range(3):
+            nn.init.orthogonal_(weight[i * e:(i + 1) * e], gain=gain)
+        nn.init.zeros_(bias)
+    init_linear(attn.proj if attn.layout == "qkv" else attn.out_proj, gain)
+    return attn
 
 
 def mlp(sizes: Sequence[int], activation: Callable[[], nn.Module] = nn.GELU, *, input_norm: bool = False,
@@ -147,6 +160,14 @@ class AttentionBlock(nn.Module):
         self.ln2 = nn.LayerNorm(width)
         self.attn = Attention(width, heads, layout="qkv")
         self.mlp = mlp([width, mlp_ratio * width, width], nn.GELU)
+
+    def reference_init(self) -> AttentionBlock:
+        """MAT's reference initialisation, in place: orthogonal with gain 0.01 on the query, key, value and
+        output projections and on the MLP's second layer, ReLU gain sqrt(2) on its first; zero biases."""
+        init_attention(self.attn, 0.01)
+        init_linear(cast(nn.Linear, self.mlp[0]), nn.init.calculate_gain("relu"))
+        init_linear(cast(nn.Linear, self.mlp[2]), 0.01)
+        return self
 
     def forward(self, x: Tensor) -> Tensor:
         """x [B, L, W] -> [B, L, W]."""

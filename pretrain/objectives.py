@@ -18,7 +18,9 @@ MA2CL, with each choice a field of :class:`MA2CLOptions` (paper values by defaul
 3. online encoder + projector (``Linear(E, 512)``, ``GELU``, ``Linear(512, E)``) on the masked team;
    target encoder + target projector (EMA copies, no gradient) on the unmasked team at t;
 4. tokens ``[z_hat_i : a_i] + p_i`` (``action_tokens``; ``agent_embedding`` p: sinusoidal, learned,
-   none), ``recon_blocks`` pre-LN attention blocks across agents; the action part is dropped;
+   none; ``embedding_on="latent"``: ``[z_hat_i + p_i : a_i]``, p of width E, as the authors' code),
+   ``recon_blocks`` attention blocks across agents (``recon_block``: pre-LN, or the authors' post-LN
+   MAT block with orthogonal gain-0.01 init); the action part is dropped;
 5. bilinear logits ``q^T W k`` (W init uniform [0, 1), as CURL and the authors' code), row max
    subtracted, cross-entropy on the masked slots only (averaged over them). Keys (``negatives``):
    ``team`` = the N targets of the same step (the paper's formula), ``batch`` = all B*N targets
@@ -32,7 +34,8 @@ authors' code moves the target by tau, as here). One ``torch._foreach_lerp_`` ov
 MAJOR: latents z_t of all agents and the joint action go through a transformer over interleaved
 tokens [z_1, a_1, z_2, a_2, ...]; the obs-token outputs are the predicted latents of t+1 (rolled out
 ``major_steps`` times); loss = 2 - 2 cos(predictor(projector(z_pred)), target_projector(target_encoder(o))),
-BYOL/SPR style, averaged over agents and steps.
+BYOL/SPR style, averaged over agents and steps. The predictor is one Linear, or (``major_predictor="mlp"``)
+the MA2CL authors' E-512-E MLP.
 
 CURL: per-agent instance contrast: online encoder on one augmentation of o_t, EMA target encoder on
 another (random shift by up to ``curl_shift`` pixels for images, Gaussian noise ``curl_noise_std``
@@ -104,16 +107,25 @@ class MA2CLOptions(ProjectedOptions):
     action_tokens: bool = True
     """Append each agent's (masked) action to its token in the reconstruction model."""
     recon_blocks: int = 1
-    """Pre-LN attention blocks of the reconstruction model."""
+    """Attention blocks of the reconstruction model (pre-LN or post-LN: --loss.recon-block)."""
     recon_heads: int = 1
     """Attention heads of the reconstruction model (must divide E, or E + A with action tokens)."""
     negatives: Literal["team", "batch"] = "team"
     """Keys of the contrast: team = the agents of the same step (paper); batch = all B*N targets (authors' code)."""
+    recon_block: Literal["pre-ln", "post-ln"] = "pre-ln"
+    """Reconstruction blocks: pre-ln (ours); post-ln = MAT's encoder block, orthogonal gain-0.01 init (authors')."""
+    embedding_on: Literal["token", "latent"] = "token"
+    """Where the agent embedding is added: token = [z_hat : a] (width E + A, ours); latent = z_hat (width E)
+    before the action is appended (authors' code)."""
 
 
 @dataclass
 class MAJOROptions(ProjectedOptions):
     """MAJOR: the joint transition model."""
+
+    major_predictor: Literal["linear", "mlp"] = "linear"
+    """Predictor after the projector: linear = Linear(E, E) (ours); mlp = Linear(E, projector-hidden), GELU,
+    Linear(., E) (the MA2CL authors' MAJOR: 64-512-64)."""
 
     major_steps: int = 1
     """Prediction horizon: latents of t+1 .. t+major_steps are predicted."""
@@ -214,7 +226,7 @@ class Objective(nn.Module):
     def __init__(self, options: ObjectiveOptions, encoder: Encoder, spec: TeamSpec):
         super().__init__()
         if not 0.0 < options.tau <= 1.0:
-            raise UserError(f"objective.tau={options.tau}: expected 0 < tau <= 1")
+            raise UserError(f"--loss.tau / --aux-tau {options.tau}: expected 0 < tau <= 1")
         self.options = options
         self.spec = spec
         self.encoder = encoder
@@ -343,6 +355,13 @@ def build_objective(name: str, options: ObjectiveOptions | None, encoder: Encode
 
 # ----------------------------------------------------------------------------- MA2CL
 
+def _recon_block(width: int, options: MA2CLOptions) -> AttentionBlock:
+    """One reconstruction block: pre-LN (ours) or the authors' post-LN MAT block with its gain-0.01 init."""
+    if options.recon_block == "post-ln":
+        return AttentionBlock(width, options.recon_heads, pre_ln=False).reference_init()
+    return AttentionBlock(width, options.recon_heads, pre_ln=True)
+
+
 @register_objective("ma2cl", MA2CLOptions, auxiliary=True)
 class MA2CL(Objective):
     """Masked attentive contrastive learning (Song et al., IJCAI 2023)."""
@@ -353,24 +372,24 @@ class MA2CL(Objective):
         super().__init__(options, encoder, spec)
         n, e = spec.n_agents, encoder.embed_dim
         if not 1 <= options.masked_agents <= n:
-            raise UserError(f"objective.masked_agents={options.masked_agents}: expected 1..{n} "
+            raise UserError(f"--loss.masked-agents {options.masked_agents}: expected 1..{n} "
                             f"(the team has {n} agents)")
         if options.k < 1:
-            raise UserError(f"objective.k={options.k}: expected >= 1 (mask with o_(t-k))")
+            raise UserError(f"--loss.k {options.k}: expected >= 1 (mask with o_(t-k))")
         if options.recon_blocks < 1:
-            raise UserError(f"objective.recon_blocks={options.recon_blocks}: expected >= 1")
+            raise UserError(f"--loss.recon-blocks {options.recon_blocks}: expected >= 1")
         self.window_k = options.k
         self.masked_agents = options.masked_agents                    # the trainer draws them with the batch
         self.act_width = spec.act_size if options.action_tokens else 0
         width = e + self.act_width
         if width % options.recon_heads:
-            raise UserError(f"objective.recon_heads={options.recon_heads} must divide the token width {width} "
+            raise UserError(f"--loss.recon-heads {options.recon_heads}: must divide the token width {width} "
                             f"(embed {e}" + (f" + action {self.act_width})" if self.act_width else ")"))
         self.projector = projector(e, options.projector_hidden)
         self.target_projector = _target_projector(self.projector, options.target_projector_init)
-        self.agent_embedding = AgentEmbedding(options.agent_embedding, n, width)
-        self.recon = nn.Sequential(*[AttentionBlock(width, options.recon_heads, pre_ln=True)
-                                     for _ in range(options.recon_blocks)])
+        self.agent_embedding = AgentEmbedding(options.agent_embedding, n,
+                                              e if options.embedding_on == "latent" else width)
+        self.recon = nn.Sequential(*[_recon_block(width, options) for _ in range(options.recon_blocks)])
         self.similarity = Bilinear(e)
         self.add_ema_target(self.target_projector, self.projector)
 
@@ -422,8 +441,10 @@ class MA2CL(Objective):
         o_in, a_in = self.masked_inputs(obs_t, obs_prev, act_t, act_prev, idx)
 
         z_hat = self.projector(self.encoder(o_in))                        # [B, N, E]
-        tokens = torch.cat([z_hat, a_in.to(z_hat.dtype)], dim=-1) if self.act_width else z_hat
-        y_hat = self.recon(self.agent_embedding(tokens))[..., : z_hat.shape[-1]]   # [B, N, E]
+        latent = self.options.embedding_on == "latent"
+        z_in = self.agent_embedding(z_hat) if latent else z_hat
+        tokens = torch.cat([z_in, a_in.to(z_hat.dtype)], dim=-1) if self.act_width else z_in
+        y_hat = self.recon(tokens if latent else self.agent_embedding(tokens))[..., : z_hat.shape[-1]]   # [B, N, E]
         with torch.no_grad():
             y = self.target_projector(self.target_encoder(obs_t))         # [B, N, E]
 
@@ -458,9 +479,9 @@ class MAJOR(Objective):
         super().__init__(options, encoder, spec)
         e = encoder.embed_dim
         if options.major_steps < 1:
-            raise UserError(f"objective.major_steps={options.major_steps}: expected >= 1")
+            raise UserError(f"--loss.major-steps {options.major_steps}: expected >= 1")
         if e % options.major_heads:
-            raise UserError(f"objective.major_heads={options.major_heads} must divide the embedding size {e}")
+            raise UserError(f"--loss.major-heads {options.major_heads}: must divide --embed-dim {e}")
         self.window_k = options.major_steps
         self.action_embed = nn.Linear(spec.act_size, e)
         self.agent_embedding = AgentEmbedding(options.agent_embedding, spec.n_agents, e)
@@ -469,7 +490,7 @@ class MAJOR(Objective):
                                           for _ in range(options.major_blocks)])
         self.transition_ln = nn.LayerNorm(e)
         self.projector = projector(e, options.projector_hidden)
-        self.predictor = nn.Linear(e, e)
+        self.predictor = projector(e, options.projector_hidden) if options.major_predictor == "mlp" else nn.Linear(e, e)
         self.target_projector = _target_projector(self.projector, options.target_projector_init)
         self.add_ema_target(self.target_projector, self.projector)
 

@@ -5,13 +5,14 @@
 For every step and agent of the dataset, each encoder's frozen feature of that agent (``[E]``; for
 the MAT encoder it already mixes teammates) is regressed linearly onto targets from the labels:
 
-- category ``own``: labels shaped ``[N, ...]`` (one row per agent), e.g. drones' ``position``,
-  ``velocity``, ``attitude``, ``angular_velocity`` [N, 3], mamujoco's per-agent joint labels;
-  the target of agent i is row i;
-- category ``teammates``: labels named ``teammates*`` or shaped ``[N, N-1, X, ...]``, e.g.
-  ``teammates_rel_position`` [N, N-1, 3] (the others relative to agent i); row i again;
-- category ``global``: labels without a leading agent axis, and the dataset's ``global_state``
-  [S]; the same target for every agent of the step.
+- category ``own``: per-agent labels (``TeamSpec.label_agent_axis`` declares their agent axis), e.g.
+  drones' ``position``, ``velocity``, ``attitude``, ``angular_velocity`` [N, 3], mamujoco's
+  ``joint_pos``/``joint_vel``; the target of agent i is its slice along the agent axis;
+- category ``teammates``: per-agent labels named ``teammates*``, e.g. ``teammates_rel_position``
+  [N, N-1, 3] (the others relative to agent i); agent i's slice again;
+- category ``global``: team-level labels (agent axis None, e.g. mamujoco's ``root_pos``,
+  ``root_vel`` [3] on every layout), and the dataset's ``global_state`` [S]; the same target for
+  every agent of the step.
 
 Every component is one target (``position/0`` .. ``position/2``). Episodes are split 70/10/20 by the
 dataset's own split; features are standardised with train statistics; one ridge regression per
@@ -81,33 +82,31 @@ class TargetSet:
 
     names: list[str]
     categories: list[str]
-    fields: list[tuple[str, str, int]]
-    """Per label field: (field, category, number of components per agent row)."""
+    fields: list[tuple[str, str, int, int | None]]
+    """Per label field: (field, category, number of components per agent row, declared agent axis)."""
 
 
-def label_category(name: str, shape: tuple[int, ...], n_agents: int) -> str:
-    """teammates: a name starting with 'teammates', or [N, N-1, X, ...] (3+ dims: a 2-D [N, N-1] label is
-    not taken as teammates, since [N, 3] vectors of 4 agents would look the same); own: [N, ...];
-    global: the rest."""
-    if name.startswith("teammates") or (len(shape) >= 3 and shape[0] == n_agents and shape[1] == n_agents - 1):
-        return "teammates"
-    if len(shape) >= 1 and shape[0] == n_agents:
-        return "own"
-    return "global"
+def label_category(name: str, agent_axis: int | None) -> str:
+    """By the label's declared agent axis (``TeamSpec.label_agent_axis``), never by its shape:
+    teammates: a per-agent label whose name starts with 'teammates'; own: any other per-agent label;
+    global: a team-level label (agent axis None)."""
+    if agent_axis is None:
+        return "global"
+    return "teammates" if name.startswith("teammates") else "own"
 
 
 def target_set(spec) -> TargetSet:
+    """The targets of ``spec``'s labels and global state (see the module docstring)."""
     names, cats, fields = [], [], []
-    n = spec.n_agents
-    items = [(f"labels/{k}", k, tuple(v)) for k, v in spec.labels.items()]
-    items.append(("global_state", "global_state", (spec.global_state_size,)))
-    for field, name, shape in items:
-        cat = "global" if field == "global_state" else label_category(name, shape, n)
-        per_row = shape[1:] if cat in ("own", "teammates") and len(shape) >= 1 and shape[0] == n else shape
+    items = [(f"labels/{k}", k, tuple(v), spec.agent_axis(k)) for k, v in spec.labels.items()]
+    items.append(("global_state", "global_state", (spec.global_state_size,), None))
+    for field, name, shape, axis in items:
+        cat = "global" if field == "global_state" else label_category(name, axis)
+        per_row = shape if axis is None else shape[:axis] + shape[axis + 1 :]
         size = int(np.prod(per_row)) if len(per_row) else 1
         if size == 0:
             continue
-        fields.append((field, cat, size))
+        fields.append((field, cat, size, axis))
         names += [f"{name}/{j}" for j in range(size)]
         cats += [cat] * size
     return TargetSet(names, cats, fields)
@@ -117,11 +116,13 @@ def rows_of_targets(ds, episodes: np.ndarray, targets: TargetSet) -> np.ndarray:
     """Targets of those episodes: [T * N, n_targets] float64 (row = step t, agent i, agent fastest)."""
     n = ds.spec.n_agents
     parts = []
-    for field, cat, size in targets.fields:
+    for field, _cat, size, axis in targets.fields:
         a = ds.read(field, episodes).astype(np.float64)
         t = a.shape[0]
-        if cat == "global" or a.ndim < 2 or a.shape[1] != n:
+        if axis is None:
             a = np.repeat(a.reshape(t, 1, size), n, axis=1)
+        else:
+            a = np.moveaxis(a, 1 + axis, 1)  # [T, N, rest...]: row i is agent i
         parts.append(a.reshape(t * n, size))
     return np.concatenate(parts, axis=1)
 

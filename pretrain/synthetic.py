@@ -15,22 +15,27 @@ from ma2cl.core.seeds import synthetic_episode_seed
 
 
 def state_spec(n_agents: int = 6, obs_size: int = 9, act_size: int = 1, labels: dict | None = None,
-               env_id: str = "synthetic/state", global_state_size: int = 4, max_steps: int = 100) -> TeamSpec:
-    """A spec with state observations [N, obs_size] and continuous actions [N, act_size]."""
+               env_id: str = "synthetic/state", global_state_size: int = 4, max_steps: int = 100,
+               label_agent_axis: dict | None = None) -> TeamSpec:
+    """A spec with state observations [N, obs_size] and continuous actions [N, act_size]
+    (``label_agent_axis``: each label's agent axis, see ``TeamSpec``)."""
     return TeamSpec(env_id=env_id, n_agents=n_agents, obs_kind="state", obs_shape=(obs_size,),
                     obs_dtype="float32", obs_valid_size=(obs_size,) * n_agents, act_kind="continuous",
                     act_size=act_size, act_valid_size=(act_size,) * n_agents,
                     global_state_size=global_state_size, labels=dict(labels or {}), control_hz=20.0,
-                    max_steps=max_steps)
+                    max_steps=max_steps, label_agent_axis=dict(label_agent_axis or {}))
 
 
 def image_spec(n_agents: int = 4, hw: tuple[int, int] = (48, 64), channels: int = 4, act_size: int = 3,
-               env_id: str = "synthetic/rgb", labels: dict | None = None) -> TeamSpec:
-    """A spec with image observations [N, H, W, C] uint8 and continuous actions [N, act_size]."""
+               env_id: str = "synthetic/rgb", labels: dict | None = None,
+               label_agent_axis: dict | None = None) -> TeamSpec:
+    """A spec with image observations [N, H, W, C] uint8 and continuous actions [N, act_size]
+    (``label_agent_axis``: each label's agent axis, see ``TeamSpec``)."""
     return TeamSpec(env_id=env_id, n_agents=n_agents, obs_kind="image", obs_shape=(*hw, channels),
                     obs_dtype="uint8", obs_valid_size=(hw[0] * hw[1] * channels,) * n_agents,
                     act_kind="continuous", act_size=act_size, act_valid_size=(act_size,) * n_agents,
-                    global_state_size=12 * n_agents, labels=dict(labels or {}), control_hz=48.0, max_steps=240)
+                    global_state_size=12 * n_agents, labels=dict(labels or {}), control_hz=48.0, max_steps=240,
+                    label_agent_axis=dict(label_agent_axis or {}))
 
 
 def random_batch(spec: TeamSpec, batch: int, k: int = 1, generator: torch.Generator | None = None) -> dict:
@@ -118,4 +123,4 @@ def drone_like_spec(n_agents: int = 4, act_size: int = 3, constant_label: bool =
     if constant_label:
         labels["constant"] = (n_agents,)
     return state_spec(n_agents=n_agents, obs_size=6, act_size=act_size, labels=labels, env_id="synthetic/drone_like",
-                      global_state_size=3 * n_agents)
+                      global_state_size=3 * n_agents, label_agent_axis=dict.fromkeys(labels, 0))

@@ -365,6 +365,7 @@ def _set_up(cfg: PretrainConfig) -> _Job:
     from ma2cl.datasets.reader import open_dataset
 
     _check(cfg)
+    _check_resume_steps(cfg)
     dist_info, device, use_amp, use_compile = _placement(cfg)
     ds = open_dataset(cfg.data)
     seed_everything(cfg.seed)
@@ -388,6 +389,22 @@ def _set_up(cfg: PretrainConfig) -> _Job:
     autocast = torch.autocast(device_type=device.type, dtype=torch.bfloat16, enabled=use_amp)
     return _Job(cfg, dist_info, device, autocast, objective, model, params, opt, sched, ckpt, run, start,
                 train_windows, val_windows)
+
+
+def _check_resume_steps(cfg: PretrainConfig) -> None:
+    """UserError when ``--resume --steps N`` asks for fewer steps than the run's last checkpoint has done (checked
+    before the run directory is touched)."""
+    from ma2cl.core.jsonio import read_json
+    from ma2cl.core.runs import last_checkpoint
+
+    last = last_checkpoint(cfg.out) if cfg.resume else None
+    state = last / "training_state" / "state.json" if last is not None else None
+    if state is None or not state.is_file():
+        return
+    done = int(read_json(state).get("step", 0))
+    if cfg.steps < done:
+        raise UserError(f"--resume --steps {cfg.steps}: the run in {cfg.out} has already done {done} steps; "
+                        f"give --steps {done} or more to continue it")
 
 
 def _placement(cfg: PretrainConfig) -> tuple[Dist, torch.device, bool, bool]:
@@ -456,7 +473,7 @@ def _train(job: _Job) -> dict:
             if "t" in batch and bool((batch["t"] < k).any()):
                 raise RuntimeError(f"a window of k={k} reaches before its episode's first step")
             interval.add(train_step(job.model, job.objective, job.opt, job.sched, job.params,
-                                    _to_device(batch, job.device), cfg.grad_clip, job.autocast))
+                                    _to_device(batch, job.device), cfg.grad_clip, job.autocast), step)
             bar.update(1)
             last_log = _after_step(job, step + 1, interval, last_log, bar)
     finally:
@@ -467,7 +484,14 @@ def _train(job: _Job) -> dict:
 def _after_step(job: _Job, done: int, interval: _Interval, last_log: dict, bar) -> dict:
     """Log the interval's means, validate, checkpoint: each when ``done`` steps call for it. Returns the last log."""
     cfg = job.cfg
-    if done % cfg.log_every == 0 or done == cfg.steps:
+    log_due = done % cfg.log_every == 0 or done == cfg.steps
+    val_due = bool(cfg.val_every and done % cfg.val_every == 0) or done == cfg.steps
+    save_due = bool(cfg.checkpoint_every and done % cfg.checkpoint_every == 0) or done == cfg.steps
+    if log_due or val_due or save_due:
+        bad = interval.first_nonfinite()
+        if bad is not None:
+            raise UserError(_nonfinite_message(job, bad, "the loss or gradient norm is NaN or infinite"))
+    if log_due:
         last_log = interval.means(job.dist, cfg.batch)
         last_log["lr"] = job.sched.get_last_lr()[0]
         if job.run is not None:
@@ -475,13 +499,13 @@ def _after_step(job: _Job, done: int, interval: _Interval, last_log: dict, bar) 
         acc = f" acc {last_log['acc']:.3f}" if "acc" in last_log else ""
         bar.set_postfix_str(f"loss {last_log['loss']:.4f}{acc}")
         interval.reset()
-    if (cfg.val_every and done % cfg.val_every == 0) or done == cfg.steps:
+    if val_due:
         if job.val_windows is not None and job.dist.main:
             val = validate(job.objective, job.val_windows, cfg, job.device, job.autocast)
             job.run.log(done, **val)
             last_log.update(val)
         interval.restart_clock()
-    if (cfg.checkpoint_every and done % cfg.checkpoint_every == 0) or done == cfg.steps:
+    if save_due:
         _save(job, done)
         interval.restart_clock()
     return last_log
@@ -489,8 +513,12 @@ def _after_step(job: _Job, done: int, interval: _Interval, last_log: dict, bar) 
 
 def _save(job: _Job, done: int) -> None:
     """Checkpoint ``done`` (main process; the others wait for it)."""
-    from ma2cl.core.runs import save_checkpoint
+    from ma2cl.core.runs import nonfinite_keys, save_checkpoint
 
+    bad = [f"{name}.{k}" for name, module in job.ckpt.modules.items() for k in nonfinite_keys(module)]
+    if bad:                             # never replace a good checkpoints/last with NaN weights
+        raise UserError(_nonfinite_message(job, done - 1, f"non-finite weights ({', '.join(bad[:3])}), "
+                                                          f"not checkpointed"))
     if job.dist.main:
         job.ckpt.step = done
         job.ckpt.module_meta = {"encoder": job.objective.encoder.describe()}
@@ -498,6 +526,39 @@ def _save(job: _Job, done: int) -> None:
         save_checkpoint(job.cfg.out, job.ckpt, keep=job.cfg.keep_checkpoints or None)
     if job.dist.world > 1:
         torch.distributed.barrier()
+
+
+def _nonfinite_message(job: _Job, step: int, what: str) -> str:
+    """One line: the (1-based) step ``step + 1`` that went non-finite, its likely cause, the checkpoint that stays."""
+    from ma2cl.core.runs import last_checkpoint
+
+    cfg = job.cfg
+    bad_input = _nonfinite_input(job, step)
+    if bad_input is not None:
+        cause = (f"its input batch is not finite ({bad_input}): dataset {cfg.data} holds non-finite values "
+                 f"(collect it again; new datasets refuse them)")
+    else:
+        cause = (f"its input batch is finite, so likely --lr {cfg.lr} is too high: retry with a smaller --lr "
+                 f"(or a longer --warmup, or --grad-clip)")
+    last = last_checkpoint(cfg.out)
+    kept = (f"{last} is unchanged" if last is not None
+            else f"no checkpoint was written (remove --out {cfg.out} to start again with other options)")
+    return f"pretrain: step {step + 1}: {what}; {cause}; {kept}"
+
+
+def _nonfinite_input(job: _Job, step: int) -> str | None:
+    """Where the global batch of ``step`` (drawn again: batches are a function of the step) holds a NaN or
+    infinite value (field, episode, step), else None."""
+    idx, _ = StepBatches(job.train_windows, job.cfg.batch, job.cfg.seed).global_draw(step)
+    batch = job.train_windows.get_batch(idx)
+    k = job.objective.window_k
+    for name in ("obs", "actions"):
+        x = batch.get(name)
+        if x is None or x.dtype.kind != "f" or np.isfinite(x).all():
+            continue
+        row, j = (int(i) for i in np.argwhere(~np.isfinite(x))[0][:2])
+        return f"'{name}' of episode {int(batch['episode'][row])}, step {int(batch['t'][row]) - k + j}"
+    return None
 
 
 def _close(job: _Job) -> None:
@@ -515,7 +576,7 @@ def _summary(job: _Job, last_log: dict) -> dict:
         shown = " ".join(f"{k} {float(v):.4g}" for k, v in last_log.items()
                          if k in ("loss", "acc", "val_loss", "val_acc"))
         print(f"pretrain: {summary['step']} steps of {cfg.objective}/{cfg.encoder.kind} {shown}; "
-              f"encoder in {cfg.out / 'checkpoints' / 'last'}", flush=True)
+              f"encoder in {cfg.out / 'checkpoints' / 'last'}, metrics in {cfg.out / 'metrics.jsonl'}", flush=True)
     return summary
 
 
@@ -524,6 +585,7 @@ class _Interval:
 
     def __init__(self, device: torch.device):
         self.device = device
+        self.first_bad = torch.full((), -1, dtype=torch.long, device=device)   # first step with a non-finite loss
         self.reset()
 
     def reset(self) -> None:
@@ -535,11 +597,20 @@ class _Interval:
         """Start timing anew (after validation or a checkpoint, which samples_per_s does not count)."""
         self.t0 = time.perf_counter()
 
-    def add(self, metrics: dict) -> None:
+    def add(self, metrics: dict, step: int) -> None:
+        """Add step ``step``'s metrics; remember it if its loss or gradient norm is not finite (on the device)."""
+        loss = metrics.get("loss", metrics["grad_norm"])
+        bad = ~(torch.isfinite(torch.as_tensor(loss, device=self.device)) & torch.isfinite(metrics["grad_norm"]))
+        self.first_bad = torch.where(bad & (self.first_bad < 0), step, self.first_bad)
         for name, v in metrics.items():
             v = v.detach().float() if torch.is_tensor(v) else torch.tensor(float(v), device=self.device)
             self.sums[name] = self.sums[name] + v if name in self.sums else v
         self.count += 1
+
+    def first_nonfinite(self) -> int | None:
+        """The first (0-based) step whose loss or gradient norm was NaN or infinite, else None (one device sync)."""
+        step = int(self.first_bad)
+        return step if step >= 0 else None
 
     def means(self, dist_info: Dist, batch: int) -> dict[str, float]:
         """Interval means (averaged over processes) and samples_per_s of the interval."""

@@ -16,6 +16,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import h5py
 import numpy as np
 import pytest
 
@@ -143,23 +144,43 @@ def test_a_second_writer_is_refused_until_the_holder_dies(tmp_path):
     assert open_dataset(out).n_episodes == 1 and not (out / LOCK_FILE).exists()
 
 
-def test_disk_full_keeps_the_committed_episodes_and_says_so(tmp_path, monkeypatch, capsys):
+def _fill_the_disk_at_the_third_episode(monkeypatch, where: str) -> None:
+    """From the third episode on, writing fails as on a full disk: ``ShardWriter.append`` raises the
+    OSError, or HDF5's flush raises what h5py raises then (a RuntimeError naming errno 28)."""
+    if where == "append":
+        append = ShardWriter.append
+
+        def append_until_full(writer, episode, index):
+            if writer.n_episodes == 2:
+                raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+            append(writer, episode, index)
+
+        monkeypatch.setattr(ShardWriter, "append", append_until_full)
+        return
+    flush, calls = h5py.File.flush, []
+
+    def flush_until_full(f):
+        calls.append(f)
+        if len(calls) >= 5:   # two flushes per episode
+            raise RuntimeError("Unable to synchronously flush file (file write failed: time = Wed Dec 16 15:14:41 "
+                               "2026\n, filename = 'x.h5', file descriptor = 4, errno = 28, error message = 'No "
+                               "space left on device', buf = 0x5567, total write size = 71535)")
+        flush(f)
+
+    monkeypatch.setattr(h5py.File, "flush", flush_until_full)
+
+
+@pytest.mark.parametrize("where", ["append", "hdf5"])
+def test_disk_full_keeps_the_committed_episodes_and_says_so(tmp_path, monkeypatch, capsys, where):
     out = tmp_path / "d"
-    append = ShardWriter.append
-
-    def append_until_full(writer, episode, index):
-        if writer.n_episodes == 2:
-            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
-        append(writer, episode, index)
-
-    monkeypatch.setattr(ShardWriter, "append", append_until_full)
+    _fill_the_disk_at_the_third_episode(monkeypatch, where)
     with pytest.raises(UserError) as e:
         collect(_cfg(out, episodes=4))
     assert str(e.value) == (f"--out {out}: disk full while writing shard-00-000.h5 (No space left on device); "
                             f"the 2 episodes committed so far are kept: free space, then run the same command "
                             f"with --resume to collect the rest")
+    monkeypatch.undo()
     assert open_dataset(out).n_episodes == 2 and not (out / LOCK_FILE).exists()
-    monkeypatch.setattr(ShardWriter, "append", append)
     capsys.readouterr()
     collect(_cfg(out, episodes=4, resume=True))
     np.testing.assert_array_equal(open_dataset(out).episode_index, np.arange(4))

@@ -54,7 +54,7 @@ class ToyEnv(TeamEnv):
         self.spec = TeamSpec(env_id=cfg.env, n_agents=n, obs_kind="state", obs_shape=(1,), obs_dtype="float32",
                              obs_valid_size=(1,) * n, act_kind="continuous", act_size=1, act_valid_size=(1,) * n,
                              global_state_size=n, labels={"position": (n, 1)}, control_hz=10.0, max_steps=steps,
-                             options={**to_dict(cfg), "episode_steps": steps})
+                             options={**to_dict(cfg), "episode_steps": steps}, label_agent_axis={"position": 0})
         self.pos, self.t, self.closed = np.zeros((n, 1), np.float32), 0, False
 
     def _observe(self, reward: float) -> TeamStep:

@@ -123,7 +123,8 @@ def _padded_spec(kind: str = "continuous"):
 def test_mat_teacher_forced_log_probs_equal_autoregressive_sampler(kind):
     torch.manual_seed(0)
     spec = _padded_spec(kind)
-    policy = build_policy(_cfg("mat", blocks=2, heads=2), spec)
+    # --init ours: the reference's gain-0.01 attention leaves agent 2 almost independent of agent 0 at init
+    policy = build_policy(_cfg("mat", blocks=2, heads=2, init="ours"), spec)
     obs = torch.randn(6, 3, 7)
     actions, log_prob, values = policy.act(obs, torch.zeros(6, 5))
     lp2, ent, values2 = policy.evaluate_actions(obs, torch.zeros(6, 5), actions)
@@ -146,7 +147,7 @@ def test_mat_teacher_forced_log_probs_equal_autoregressive_sampler(kind):
 def test_padded_action_entries_do_not_count():
     torch.manual_seed(0)
     spec = _padded_spec()
-    policy = build_policy(_cfg("mappo"), spec)
+    policy = build_policy(_cfg("mappo", init_std=0.5), spec)
     obs = torch.randn(4, 3, 7)
     actions, log_prob, _ = policy.act(obs, torch.randn(4, 5))
     assert (actions[:, 1, 1:] == 0).all() and (actions[:, 2, 2:] == 0).all()

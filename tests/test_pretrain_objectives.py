@@ -124,9 +124,9 @@ def test_window_batch_shape_is_checked_and_options_validated():
     spec, obj = _ma2cl()
     with pytest.raises(ValueError, match="batch\\['obs'\\]"):
         obj.loss({"obs": torch.zeros(2, 1, 3, 5), "actions": torch.zeros(2, 1, 3, 2)})     # needs k+1 = 2 steps
-    with pytest.raises(UserError, match="masked_agents"):
+    with pytest.raises(UserError, match="--loss.masked-agents 4"):
         _ma2cl(n=3, masked_agents=4)
-    with pytest.raises(UserError, match="recon_heads"):
+    with pytest.raises(UserError, match="--loss.recon-heads 4"):
         _ma2cl(e=8, a=2, recon_heads=4)                                                      # 10 % 4 != 0
     with pytest.raises(UserError, match="--objective"):
         build_objective("simclr", None, build_encoder(EncoderConfig(), spec), spec)

@@ -45,11 +45,12 @@ def test_shuffled_labels_give_no_r2():
     assert (ridge_probe(x[:4000], y[:4000], x[4000:4500], y[4000:4500], x[4500:], y[4500:])["r2"] > 0.99).all()
 
 
-def test_label_categories_by_shape_and_name():
+def test_label_categories_by_declared_axis_and_name():
     spec = drone_like_spec(n_agents=4, constant_label=True)
-    assert label_category("position", (4, 3), 4) == "own"
-    assert label_category("teammates_rel_position", (4, 3, 3), 4) == "teammates"
-    assert label_category("ball", (2,), 4) == "global"
+    assert label_category("position", 0) == "own"
+    assert label_category("teammates_rel_position", 0) == "teammates"
+    assert label_category("ball", None) == "global"
+    assert label_category("teammates_mean", None) == "global"
     ts = target_set(spec)
     assert ts.names[:3] == ["position/0", "position/1", "position/2"]
     assert ts.categories.count("teammates") == 9 and ts.categories.count("own") == 6 + 1

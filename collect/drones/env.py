@@ -135,7 +135,9 @@ class DroneTeamEnv(TeamEnv):
             act_valid_size=(act_size,) * n, global_state_size=OBS_SIZE * n,
             labels={"position": (n, 3), "velocity": (n, 3), "attitude": (n, 3), "angular_velocity": (n, 3),
                     "teammates_rel_position": (n, n - 1, 3)},
-            control_hz=float(cfg.control_hz), max_steps=self.max_steps, options=options)
+            control_hz=float(cfg.control_hz), max_steps=self.max_steps, options=options,
+            label_agent_axis={"position": 0, "velocity": 0, "attitude": 0, "angular_velocity": 0,
+                              "teammates_rel_position": 0})
         self.images = np.zeros((n, IMAGE_H, IMAGE_W, 4), dtype=np.uint8) if cfg.obs == "rgb" else None
         self.rewards = tasks.RewardFunction(self.task, cfg.reward, n)
         self._obs_scale = _full(OBS_INV_SCALE, n, np.float32)

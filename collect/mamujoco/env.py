@@ -26,9 +26,9 @@ import warnings
 
 import numpy as np
 
-from ma2cl.core.env import TeamEnv, TeamSpec, TeamStep
 from ma2cl.collect.mamujoco.layouts import EACH_JOINT, LAYOUTS, Layout, parse_id
 from ma2cl.collect.mamujoco.options import MamujocoOptions
+from ma2cl.core.env import TeamEnv, TeamSpec, TeamStep
 from ma2cl.core.errors import UserError
 
 os.environ.setdefault("MUJOCO_GL", "egl")
@@ -42,6 +42,7 @@ OBS_NORM_EPS = 1e-8
 _DATA_FIELDS = ("qpos", "qvel", "cinert", "cvel", "qfrc_actuator", "cfrc_ext")
 _TRACE_SCALE = 2.0 ** -20  # source index i is traced as (i + 1) * 2**-20: exact, and far inside every clip range
 _PROBE_BIG = 1e9
+_TRN_JOINT = 0  # mujoco.mjtTrn.mjTRN_JOINT: the actuator transmits to the joint actuator_trnid[:, 0]
 
 
 def ids() -> list[str]:
@@ -170,6 +171,8 @@ class MaMuJoCoEnv(TeamEnv):
             act_valid_size=tuple(act_sizes), global_state_size=state_size,
             labels={"joint_pos": (n, a_max), "joint_vel": (n, a_max), "root_pos": (3,), "root_vel": (3,),
                     "teammates_joint_state": (n, n - 1, 2 * a_max)},
+            label_agent_axis={"joint_pos": 0, "joint_vel": 0, "root_pos": None, "root_vel": None,
+                              "teammates_joint_state": 0},
             control_hz=1.0 / float(self._inner.dt), max_steps=int(episode_steps),
             options={"env": layout.env_id, "agent_obsk": int(agent_obsk), "agent_id": bool(agent_id),
                      "obs_norm": bool(obs_norm), "episode_steps": int(episode_steps)})
@@ -224,14 +227,23 @@ class MaMuJoCoEnv(TeamEnv):
 
     def _init_labels(self, parts, a_max: int) -> None:
         """Gather indices of the labels: one index into [qpos | qvel | 0] gives each agent's own
-        joint positions then velocities [N, 2J], padded with 0 to the largest agent."""
+        joint positions then velocities [N, 2J], padded with 0 to the largest agent.
+
+        Action entry j of agent i drives actuator ``act_ids``; its label is the joint that actuator
+        transmits to in the MuJoCo model (``actuator_trnid``), not Gymnasium-Robotics' node
+        ``qpos_ids``/``qvel_ids``, which on Humanoid swap abdomen_y and abdomen_z (docs/mamujoco.md)."""
         n = len(parts)
+        model = self._inner.model
         nq, nv = self._data.qpos.size, self._data.qvel.size
         self._joint_state_index = np.full((n, 2 * a_max), nq + nv, dtype=np.intp)
         for i, part in enumerate(parts):
             for j, joint in enumerate(part):
-                self._joint_state_index[i, j] = joint.qpos_ids % nq
-                self._joint_state_index[i, a_max + j] = nq + joint.qvel_ids % nv
+                act = int(joint.act_ids)
+                if int(model.actuator_trntype[act]) != _TRN_JOINT:
+                    raise RuntimeError(f"{self.layout.env_id}: actuator {act} does not drive a joint")
+                jid = int(model.actuator_trnid[act, 0])
+                self._joint_state_index[i, j] = int(model.jnt_qposadr[jid])
+                self._joint_state_index[i, a_max + j] = nq + int(model.jnt_dofadr[jid])
         self._root_index = np.array([0, 1, 2, nq, nq + 1, nq + 2], dtype=np.intp)
         self._teammates = np.array([[k for k in range(n) if k != i] for i in range(n)], dtype=np.intp)
 
