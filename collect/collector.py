@@ -49,7 +49,7 @@ from ma2cl.datasets.writer import LOCK_FILE, DatasetLock, ShardWriter, shard_nam
 RESUME_IGNORED = ("episodes", "workers", "resume", "progress", "out")
 """Options that may change on --resume; everything else must match the dataset's collector config."""
 LOW_DISK_BYTES = 64 * 2**20
-"""A worker that died while its disk had less free space than this is said to have run out of it."""
+"""A dead worker's message adds the free space of --out's disk when below this (HDF5 can crash on a full disk)."""
 RUN_MARKERS = ("config.json", "checkpoints", "metrics.jsonl")
 """Entries of the run directory of a training job (``ma2cl.core.runs``): --out is never one."""
 
@@ -387,9 +387,6 @@ def _probe(cfg: CollectConfig) -> tuple[TeamSpec, BehaviourPolicy]:
     env = make_env(cfg.env)
     spec = env.spec
     env.close()
-    if spec.options.get("obs_norm"):
-        raise UserError("--obs-norm: datasets store raw observations (normalise at training time); "
-                        "collect with --no-obs-norm")
     return spec, make_policy(cfg.policy, spec, cfg.noise, cfg.deterministic)
 
 

@@ -204,31 +204,20 @@ def test_labels_are_the_agents_joint_states():
     assert het.reset(seed=0).labels["joint_pos"][1, 8] == 0.0
 
 
-def test_obs_norm_state_round_trips_through_json():
-    cfg = MamujocoOptions(env="mamujoco/HalfCheetah-2x3", obs_norm=True)
-    env = make(cfg)
-    rng = np.random.default_rng(0)
-    env.reset(seed=0)
-    for _ in range(20):
-        step = env.step(rng.uniform(-1, 1, size=(2, 3)))
-    state = json.loads(json.dumps(env.get_obs_norm_state()))
-    assert state["count"] == 21
-    raw = env._raw_obs()
-    expected = np.clip((raw - np.array(state["mean"])) / np.sqrt(np.array(state["var"]) + state["eps"]), -10, 10)
-    np.testing.assert_allclose(step.obs[:, :12], expected[:, :12], rtol=1e-5, atol=1e-5)
-    np.testing.assert_array_equal(step.obs[:, 12:], np.eye(2))  # the agent id is never normalised
+def test_obs_norm_was_removed_and_is_refused_in_one_line(tmp_path, capsys):
+    from ma2cl.core.cli import main
+    from ma2cl.core.config import from_dict
 
-    other = make(cfg)
-    other.set_obs_norm_state(state)
-    other.obs_norm_update = False
-    env.obs_norm_update = False
-    a, b = env.reset(seed=3), other.reset(seed=3)
-    np.testing.assert_allclose(a.obs, b.obs, rtol=1e-6, atol=1e-6)
-    assert other.get_obs_norm_state()["count"] == 21
-    with pytest.raises(UserError, match="mean"):
-        other.set_obs_norm_state({**state, "mean": [[0.0]]})
-    with pytest.raises(UserError, match="enabled"):
-        make(MamujocoOptions(env="mamujoco/HalfCheetah-2x3")).set_obs_norm_state(state)
+    with pytest.raises(SystemExit) as e:
+        main(["collect", "mamujoco/HalfCheetah-2x3", "--obs-norm", "--episodes", "1", "--out", str(tmp_path / "d")])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert e.value.code == 2 and len(err) == 1 and "--obs-norm: removed" in err[0], err
+    assert not (tmp_path / "d").exists()
+    with pytest.raises(UserError, match="--obs-norm: removed"):          # a saved config that turned it on
+        from_dict(MamujocoOptions, {"env": "mamujoco/HalfCheetah-2x3", "obs_norm": True}, "config.json")
+    env = make(from_dict(MamujocoOptions, {"env": "mamujoco/HalfCheetah-2x3", "obs_norm": False}, "config.json"))
+    assert env.spec.options["obs_norm"] is False                         # specs (and datasets) are unchanged
+    assert not hasattr(env, "get_obs_norm_state")
 
 
 def test_bad_input_gives_user_errors():
@@ -282,24 +271,3 @@ def test_worker_processes_build_and_auto_reset():
             batch = vec.step(np.zeros((2, 10, 2), np.float32))
         assert batch.truncated.all() and not batch.terminated.any()
         assert (batch.episode_length == 3).all()
-
-
-def test_obs_norm_statistics_are_the_mean_and_variance_of_the_stream():
-    env = make(MamujocoOptions(env="mamujoco/Hopper-3x1", obs_norm=True, agent_id=False))
-    rng = np.random.default_rng(2)
-    raws = []
-    env.reset(seed=0)
-    raws.append(env._raw_obs())
-    for _ in range(30):
-        step = env.step(rng.uniform(-1, 1, size=(3, 1)))
-        raws.append(env._raw_obs())
-        if step.terminated:
-            env.reset()
-            raws.append(env._raw_obs())
-    state = env.get_obs_norm_state()
-    raws = np.stack(raws)
-    assert state["count"] == len(raws)
-    valid = env._norm_mask
-    np.testing.assert_allclose(np.array(state["mean"])[valid], raws.mean(0)[valid], rtol=1e-9, atol=1e-12)
-    np.testing.assert_allclose(np.array(state["var"])[valid], raws.var(0)[valid], rtol=1e-7, atol=1e-12)
-    assert np.all(np.abs(step.obs) <= 10.0)

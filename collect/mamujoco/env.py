@@ -35,8 +35,6 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 DEFAULT_EPISODE_STEPS = 1000
 RENDER_WIDTH, RENDER_HEIGHT = 320, 240
-OBS_NORM_CLIP = 10.0
-OBS_NORM_EPS = 1e-8
 
 # the MuJoCo data arrays observations are built from, in the order of the flat source vector
 _DATA_FIELDS = ("qpos", "qvel", "cinert", "cvel", "qfrc_actuator", "cfrc_ext")
@@ -146,7 +144,7 @@ class _Trace:
 class MaMuJoCoEnv(TeamEnv):
     """One MaMuJoCo layout as a TeamEnv (see the module docstring for shapes)."""
 
-    def __init__(self, layout: Layout, agent_obsk: int = 1, agent_id: bool = True, obs_norm: bool = False,
+    def __init__(self, layout: Layout, agent_obsk: int = 1, agent_id: bool = True,
                  episode_steps: int = DEFAULT_EPISODE_STEPS):
         self.layout = layout
         self.ma_env = make_parallel_env(layout, agent_obsk, render_mode="rgb_array")
@@ -162,7 +160,6 @@ class MaMuJoCoEnv(TeamEnv):
         self._init_actions(parts, act_sizes)
         obs_sizes, d_obs = self._init_observations(n, agent_id)
         self._init_labels(parts, a_max)
-        self._init_obs_norm(obs_norm, obs_sizes, d_obs)
 
         state_size = int(self.ma_env.single_agent_env.observation_space.shape[0])
         self.spec = TeamSpec(
@@ -174,8 +171,9 @@ class MaMuJoCoEnv(TeamEnv):
             label_agent_axis={"joint_pos": 0, "joint_vel": 0, "root_pos": None, "root_vel": None,
                               "teammates_joint_state": 0},
             control_hz=1.0 / float(self._inner.dt), max_steps=int(episode_steps),
+            # "obs_norm" (an option since removed) stays False in the spec: datasets and encoders keep their specs
             options={"env": layout.env_id, "agent_obsk": int(agent_obsk), "agent_id": bool(agent_id),
-                     "obs_norm": bool(obs_norm), "episode_steps": int(episode_steps)})
+                     "obs_norm": False, "episode_steps": int(episode_steps)})
         self._t = 0
         self._self_check()
 
@@ -247,19 +245,6 @@ class MaMuJoCoEnv(TeamEnv):
         self._root_index = np.array([0, 1, 2, nq, nq + 1, nq + 2], dtype=np.intp)
         self._teammates = np.array([[k for k in range(n) if k != i] for i in range(n)], dtype=np.intp)
 
-    def _init_obs_norm(self, obs_norm: bool, obs_sizes: list[int], d_obs: int) -> None:
-        """Running observation statistics over each agent's own entries (not padding or id)."""
-        n = len(obs_sizes)
-        self.obs_norm = obs_norm
-        self.obs_norm_update = True
-        """Update the running statistics with every observation (set False to freeze them)."""
-        self._norm_mask = np.zeros((n, d_obs), dtype=bool)
-        for i, size in enumerate(obs_sizes):
-            self._norm_mask[i, :size] = True
-        self._norm_count = 0
-        self._norm_mean: np.ndarray = np.zeros((n, d_obs))
-        self._norm_m2: np.ndarray = np.zeros((n, d_obs))
-
     # construction helpers ----------------------------------------------------------------------
     def _used_fields(self) -> tuple[str, ...]:
         cats = {c for depth in self.ma_env.local_categories for c in depth} | set(self.ma_env.global_categories)
@@ -327,17 +312,7 @@ class MaMuJoCoEnv(TeamEnv):
         return np.add(used, self._act_center, out=used)
 
     def _obs(self) -> np.ndarray:
-        obs = self._raw_obs()
-        if self.obs_norm:
-            if self.obs_norm_update:
-                self._norm_count += 1
-                delta = obs - self._norm_mean
-                self._norm_mean += delta / self._norm_count
-                self._norm_m2 += delta * (obs - self._norm_mean)
-            var = self._norm_m2 / max(self._norm_count, 1)
-            normed = np.clip((obs - self._norm_mean) / np.sqrt(var + OBS_NORM_EPS), -OBS_NORM_CLIP, OBS_NORM_CLIP)
-            obs = np.where(self._norm_mask, normed, obs)
-        return obs.astype(np.float32)
+        return self._raw_obs().astype(np.float32)
 
     # the contract ----------------------------------------------------------------------------------
     def _reset(self, seed: int | None) -> TeamStep:
@@ -375,38 +350,6 @@ class MaMuJoCoEnv(TeamEnv):
             / self._act_half
         return out.astype(np.float32)
 
-    # observation normalisation state -----------------------------------------------------------
-    def get_obs_norm_state(self) -> dict:
-        """JSON-able running statistics: {enabled, count, mean [N][D], var [N][D], clip, eps}."""
-        if not self.obs_norm:
-            return {"enabled": False}
-        var = self._norm_m2 / max(self._norm_count, 1)
-        return {"enabled": True, "count": int(self._norm_count), "mean": self._norm_mean.tolist(),
-                "var": var.tolist(), "clip": OBS_NORM_CLIP, "eps": OBS_NORM_EPS}
-
-    def set_obs_norm_state(self, state: dict) -> None:
-        """Restore what :meth:`get_obs_norm_state` returned (e.g. from a dataset or a policy)."""
-        what = f"{self.spec.env_id}: observation normalisation state"
-        if not isinstance(state, dict) or "enabled" not in state:
-            raise UserError(f"{what}: expected a dict with key 'enabled' (from get_obs_norm_state)")
-        if bool(state["enabled"]) != self.obs_norm:
-            raise UserError(f"{what}: 'enabled' is {state['enabled']} but this env has obs_norm={self.obs_norm}")
-        if not self.obs_norm:
-            return
-        shape = self._norm_mean.shape
-        try:
-            mean = np.asarray(state["mean"], dtype=np.float64)
-            var = np.asarray(state["var"], dtype=np.float64)
-            count = int(state["count"])
-        except (KeyError, TypeError, ValueError) as e:
-            raise UserError(f"{what}: expected fields count, mean, var ({e})") from None
-        for name, value in (("mean", mean), ("var", var)):
-            if value.shape != shape or not np.isfinite(value).all():
-                raise UserError(f"{what}: field '{name}' has shape {value.shape}, expected finite {list(shape)}")
-        if count < 0 or (var < 0).any():
-            raise UserError(f"{what}: 'count' and 'var' must be >= 0")
-        self._norm_count, self._norm_mean, self._norm_m2 = count, mean.copy(), var * max(count, 1)
-
 
 def make(cfg: MamujocoOptions) -> MaMuJoCoEnv:
     """Build ``cfg.env`` (registered in ``ma2cl.collect.registry`` for the mamujoco/... ids)."""
@@ -416,5 +359,5 @@ def make(cfg: MamujocoOptions) -> MaMuJoCoEnv:
     if cfg.episode_steps < 0:
         raise UserError(f"--episode-steps {cfg.episode_steps}: expected >= 1, or 0 for the default "
                         f"({DEFAULT_EPISODE_STEPS})")
-    return MaMuJoCoEnv(layout, agent_obsk=cfg.agent_obsk, agent_id=cfg.agent_id, obs_norm=cfg.obs_norm,
+    return MaMuJoCoEnv(layout, agent_obsk=cfg.agent_obsk, agent_id=cfg.agent_id,
                        episode_steps=cfg.episode_steps or DEFAULT_EPISODE_STEPS)

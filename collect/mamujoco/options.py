@@ -8,6 +8,7 @@ from typing import Annotated
 import tyro
 
 from ma2cl.collect.options import EnvOptions
+from ma2cl.core.errors import UserError
 
 
 @dataclass
@@ -21,4 +22,11 @@ class MamujocoOptions(EnvOptions):
     agent_id: bool = True
     """Append a one-hot agent id to each observation."""
     obs_norm: bool = False
-    """Running observation normalisation (statistics stored with datasets and policies)."""
+    """Removed: running observation normalisation, whose statistics were never saved with policies nor used in
+    evaluation. Only false is accepted (the field stays so that saved configs load)."""
+
+    def __post_init__(self) -> None:
+        if self.obs_norm:
+            raise UserError("--obs-norm: removed (its running statistics were never saved with policies nor used "
+                            "in evaluation); drop the flag, or set obs_norm to false in the config")
+        super().__post_init__()
