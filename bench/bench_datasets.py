@@ -53,19 +53,42 @@ def main() -> None:
             p = Path(tmp) / f"state-{chunk_bytes}"
             write_s = _write(p, state, episodes)
             size = sum(f.stat().st_size for f in p.glob("shard-*.h5"))
-            print(json.dumps({"kind": "state", "chunk_bytes": chunk_bytes, "bytes": size, "write_s": round(write_s, 3),
-                              "disk_windows_per_s": round(_rate(p, seconds))}), flush=True)
+            print(
+                json.dumps(
+                    {
+                        "kind": "state",
+                        "chunk_bytes": chunk_bytes,
+                        "bytes": size,
+                        "write_s": round(write_s, 3),
+                        "disk_windows_per_s": round(_rate(p, seconds)),
+                    }
+                ),
+                flush=True,
+            )
         fmt.STATE_CHUNK_BYTES = default
         image = synthetic_spec("image", n_agents=3)
         episodes = synthetic_episodes(image, [240] * (2 if quick else 8))
-        for name, kw in (("gzip-1", dict(image_compression="gzip", image_level=1)),
-                         ("lzf", dict(image_compression="lzf")), ("none", dict(image_compression=None))):
+        for name, kw in (
+            ("gzip-1", dict(image_compression="gzip", image_level=1)),
+            ("lzf", dict(image_compression="lzf")),
+            ("none", dict(image_compression=None)),
+        ):
             p = Path(tmp) / f"image-{name}"
             write_s = _write(p, image, episodes, **kw)
             size = sum(f.stat().st_size for f in p.glob("shard-*.h5"))
-            print(json.dumps({"kind": "image", "compression": name, "chunk_steps": 1, "bytes": size,
-                              "write_s": round(write_s, 3), "disk_windows_per_s": round(_rate(p, seconds))}),
-                  flush=True)
+            print(
+                json.dumps(
+                    {
+                        "kind": "image",
+                        "compression": name,
+                        "chunk_steps": 1,
+                        "bytes": size,
+                        "write_s": round(write_s, 3),
+                        "disk_windows_per_s": round(_rate(p, seconds)),
+                    }
+                ),
+                flush=True,
+            )
 
 
 if __name__ == "__main__":

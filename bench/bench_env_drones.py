@@ -30,20 +30,28 @@ def main() -> None:
     parser.add_argument("--agents", type=int, nargs="+", default=[2, 4, 8])
     parser.add_argument("--cpu-time", action="store_true", help="time this process's CPU time (shared machines)")
     args = parser.parse_args()
-    print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} CPU cores, "
-          f"OMP_NUM_THREADS={os.environ.get('OMP_NUM_THREADS', 'unset')}, "
-          f"{'CPU' if args.cpu_time else 'wall'} time\n")
+    print(
+        f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} CPU cores, "
+        f"OMP_NUM_THREADS={os.environ.get('OMP_NUM_THREADS', 'unset')}, "
+        f"{'CPU' if args.cpu_time else 'wall'} time\n"
+    )
     print("| drones | obs | act | env steps/s | bare steps/s | ratio | env x real time |")
     print("| ---: | --- | --- | ---: | ---: | ---: | ---: |")
     for obs, act in (("kin", "rpm"), ("kin", "pid"), ("rgb", "rpm"), ("rgb", "pid")):
         for n in args.agents:
-            cfg = EnvBenchConfig(env=EnvConfig("drones/flock", obs=obs, act=act, agents=n),
-                                 steps=args.kin_steps if obs == "kin" else args.rgb_steps, repeats=args.repeats,
-                                 cpu_time=args.cpu_time)
+            cfg = EnvBenchConfig(
+                env=EnvConfig("drones/flock", obs=obs, act=act, agents=n),
+                steps=args.kin_steps if obs == "kin" else args.rgb_steps,
+                repeats=args.repeats,
+                cpu_time=args.cpu_time,
+            )
             with contextlib.redirect_stdout(io.StringIO()):
                 r = bench_env(cfg)
-            print(f"| {n} | {obs} | {act} | {r['steps_per_s']:.0f} | {r['bare_steps_per_s']:.0f} | "
-                  f"{r['ratio']:.2f} | {r['steps_per_s'] / 48:.1f} |", flush=True)
+            print(
+                f"| {n} | {obs} | {act} | {r['steps_per_s']:.0f} | {r['bare_steps_per_s']:.0f} | "
+                f"{r['ratio']:.2f} | {r['steps_per_s'] / 48:.1f} |",
+                flush=True,
+            )
 
 
 if __name__ == "__main__":

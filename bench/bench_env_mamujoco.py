@@ -55,9 +55,11 @@ def main() -> None:
             raw = max(raw, bare_steps_per_s(cfg, args.steps, seed=r, cpu_time=not args.wall))
             ours = max(ours, adapter_steps_per_s(cfg, args.steps, seed=r, cpu_time=not args.wall))
         rows.append({"env": env_id, "raw_steps_per_s": raw, "adapter_steps_per_s": ours, "ratio": ours / raw})
-    print(f"machine: {platform.machine()}, {os.cpu_count()} cores, 1 core per loop, "
-          f"{'wall' if args.wall else 'CPU'} time, {args.steps} steps x best of {args.repeats}, "
-          f"agent_obsk=1, agent_id on, obs_norm off\n")
+    print(
+        f"machine: {platform.machine()}, {os.cpu_count()} cores, 1 core per loop, "
+        f"{'wall' if args.wall else 'CPU'} time, {args.steps} steps x best of {args.repeats}, "
+        f"agent_obsk=1, agent_id on, obs_norm off\n"
+    )
     print("| env | raw parallel_env steps/s | adapter steps/s | adapter / raw |")
     print("| --- | ---: | ---: | ---: |")
     for r in rows:

@@ -15,12 +15,16 @@ from ma2cl.core.config import parse
 
 
 def table(result: dict) -> str:
-    lines = ["| case | batch | update ms | samples/s | objective fwd+bwd ms | encoder work ms | overhead |",
-             "| --- | --- | --- | --- | --- | --- | --- |"]
+    lines = [
+        "| case | batch | update ms | samples/s | objective fwd+bwd ms | encoder work ms | overhead |",
+        "| --- | --- | --- | --- | --- | --- | --- |",
+    ]
     for r in result["results"]:
-        lines.append(f"| {r['case']} N={r['n_agents']} obs {'x'.join(map(str, r['obs_shape']))} | {r['batch']} | "
-                     f"{r['update_ms']:.1f} | {r['samples_per_s']:.0f} | {r['objective_ms']:.1f} | "
-                     f"{r['encoder_ms']:.1f} | {100 * r['overhead_ratio']:+.0f}% |")
+        lines.append(
+            f"| {r['case']} N={r['n_agents']} obs {'x'.join(map(str, r['obs_shape']))} | {r['batch']} | "
+            f"{r['update_ms']:.1f} | {r['samples_per_s']:.0f} | {r['objective_ms']:.1f} | "
+            f"{r['encoder_ms']:.1f} | {100 * r['overhead_ratio']:+.0f}% |"
+        )
     return "\n".join(lines)
 
 

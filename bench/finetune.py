@@ -89,10 +89,24 @@ def train_sps(env: EnvOptions, algo: str, cfg: FinetuneBenchConfig) -> dict:
 
     n_envs, rollout = bench_shape(env, algo, cfg)
     with tempfile.TemporaryDirectory() as tmp:
-        run = finetune(FinetuneConfig(env=env, algo=algo, preset=cfg.preset, envs=n_envs, rollout=rollout,
-                                      workers=cfg.workers, steps=cfg.updates * n_envs * rollout, seed=cfg.seed,
-                                      out=Path(tmp) / "run", eval_every=0, final_eval=False,
-                                      checkpoint_every=10**12, tensorboard=False, progress=False))
+        run = finetune(
+            FinetuneConfig(
+                env=env,
+                algo=algo,
+                preset=cfg.preset,
+                envs=n_envs,
+                rollout=rollout,
+                workers=cfg.workers,
+                steps=cfg.updates * n_envs * rollout,
+                seed=cfg.seed,
+                out=Path(tmp) / "run",
+                eval_every=0,
+                final_eval=False,
+                checkpoint_every=10**12,
+                tensorboard=False,
+                progress=False,
+            )
+        )
         rows = read_metrics(run)
     return {"envs": n_envs, "batch": n_envs * rollout, **time_shares(rows, n_envs * rollout)}
 
@@ -111,8 +125,14 @@ def time_shares(rows: list[dict], batch: int) -> dict:
     update_s = sum(r["perf/update_s"] for r in rows)
     total = rollout_s + update_s
     steps = len(rows) * batch
-    return {"train_sps": steps / total, "rollout_sps": steps / rollout_s, "env_share": env_s / total,
-            "act_share": (rollout_s - env_s) / total, "update_share": update_s / total, "timed_s": total}
+    return {
+        "train_sps": steps / total,
+        "rollout_sps": steps / rollout_s,
+        "env_share": env_s / total,
+        "act_share": (rollout_s - env_s) / total,
+        "update_share": update_s / total,
+        "timed_s": total,
+    }
 
 
 def bench_finetune(cfg: FinetuneBenchConfig) -> list[dict]:
@@ -127,22 +147,33 @@ def bench_finetune(cfg: FinetuneBenchConfig) -> list[dict]:
             raise UserError(f"--{name.replace('_', '-')} {v}: expected a positive number")
     torch.set_num_threads(1)
     results = []
-    print(f"{'env':<28} {'algo':<6} {'envs':>5} {'batch':>6} {'raw env/s':>10} {'train/s':>8} {'env wait':>9} "
-          f"{'act+buf':>8} {'update':>7} {'learner':>8}")
+    print(
+        f"{'env':<28} {'algo':<6} {'envs':>5} {'batch':>6} {'raw env/s':>10} {'train/s':>8} {'env wait':>9} "
+        f"{'act+buf':>8} {'update':>7} {'learner':>8}"
+    )
     for env_id in cfg.envs:
         env = env_options(env_id)
         raws: dict[int, float] = {}
         for algo in cfg.algos:
             t = train_sps(env, algo, cfg)
-            if t["envs"] not in raws:           # the raw loop with the same environments and workers
+            if t["envs"] not in raws:  # the raw loop with the same environments and workers
                 raws[t["envs"]] = raw_env_sps(env, t["envs"], cfg.workers, cfg.raw_steps, cfg.seed)
             raw = raws[t["envs"]]
-            row = {"env": env_id, "algo": algo, "workers": cfg.workers, "raw_sps": raw, **t,
-                   "learner_share": 1.0 - t["train_sps"] / raw}
+            row = {
+                "env": env_id,
+                "algo": algo,
+                "workers": cfg.workers,
+                "raw_sps": raw,
+                **t,
+                "learner_share": 1.0 - t["train_sps"] / raw,
+            }
             results.append(row)
-            print(f"{env_id:<28} {algo:<6} {t['envs']:>5} {t['batch']:>6} {raw:>10.0f} {t['train_sps']:>8.0f} "
-                  f"{100 * t['env_share']:>8.0f}% {100 * t['act_share']:>7.0f}% {100 * t['update_share']:>6.0f}% "
-                  f"{100 * row['learner_share']:>7.0f}%", flush=True)
+            print(
+                f"{env_id:<28} {algo:<6} {t['envs']:>5} {t['batch']:>6} {raw:>10.0f} {t['train_sps']:>8.0f} "
+                f"{100 * t['env_share']:>8.0f}% {100 * t['act_share']:>7.0f}% {100 * t['update_share']:>6.0f}% "
+                f"{100 * row['learner_share']:>7.0f}%",
+                flush=True,
+            )
     if cfg.json_out is not None:
         cfg.json_out.parent.mkdir(parents=True, exist_ok=True)
         cfg.json_out.write_text(json.dumps(results, indent=2) + "\n")

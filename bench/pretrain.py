@@ -75,8 +75,16 @@ def _best_ms(fns: dict, iters: int, warmup: int, device: torch.device) -> dict[s
     return {name: 1000.0 * min(t) for name, t in times.items()}
 
 
-def measure(spec, enc_cfg: EncoderConfig, objective: str, batch: int, iters: int, warmup: int,
-            device: torch.device, seed: int = 0) -> dict:
+def measure(
+    spec,
+    enc_cfg: EncoderConfig,
+    objective: str,
+    batch: int,
+    iters: int,
+    warmup: int,
+    device: torch.device,
+    seed: int = 0,
+) -> dict:
     """Times of one case: full update, objective fwd+bwd, encoder-only work (ms), and derived rates."""
     from ma2cl.pretrain.train import PretrainConfig, make_optimizer, train_step
 
@@ -110,9 +118,16 @@ def measure(spec, enc_cfg: EncoderConfig, objective: str, batch: int, iters: int
 
     ms = _best_ms({"update": full, "objective": objective_only, "encoder": encoder_only}, iters, warmup, device)
     update, fwd_bwd, enc = ms["update"], ms["objective"], ms["encoder"]
-    return {"batch": batch, "n_agents": spec.n_agents, "obs_shape": list(spec.obs_shape),
-            "update_ms": update, "samples_per_s": batch / (update / 1000.0),
-            "objective_ms": fwd_bwd, "encoder_ms": enc, "overhead_ratio": (fwd_bwd - enc) / enc}
+    return {
+        "batch": batch,
+        "n_agents": spec.n_agents,
+        "obs_shape": list(spec.obs_shape),
+        "update_ms": update,
+        "samples_per_s": batch / (update / 1000.0),
+        "objective_ms": fwd_bwd,
+        "encoder_ms": enc,
+        "overhead_ratio": (fwd_bwd - enc) / enc,
+    }
 
 
 def bench_pretrain(cfg: PretrainBenchConfig) -> dict:
@@ -133,10 +148,15 @@ def bench_pretrain(cfg: PretrainBenchConfig) -> dict:
         for b in cfg.cnn_batches:
             r = measure(spec, EncoderConfig(kind="cnn"), cfg.objective, b, cfg.iters, cfg.warmup, device, cfg.seed)
             results.append({"case": "cnn", **r})
-    out = {"bench": "pretrain", "objective": cfg.objective, "device": kind,
-           "device_name": torch.cuda.get_device_name(0) if kind == "cuda"
-           else platform.processor() or platform.machine(),
-           "threads": cfg.threads, "torch": torch.__version__, "results": results}
+    out = {
+        "bench": "pretrain",
+        "objective": cfg.objective,
+        "device": kind,
+        "device_name": torch.cuda.get_device_name(0) if kind == "cuda" else platform.processor() or platform.machine(),
+        "threads": cfg.threads,
+        "torch": torch.__version__,
+        "results": results,
+    }
     text = json.dumps(out, indent=2)
     print(text)
     if cfg.out is not None:

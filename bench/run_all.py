@@ -30,7 +30,7 @@ def run(args: list[str]) -> dict:
     if out.returncode != 0:
         raise SystemExit(f"ma2cl {shlex.join(args)} failed:\n{out.stderr[-3000:]}")
     text = out.stdout.strip()
-    return json.loads(text[text.index("{"):])
+    return json.loads(text[text.index("{") :])
 
 
 def machine() -> str:
@@ -60,12 +60,16 @@ def main() -> None:
     rows: list[tuple[str, str, str, str, str, str]] = []  # stage, what, rate, baseline, ratio, command
 
     def add(stage, what, rate, base_name, base, ratio, cmd):
-        rows.append((stage, what, f"{rate:,.0f}", f"{base_name} {base:,.0f}", f"{ratio:.2f}x",
-                     "ma2cl " + shlex.join(cmd)))
+        rows.append(
+            (stage, what, f"{rate:,.0f}", f"{base_name} {base:,.0f}", f"{ratio:.2f}x", "ma2cl " + shlex.join(cmd))
+        )
 
     steps = "500" if q else "2000"
-    for env in (["drones/flock", "--obs", "kin", "--act", "rpm"], ["drones/flock", "--obs", "kin", "--act", "pid"],
-                ["drones/flock", "--obs", "rgb", "--act", "pid"]):
+    for env in (
+        ["drones/flock", "--obs", "kin", "--act", "rpm"],
+        ["drones/flock", "--obs", "kin", "--act", "pid"],
+        ["drones/flock", "--obs", "rgb", "--act", "pid"],
+    ):
         env_steps = "200" if "rgb" in env else steps
         cmd = ["bench", "env", *env, "--agents", "4", "--steps", env_steps, "--cpu-time", "--json"]
         r = run(cmd)
@@ -77,32 +81,85 @@ def main() -> None:
     for env in (["drones/flock", "--policy", "scripted"], ["mamujoco/HalfCheetah-6x1", "--policy", "random"]):
         cmd = ["bench", "collect", *env, "--episodes", "2" if q else "6"]
         r = run(cmd)
-        add("collect", f"{env[0]} (1 worker, with writing)", r["collect_1w_steps_per_s"], "stepping only",
-            r["step_only_steps_per_s"], r["ratio_collect_to_step_only"], cmd)
-        add("collect", f"{env[0]} (2 workers)", r["collect_2w_steps_per_s"], "1 worker",
-            r["collect_1w_steps_per_s"], r["ratio_2w_to_1w"], cmd)
+        add(
+            "collect",
+            f"{env[0]} (1 worker, with writing)",
+            r["collect_1w_steps_per_s"],
+            "stepping only",
+            r["step_only_steps_per_s"],
+            r["ratio_collect_to_step_only"],
+            cmd,
+        )
+        add(
+            "collect",
+            f"{env[0]} (2 workers)",
+            r["collect_2w_steps_per_s"],
+            "1 worker",
+            r["collect_1w_steps_per_s"],
+            r["ratio_2w_to_1w"],
+            cmd,
+        )
 
     with tempfile.TemporaryDirectory() as tmp:
         for name, env in (("state", ["drones/flock", "--obs", "kin"]), ("image", ["drones/flock", "--obs", "rgb"])):
             data = Path(tmp) / name
-            subprocess.run([MA2CL, "collect", *env, "--policy", "scripted", "--episodes", "4", "--episode-steps", "120",
-                            "--workers", "2", "--out", str(data), "--no-progress"],
-                           check=True, capture_output=True, cwd=ROOT)
+            subprocess.run(
+                [
+                    MA2CL,
+                    "collect",
+                    *env,
+                    "--policy",
+                    "scripted",
+                    "--episodes",
+                    "4",
+                    "--episode-steps",
+                    "120",
+                    "--workers",
+                    "2",
+                    "--out",
+                    str(data),
+                    "--no-progress",
+                ],
+                check=True,
+                capture_output=True,
+                cwd=ROOT,
+            )
             cmd = ["bench", "sample", str(data), "--seconds", "1" if q else "3"]
             r = run(cmd)
             cmd[2] = f"<{name} dataset>"
-            add("sample", f"{name} windows (t-1, t), RAM cache", r["cache_windows_per_s"], "NumPy fancy indexing",
-                r["numpy_windows_per_s"], r["ratio_cache_to_numpy"], cmd)
-            add("sample", f"{name} windows (t-1, t), from disk", r["disk_windows_per_s"], "NumPy fancy indexing",
-                r["numpy_windows_per_s"], r["ratio_disk_to_numpy"], cmd)
+            add(
+                "sample",
+                f"{name} windows (t-1, t), RAM cache",
+                r["cache_windows_per_s"],
+                "NumPy fancy indexing",
+                r["numpy_windows_per_s"],
+                r["ratio_cache_to_numpy"],
+                cmd,
+            )
+            add(
+                "sample",
+                f"{name} windows (t-1, t), from disk",
+                r["disk_windows_per_s"],
+                "NumPy fancy indexing",
+                r["numpy_windows_per_s"],
+                r["ratio_disk_to_numpy"],
+                cmd,
+            )
 
     cmd = ["bench", "pretrain", "--case", "all"] + (["--iters", "5"] if q else ["--iters", "15"])
     r = run(cmd)
     for case in r["results"]:
         shape = "x".join(map(str, case["obs_shape"]))
         encoder_only = case["batch"] / (case["encoder_ms"] / 1000)
-        add("pretrain", f"MA2CL update, {case['case']} N={case['n_agents']} obs {shape}, batch {case['batch']}",
-            case["samples_per_s"], "encoder work alone", encoder_only, case["samples_per_s"] / encoder_only, cmd)
+        add(
+            "pretrain",
+            f"MA2CL update, {case['case']} N={case['n_agents']} obs {shape}, batch {case['batch']}",
+            case["samples_per_s"],
+            "encoder work alone",
+            encoder_only,
+            case["samples_per_s"] / encoder_only,
+            cmd,
+        )
 
     with tempfile.TemporaryDirectory() as tmp:
         out_json = Path(tmp) / "finetune.json"
@@ -110,15 +167,28 @@ def main() -> None:
         print("$ ma2cl " + shlex.join(cmd), flush=True)
         subprocess.run([MA2CL, *cmd, "--json-out", str(out_json)], check=True, capture_output=True, cwd=ROOT)
         for case in json.loads(out_json.read_text()):
-            add("finetune", f"{case['algo']} {case['env']} (batch {case['batch']}; learner share "
-                f"{100 * case['learner_share']:.0f}%)", case["train_sps"], "raw env, same workers",
-                case["raw_sps"], case["train_sps"] / case["raw_sps"], cmd)
+            add(
+                "finetune",
+                f"{case['algo']} {case['env']} (batch {case['batch']}; learner share "
+                f"{100 * case['learner_share']:.0f}%)",
+                case["train_sps"],
+                "raw env, same workers",
+                case["raw_sps"],
+                case["train_sps"] / case["raw_sps"],
+                cmd,
+            )
 
-    lines = ["# Throughput of every stage", "",
-             f"Generated by `python bench/run_all.py{' --quick' if q else ''}` on {time.strftime('%Y-%m-%d')}, "
-             f"machine: {machine()}.", "Rates are steps, windows or samples per second; the ratio divides the "
-             "stage's rate by its baseline's, both measured by the same command in the same run.", "",
-             "| stage | what | rate /s | baseline /s | ratio | command |", "| --- | --- | ---: | --- | ---: | --- |"]
+    lines = [
+        "# Throughput of every stage",
+        "",
+        f"Generated by `python bench/run_all.py{' --quick' if q else ''}` on {time.strftime('%Y-%m-%d')}, "
+        f"machine: {machine()}.",
+        "Rates are steps, windows or samples per second; the ratio divides the "
+        "stage's rate by its baseline's, both measured by the same command in the same run.",
+        "",
+        "| stage | what | rate /s | baseline /s | ratio | command |",
+        "| --- | --- | ---: | --- | ---: | --- |",
+    ]
     lines += [f"| {a} | {b} | {c} | {d} | {e} | `{f}` |" for a, b, c, d, e, f in rows]
     args.out.write_text("\n".join(lines) + "\n")
     print("\n".join(lines))

@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import tyro
+
 from ma2cl.core.jsonio import write_json
 from ma2cl.datasets.reader import open_dataset
 

@@ -91,8 +91,10 @@ class ZeroPolicy:
 def _scripted(spec: TeamSpec, noise: float, deterministic: bool) -> BehaviourPolicy:
     """The drones' scripted formation flight (``ma2cl.collect.drones.policy.ScriptedPolicy``)."""
     if not spec.env_id.startswith("drones/"):
-        raise UserError(f"--policy scripted: no scripted policy for '{spec.env_id}' (it exists for drones/...; "
-                        f"use --policy random, zero or a trained run directory)")
+        raise UserError(
+            f"--policy scripted: no scripted policy for '{spec.env_id}' (it exists for drones/...; "
+            f"use --policy random, zero or a trained run directory)"
+        )
     from ma2cl.collect.drones.policy import ScriptedPolicy
 
     return ScriptedPolicy(spec, noise, 0)
@@ -117,8 +119,10 @@ def run_loader() -> Callable[[Path, TeamSpec, bool], BehaviourPolicy]:
     """The loader of trained runs (entry point ``run`` of group ``ma2cl.behaviour_policies``)."""
     found = entry_points(group=LOADER_GROUP, name="run")
     if not found:
-        raise UserError(f"--policy RUN_DIR: no loader of trained runs is installed (entry point 'run' of group "
-                        f"'{LOADER_GROUP}'; reinstall ma2cl with 'make setup')")
+        raise UserError(
+            f"--policy RUN_DIR: no loader of trained runs is installed (entry point 'run' of group "
+            f"'{LOADER_GROUP}'; reinstall ma2cl with 'make setup')"
+        )
     return next(iter(found)).load()
 
 
@@ -128,6 +132,8 @@ def make_policy(name: str, spec: TeamSpec, noise: float = 0.3, deterministic: bo
         return POLICIES[name](spec, noise, deterministic)
     path = Path(name)
     if not path.is_dir():
-        raise UserError(f"--policy {name}: expected {', '.join(POLICIES)} or the directory of a trained run "
-                        f"(written by 'ma2cl finetune')")
+        raise UserError(
+            f"--policy {name}: expected {', '.join(POLICIES)} or the directory of a trained run "
+            f"(written by 'ma2cl finetune')"
+        )
     return run_loader()(path, spec, deterministic)

@@ -31,9 +31,22 @@ from ma2cl.core.config import command_line_flags, from_dict
 from ma2cl.core.env import TeamEnv
 from ma2cl.core.errors import UserError
 
-__all__ = ["EnvFamily", "EnvOptions", "FAMILIES", "register_family", "family_of", "env_ids", "env_options",
-           "options_from_json", "resolve_options", "options_for_command_line", "make_env", "EnvConfig",
-           "DronesOptions", "MamujocoOptions"]
+__all__ = [
+    "EnvFamily",
+    "EnvOptions",
+    "FAMILIES",
+    "register_family",
+    "family_of",
+    "env_ids",
+    "env_options",
+    "options_from_json",
+    "resolve_options",
+    "options_for_command_line",
+    "make_env",
+    "EnvConfig",
+    "DronesOptions",
+    "MamujocoOptions",
+]
 
 
 @dataclass(frozen=True)
@@ -68,8 +81,13 @@ FAMILIES: dict[str, EnvFamily] = {}
 """id prefix -> family (``register_family`` adds to it)."""
 
 
-def register_family(prefix: str, options: type[EnvOptions], make: Callable[[Any], TeamEnv] | None = None,
-                    ids: Callable[[], list[str]] | None = None, module: str | None = None) -> EnvFamily:
+def register_family(
+    prefix: str,
+    options: type[EnvOptions],
+    make: Callable[[Any], TeamEnv] | None = None,
+    ids: Callable[[], list[str]] | None = None,
+    module: str | None = None,
+) -> EnvFamily:
     """Register the environment family ``prefix/...``. ``make`` and ``ids`` default to the functions
     of that name in ``module`` (imported on first use, so a heavy simulator loads only when needed)."""
     if not prefix or "/" in prefix:
@@ -78,8 +96,13 @@ def register_family(prefix: str, options: type[EnvOptions], make: Callable[[Any]
         raise TypeError(f"options of family '{prefix}': expected a dataclass subclassing EnvOptions, got {options!r}")
     if (make is None or ids is None) and module is None:
         raise ValueError(f"family '{prefix}': pass make and ids, or the module that defines them")
-    family = EnvFamily(prefix, options, make or _from_module(module, "make", prefix),
-                       ids or _from_module(module, "ids", prefix), module)
+    family = EnvFamily(
+        prefix,
+        options,
+        make or _from_module(module, "make", prefix),
+        ids or _from_module(module, "ids", prefix),
+        module,
+    )
     FAMILIES[prefix] = family
     return family
 
@@ -96,8 +119,10 @@ def family_of(env_id: str) -> EnvFamily:
     """The family of an environment id (UserError naming the known families if there is none)."""
     prefix = env_id.split("/", 1)[0] if isinstance(env_id, str) else ""
     if not isinstance(env_id, str) or "/" not in env_id or prefix not in FAMILIES:
-        raise UserError(f"unknown environment id '{env_id}': expected one of "
-                        f"{', '.join(f + '/...' for f in FAMILIES)} (e.g. drones/flock, mamujoco/HalfCheetah-6x1)")
+        raise UserError(
+            f"unknown environment id '{env_id}': expected one of "
+            f"{', '.join(f + '/...' for f in FAMILIES)} (e.g. drones/flock, mamujoco/HalfCheetah-6x1)"
+        )
     return FAMILIES[prefix]
 
 
@@ -132,8 +157,10 @@ def check_options(options: EnvOptions) -> None:
     among its Literal choices (what the command line checks): a UserError naming it otherwise."""
     family = family_of(options.env)
     if not isinstance(options, family.options):
-        raise UserError(f"{options.env}: expected {family.options.__name__} (the options of {family.prefix}/...), "
-                        f"got {type(options).__name__}")
+        raise UserError(
+            f"{options.env}: expected {family.options.__name__} (the options of {family.prefix}/...), "
+            f"got {type(options).__name__}"
+        )
     hints = typing.get_type_hints(type(options))
     for f in dataclasses.fields(options):
         tp, value = _unwrap(hints[f.name]), getattr(options, f.name)

@@ -85,8 +85,18 @@ class _AutoReset:
 
 
 def _pack(step: TeamStep, final_obs, final_gs, ret, length) -> tuple:
-    return (step.obs, step.global_state, step.labels, step.reward, step.terminated, step.truncated,
-            final_obs, final_gs, ret, length)
+    return (
+        step.obs,
+        step.global_state,
+        step.labels,
+        step.reward,
+        step.terminated,
+        step.truncated,
+        final_obs,
+        final_gs,
+        ret,
+        length,
+    )
 
 
 def _worker(conn, cfg: EnvOptions, ks: list[int], seed_fn, parent_pid: int) -> None:
@@ -129,8 +139,14 @@ class VecTeamEnv:
     """K copies of one environment in ``workers`` processes (0 = stepped in this process; unset = one
     per CPU core, at most K). Worker p holds environments ``slices[p]``."""
 
-    def __init__(self, cfg: EnvOptions, n_envs: int, seed: int = 0, workers: int | None = None,
-                 seed_fn: Callable[[int, int], int] | None = None):
+    def __init__(
+        self,
+        cfg: EnvOptions,
+        n_envs: int,
+        seed: int = 0,
+        workers: int | None = None,
+        seed_fn: Callable[[int, int], int] | None = None,
+    ):
         if n_envs < 1:
             raise ValueError(f"n_envs {n_envs}: expected at least 1")
         self.n_envs = n_envs
@@ -170,7 +186,7 @@ class VecTeamEnv:
                 return _stack([e.reset() for e in self._local])
             return _stack([e.step(a) for e, a in zip(self._local, actions)])  # type: ignore[arg-type]
         for c, ks in zip(self._conns, self.slices):
-            c.send((cmd, None if actions is None else actions[ks[0]:ks[-1] + 1]))
+            c.send((cmd, None if actions is None else actions[ks[0] : ks[-1] + 1]))
         return _concat([self._recv(c) for c in self._conns])
 
     def reset(self) -> TeamBatch:
@@ -212,11 +228,16 @@ class VecTeamEnv:
 def _stack(rows: list[tuple]) -> TeamBatch:
     obs, gs, labels, rew, term, trunc, fobs, fgs, ret, length = zip(*rows)
     return TeamBatch(
-        obs=np.stack(obs), global_state=np.stack(gs),
+        obs=np.stack(obs),
+        global_state=np.stack(gs),
         labels={k: np.stack([lab[k] for lab in labels]) for k in labels[0]},
-        reward=np.asarray(rew, np.float32), terminated=np.asarray(term, bool), truncated=np.asarray(trunc, bool),
-        final_obs=np.stack(fobs), final_global_state=np.stack(fgs),
-        episode_return=np.asarray(ret, np.float64), episode_length=np.asarray(length, np.int64),
+        reward=np.asarray(rew, np.float32),
+        terminated=np.asarray(term, bool),
+        truncated=np.asarray(trunc, bool),
+        final_obs=np.stack(fobs),
+        final_global_state=np.stack(fgs),
+        episode_return=np.asarray(ret, np.float64),
+        episode_length=np.asarray(length, np.int64),
     )
 
 
@@ -224,7 +245,8 @@ def _concat(batches: list[TeamBatch]) -> TeamBatch:
     """Workers' batches (in environment order) -> one batch over all K environments."""
     if len(batches) == 1:
         return batches[0]
-    parts = {f.name: np.concatenate([getattr(b, f.name) for b in batches]) for f in fields(TeamBatch)
-             if f.name != "labels"}
+    parts = {
+        f.name: np.concatenate([getattr(b, f.name) for b in batches]) for f in fields(TeamBatch) if f.name != "labels"
+    }
     labels = {k: np.concatenate([b.labels[k] for b in batches]) for k in batches[0].labels}
     return TeamBatch(labels=labels, **parts)

@@ -13,34 +13,73 @@ from ma2cl.core.errors import UserError
 
 # name -> (module, config class, function, one-line help)
 JOBS: dict[str, tuple[str, str, str, str]] = {
-    "collect": ("ma2cl.collect.collector", "CollectConfig", "collect",
-                "Collect joint multi-agent trajectories into a dataset directory."),
+    "collect": (
+        "ma2cl.collect.collector",
+        "CollectConfig",
+        "collect",
+        "Collect joint multi-agent trajectories into a dataset directory.",
+    ),
     "info": ("ma2cl.datasets.jobs", "InfoConfig", "info", "Summarise a dataset directory."),
-    "export": ("ma2cl.datasets.jobs", "ExportConfig", "export",
-               "Export a dataset to LeRobot v3 or Hugging Face parquet (or import one back)."),
-    "pretrain": ("ma2cl.pretrain.train", "PretrainConfig", "pretrain",
-                 "Pretrain an observation encoder on a dataset with a registered objective (--objective)."),
-    "probe": ("ma2cl.pretrain.probe", "ProbeConfig", "probe",
-              "Linear-probe frozen encoders against the dataset's labels."),
-    "finetune": ("ma2cl.finetune.train", "FinetuneConfig", "finetune",
-                 "Train a registered RL algorithm (--algo) online, optionally from a pretrained encoder."),
+    "export": (
+        "ma2cl.datasets.jobs",
+        "ExportConfig",
+        "export",
+        "Export a dataset to LeRobot v3 or Hugging Face parquet (or import one back).",
+    ),
+    "pretrain": (
+        "ma2cl.pretrain.train",
+        "PretrainConfig",
+        "pretrain",
+        "Pretrain an observation encoder on a dataset with a registered objective (--objective).",
+    ),
+    "probe": (
+        "ma2cl.pretrain.probe",
+        "ProbeConfig",
+        "probe",
+        "Linear-probe frozen encoders against the dataset's labels.",
+    ),
+    "finetune": (
+        "ma2cl.finetune.train",
+        "FinetuneConfig",
+        "finetune",
+        "Train a registered RL algorithm (--algo) online, optionally from a pretrained encoder.",
+    ),
     "eval": ("ma2cl.finetune.evaluate", "EvalConfig", "evaluate", "Evaluate a trained policy run."),
     "plot": ("ma2cl.finetune.plot", "PlotConfig", "plot", "Plot learning curves of runs as PNG."),
-    "demo": ("ma2cl.core.demo", "DemoConfig", "demo",
-             "Run the whole pipeline on a small default: collect, pretrain, probe, fine-tune, eval."),
+    "demo": (
+        "ma2cl.core.demo",
+        "DemoConfig",
+        "demo",
+        "Run the whole pipeline on a small default: collect, pretrain, probe, fine-tune, eval.",
+    ),
 }
 
 BENCHES: dict[str, tuple[str, str, str, str]] = {
-    "env": ("ma2cl.bench.env", "EnvBenchConfig", "bench_env",
-            "Environment steps/s next to a bare simulator loop."),
-    "collect": ("ma2cl.bench.collect", "CollectBenchConfig", "bench_collect",
-                "Collection (with writing) steps/s next to stepping alone; 1 vs 2 workers."),
-    "sample": ("ma2cl.bench.sample", "SampleBenchConfig", "bench_sample",
-               "Window sampling rate next to NumPy fancy indexing over the same arrays."),
-    "pretrain": ("ma2cl.bench.pretrain", "PretrainBenchConfig", "bench_pretrain",
-                 "Pretraining update throughput; objective overhead over the encoder alone."),
-    "finetune": ("ma2cl.bench.finetune", "FinetuneBenchConfig", "bench_finetune",
-                 "Fine-tuning steps/s next to the raw environment with the same workers."),
+    "env": ("ma2cl.bench.env", "EnvBenchConfig", "bench_env", "Environment steps/s next to a bare simulator loop."),
+    "collect": (
+        "ma2cl.bench.collect",
+        "CollectBenchConfig",
+        "bench_collect",
+        "Collection (with writing) steps/s next to stepping alone; 1 vs 2 workers.",
+    ),
+    "sample": (
+        "ma2cl.bench.sample",
+        "SampleBenchConfig",
+        "bench_sample",
+        "Window sampling rate next to NumPy fancy indexing over the same arrays.",
+    ),
+    "pretrain": (
+        "ma2cl.bench.pretrain",
+        "PretrainBenchConfig",
+        "bench_pretrain",
+        "Pretraining update throughput; objective overhead over the encoder alone.",
+    ),
+    "finetune": (
+        "ma2cl.bench.finetune",
+        "FinetuneBenchConfig",
+        "bench_finetune",
+        "Fine-tuning steps/s next to the raw environment with the same workers.",
+    ),
 }
 
 

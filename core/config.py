@@ -66,8 +66,11 @@ def from_dict(cls: type[T], data: dict, source: str = "config", missing: Any = d
         if f.name not in data:
             continue
         kwargs[f.name] = _convert(hints[f.name], data[f.name], f"{source}: field '{f.name}'")
-    absent = [f.name for f in fields if f.name not in kwargs and f.default is dataclasses.MISSING
-              and f.default_factory is dataclasses.MISSING]
+    absent = [
+        f.name
+        for f in fields
+        if f.name not in kwargs and f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING
+    ]
     if absent and missing is dataclasses.MISSING:
         raise UserError(f"{source}: missing field(s) {absent} for {cls.__name__}")
     return cls(**kwargs, **{name: missing for name in absent})
@@ -91,8 +94,13 @@ def _convert(tp: Any, value: Any, where: str) -> Any:
     return _checked(value, tp, where) if tp in _TYPE_NAMES else value
 
 
-_TYPE_NAMES: dict[Any, str] = {bool: "true or false", int: "an integer", float: "a number", str: "a string",
-                               (list, tuple): "a list"}
+_TYPE_NAMES: dict[Any, str] = {
+    bool: "true or false",
+    int: "an integer",
+    float: "a number",
+    str: "a string",
+    (list, tuple): "a list",
+}
 
 
 def _checked(value: Any, tp: Any, where: str) -> Any:
@@ -133,7 +141,7 @@ def parse(cls: type[T], args: list[str], prog: str, description: str | None = No
         i = args.index(CONFIG_FLAG)
         if i + 1 >= len(args):
             raise UserError(f"{CONFIG_FLAG} needs a path to a config.json")
-        default = load_json(cls, Path(args[i + 1]), missing=tyro.MISSING)   # flags may supply the rest
+        default = load_json(cls, Path(args[i + 1]), missing=tyro.MISSING)  # flags may supply the rest
         del args[i : i + 2]
     resolve = getattr(cls, "resolve_cli", None)
     if resolve is not None:  # the class depends on a flag (ma2cl pretrain: --objective picks the --loss.* options)
@@ -145,8 +153,13 @@ def parse(cls: type[T], args: list[str], prog: str, description: str | None = No
         current = getattr(default, name) if default is not None else _field_default(cls, name)
         chosen = type(current).for_command_line(args, current, command_line_flags(cls))
         if default is None:  # required fields stay required
-            default = cls(**{f.name: tyro.MISSING for f in dataclasses.fields(typing.cast(Any, cls))
-                             if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING})
+            default = cls(
+                **{
+                    f.name: tyro.MISSING
+                    for f in dataclasses.fields(typing.cast(Any, cls))
+                    if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING
+                }
+            )
         default = dataclasses.replace(typing.cast(Any, default), **{name: chosen})
         doc += f"\nThe environment options shown are those of ENV's family ('{prog} ENV --help' for another's)."
     cfg = typing.cast(T, tyro.cli(cls, args=args, prog=prog, description=doc, default=default))
@@ -168,8 +181,11 @@ def check_finite(cfg: Any, prefix: str = "--") -> None:
         flag = prefix + f.name.replace("_", "-")
         if dataclasses.is_dataclass(value):
             check_finite(value, prefix if tyro.conf.OmitArgPrefixes in marks else flag + ".")
-        elif isinstance(value, float) and not math.isfinite(value) and not (
-                isinstance(f.default, float) and not math.isfinite(f.default)):
+        elif (
+            isinstance(value, float)
+            and not math.isfinite(value)
+            and not (isinstance(f.default, float) and not math.isfinite(f.default))
+        ):
             raise UserError(f"{flag} {value}: expected a finite number")
 
 

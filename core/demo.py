@@ -75,22 +75,89 @@ def demo(cfg: DemoConfig) -> dict:
     log: list = []
     t0 = time.perf_counter()
 
-    _stage("collect", "ma2cl.collect.collector", "CollectConfig", "collect",
-           [*env, "--policy", "scripted",
-            "--episodes", str(cfg.episodes), "--workers", str(cfg.workers), "--out", str(data), *seed], log)
-    _stage("pretrain", "ma2cl.pretrain.train", "PretrainConfig", "pretrain",
-           [str(data), "--objective", "ma2cl", "--encoder", "mlp", "--steps", str(cfg.pretrain_steps),
-            "--batch", "128", "--val-every", str(max(cfg.pretrain_steps // 2, 1)), "--out", str(pre), *seed], log)
-    report = _stage("probe", "ma2cl.pretrain.probe", "ProbeConfig", "probe",
-                    [str(pre), "--data", str(data), "--baseline", "random", "--baseline", "raw",
-                     "--out", str(probe_dir), *seed], log)
-    _stage("finetune", "ma2cl.finetune.train", "FinetuneConfig", "finetune",
-           [*env, "--algo", "mappo", "--encoder", str(pre),
-            "--steps", str(cfg.finetune_steps), "--envs", str(cfg.envs),
-            "--eval-every", str(max(cfg.finetune_steps // 4, 1)), "--eval-episodes", "2", "--out", str(ft), *seed],
-           log)
-    result = _stage("eval", "ma2cl.finetune.evaluate", "EvalConfig", "evaluate",
-                    [str(ft), "--episodes", str(cfg.eval_episodes), *seed], log)
+    _stage(
+        "collect",
+        "ma2cl.collect.collector",
+        "CollectConfig",
+        "collect",
+        [
+            *env,
+            "--policy",
+            "scripted",
+            "--episodes",
+            str(cfg.episodes),
+            "--workers",
+            str(cfg.workers),
+            "--out",
+            str(data),
+            *seed,
+        ],
+        log,
+    )
+    _stage(
+        "pretrain",
+        "ma2cl.pretrain.train",
+        "PretrainConfig",
+        "pretrain",
+        [
+            str(data),
+            "--objective",
+            "ma2cl",
+            "--encoder",
+            "mlp",
+            "--steps",
+            str(cfg.pretrain_steps),
+            "--batch",
+            "128",
+            "--val-every",
+            str(max(cfg.pretrain_steps // 2, 1)),
+            "--out",
+            str(pre),
+            *seed,
+        ],
+        log,
+    )
+    report = _stage(
+        "probe",
+        "ma2cl.pretrain.probe",
+        "ProbeConfig",
+        "probe",
+        [str(pre), "--data", str(data), "--baseline", "random", "--baseline", "raw", "--out", str(probe_dir), *seed],
+        log,
+    )
+    _stage(
+        "finetune",
+        "ma2cl.finetune.train",
+        "FinetuneConfig",
+        "finetune",
+        [
+            *env,
+            "--algo",
+            "mappo",
+            "--encoder",
+            str(pre),
+            "--steps",
+            str(cfg.finetune_steps),
+            "--envs",
+            str(cfg.envs),
+            "--eval-every",
+            str(max(cfg.finetune_steps // 4, 1)),
+            "--eval-episodes",
+            "2",
+            "--out",
+            str(ft),
+            *seed,
+        ],
+        log,
+    )
+    result = _stage(
+        "eval",
+        "ma2cl.finetune.evaluate",
+        "EvalConfig",
+        "evaluate",
+        [str(ft), "--episodes", str(cfg.eval_episodes), *seed],
+        log,
+    )
     total = time.perf_counter() - t0
 
     enc = report["encoders"]
@@ -102,13 +169,22 @@ def demo(cfg: DemoConfig) -> dict:
     print("  probe R^2 (own / teammates / global / mean):")
     for name in names:
         c = enc[name]["categories"]
-        print(f"    {name:<10} " + " / ".join(f"{c.get(k, float('nan')):.3f}" for k in ("own", "teammates", "global"))
-              + f" / {enc[name]['mean']:.3f}")
+        print(
+            f"    {name:<10} "
+            + " / ".join(f"{c.get(k, float('nan')):.3f}" for k in ("own", "teammates", "global"))
+            + f" / {enc[name]['mean']:.3f}"
+        )
     print(f"  fine-tuned MAPPO mean return over {cfg.eval_episodes} episodes: {result['mean_return']:.2f}")
     print(f"  outputs: dataset {data}, encoder {pre}, probe report {probe_dir}, policy {ft}")
-    summary = {"seconds": total, "stages": {t: s for t, _, s in log}, "commands": [c for _, c, _ in log],
-               "probe": {n: {"categories": enc[n]["categories"], "mean": enc[n]["mean"]} for n in names},
-               "mean_return": result["mean_return"], "out": str(out), "config": to_dict(cfg)}
+    summary = {
+        "seconds": total,
+        "stages": {t: s for t, _, s in log},
+        "commands": [c for _, c, _ in log],
+        "probe": {n: {"categories": enc[n]["categories"], "mean": enc[n]["mean"]} for n in names},
+        "mean_return": result["mean_return"],
+        "out": str(out),
+        "config": to_dict(cfg),
+    }
     write_json(out / "summary.json", summary)
     print(f"  summary: {out / 'summary.json'}")
     return summary

@@ -63,13 +63,17 @@ class TeamSpec:
         if set(self.label_agent_axis) != set(self.labels):
             missing = sorted(set(self.labels) - set(self.label_agent_axis))
             extra = sorted(set(self.label_agent_axis) - set(self.labels))
-            raise UserError(f"{self.env_id}: field 'label_agent_axis' must name every label exactly once "
-                            f"(missing {missing}, unknown {extra})")
+            raise UserError(
+                f"{self.env_id}: field 'label_agent_axis' must name every label exactly once "
+                f"(missing {missing}, unknown {extra})"
+            )
         for name, axis in self.label_agent_axis.items():
             shape = tuple(self.labels[name])
             if axis is not None and not (0 <= axis < len(shape) and shape[axis] == self.n_agents):
-                raise UserError(f"{self.env_id}: label '{name}' of shape {list(shape)} has no agent axis {axis} "
-                                f"of size {self.n_agents} (field 'label_agent_axis')")
+                raise UserError(
+                    f"{self.env_id}: label '{name}' of shape {list(shape)} has no agent axis {axis} "
+                    f"of size {self.n_agents} (field 'label_agent_axis')"
+                )
 
     def to_json(self) -> dict:
         d = asdict(self)
@@ -93,8 +97,12 @@ class TeamSpec:
         """The declared agent axis of ``label`` (see ``label_agent_axis``)."""
         return self.label_agent_axis[label]
 
-    def check_compatible(self, other: TeamSpec, what: str, fields: tuple[str, ...] = (
-            "n_agents", "obs_kind", "obs_shape", "obs_dtype", "act_kind", "act_size")) -> None:
+    def check_compatible(
+        self,
+        other: TeamSpec,
+        what: str,
+        fields: tuple[str, ...] = ("n_agents", "obs_kind", "obs_shape", "obs_dtype", "act_kind", "act_size"),
+    ) -> None:
         """Raise a UserError naming the first field where ``other`` differs from this spec."""
         for f in fields:
             a, b = getattr(self, f), getattr(other, f)
@@ -184,8 +192,9 @@ class TeamEnv(abc.ABC):
 
     def _misuse(self, call: str) -> UserError:
         env_id = self.spec.env_id if hasattr(self, "spec") else type(self).__name__
-        why = {_NEW: "before reset()", _ENDED: "after the episode ended; call reset() first",
-               _CLOSED: "after close()"}[self._stage]
+        why = {_NEW: "before reset()", _ENDED: "after the episode ended; call reset() first", _CLOSED: "after close()"}[
+            self._stage
+        ]
         return UserError(f"{env_id}: {call} called {why}")
 
     # helpers for subclasses -----------------------------------------------------------------
@@ -201,8 +210,7 @@ class TeamEnv(abc.ABC):
                 raise UserError(f"{spec.env_id}: discrete actions must be in [0, {spec.act_size})")
             return a
         if a.shape != (spec.n_agents, spec.act_size):
-            raise UserError(f"{spec.env_id}: actions have shape {a.shape}, "
-                            f"expected ({spec.n_agents}, {spec.act_size})")
+            raise UserError(f"{spec.env_id}: actions have shape {a.shape}, expected ({spec.n_agents}, {spec.act_size})")
         a = a.astype(np.float32)  # a fresh copy: clipped in place below
         consts = self.__dict__.get("_action_consts")
         if consts is None or consts[1].shape != a.shape:
@@ -213,8 +221,10 @@ class TeamEnv(abc.ABC):
         # overflow, so it is non-finite exactly when some entry is
         if not math.isfinite(a.reshape(-1) @ consts[0]):
             bad = np.argwhere(~np.isfinite(a))[0]
-            raise UserError(f"{spec.env_id}: action of agent {bad[0]} entry {bad[1]} is {a[tuple(bad)]}; "
-                            f"actions must be finite numbers in [-1, 1]")
+            raise UserError(
+                f"{spec.env_id}: action of agent {bad[0]} entry {bad[1]} is {a[tuple(bad)]}; "
+                f"actions must be finite numbers in [-1, 1]"
+            )
         # (np.clip has a higher fixed cost; array bounds are cheaper than scalars)
         np.minimum(a, consts[1], out=a)
         np.maximum(a, consts[2], out=a)

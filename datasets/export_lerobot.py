@@ -120,8 +120,11 @@ def lerobot_features(spec: TeamSpec, labels: dict[str, tuple[tuple, np.dtype]]) 
     for field, (shape, dtype) in labels.items():
         name = field[len("labels/") :]
         size = int(np.prod(shape, dtype=np.int64))
-        features[f"labels.{name}"] = {"dtype": np.dtype(dtype).name, "shape": (max(size, 1),),
-                                      "names": label_feature_names(name, tuple(shape), spec.agent_axis(name))}
+        features[f"labels.{name}"] = {
+            "dtype": np.dtype(dtype).name,
+            "shape": (max(size, 1),),
+            "names": label_feature_names(name, tuple(shape), spec.agent_axis(name)),
+        }
     return features
 
 

@@ -96,19 +96,25 @@ class DatasetLock:
             except BlockingIOError:
                 held_by = _lock_holder(fd)
                 os.close(fd)
-                raise UserError(f"{self.flag} {self.path}: is being written by {held_by}; wait for it to end "
-                                f"(or stop it) before writing there") from None
+                raise UserError(
+                    f"{self.flag} {self.path}: is being written by {held_by}; wait for it to end "
+                    f"(or stop it) before writing there"
+                ) from None
             try:
                 same = os.fstat(fd).st_ino == os.stat(lock_file).st_ino
             except FileNotFoundError:
                 same = False
             if same:
                 break
-            os.close(fd)   # the previous holder removed the file while we opened it: lock the new one
+            os.close(fd)  # the previous holder removed the file while we opened it: lock the new one
         else:
             raise UserError(f"{self.flag} {self.path}: cannot lock {lock_file} (it keeps being replaced)")
-        holder = {"job": self.job, "pid": os.getpid(), "host": socket.gethostname(),
-                  "started": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds")}
+        holder = {
+            "job": self.job,
+            "pid": os.getpid(),
+            "host": socket.gethostname(),
+            "started": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
+        }
         try:
             os.ftruncate(fd, 0)
             os.write(fd, (json.dumps(holder) + "\n").encode())
@@ -295,7 +301,7 @@ class ShardWriter:
             self.close()
         except (OSError, RuntimeError):
             if exc_type is None:
-                raise   # (else the error that stopped the writing is the one to report)
+                raise  # (else the error that stopped the writing is the one to report)
 
 
 def _raise_as_os_error(e: Exception, path: Path) -> None:

@@ -28,11 +28,13 @@ def outside(job: FinetuneJob, learner, clip: float) -> dict[str, float]:
     data = job.buf.flat()
     with torch.no_grad():
         log_prob, _, _ = learner.policy.evaluate_actions(data["obs"], data["global_state"], data["actions"])
-    per_dim = (log_prob - data["log_prob"]).exp()                      # [B, N, A]
-    joint = (log_prob.sum(-1) - data["log_prob"].sum(-1)).exp()       # [B, N]
+    per_dim = (log_prob - data["log_prob"]).exp()  # [B, N, A]
+    joint = (log_prob.sum(-1) - data["log_prob"].sum(-1)).exp()  # [B, N]
     real = learner.dims.expand_as(per_dim)
-    return {"joint": float(((joint - 1).abs() > clip).float().mean()),
-            "per-dim": float((((per_dim - 1).abs() > clip).float() * real).sum() / real.sum())}
+    return {
+        "joint": float(((joint - 1).abs() > clip).float().mean()),
+        "per-dim": float((((per_dim - 1).abs() > clip).float() * real).sum() / real.sum()),
+    }
 
 
 def main() -> None:
@@ -44,25 +46,43 @@ def main() -> None:
     parser.add_argument("--workers", type=int, default=2)
     args = parser.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
-        cfg = resolve(FinetuneConfig(env=EnvConfig(env=args.env), algo="mat", clip=args.clip, lr=args.lr,
-                                     seed=args.seed, workers=args.workers, out=Path(tmp) / "run", progress=False,
-                                     tensorboard=False))
+        cfg = resolve(
+            FinetuneConfig(
+                env=EnvConfig(env=args.env),
+                algo="mat",
+                clip=args.clip,
+                lr=args.lr,
+                seed=args.seed,
+                workers=args.workers,
+                out=Path(tmp) / "run",
+                progress=False,
+                tensorboard=False,
+            )
+        )
         job = FinetuneJob(cfg)
         try:
             job.start_envs()
             job.rollout(PhaseTimes())
         finally:
             job.close()
-        result = {"env": args.env, "clip": args.clip, "lr": cfg.lr, "epochs": cfg.epochs,
-                  "minibatches": cfg.minibatches, "rows": job.per_update}
+        result = {
+            "env": args.env,
+            "clip": args.clip,
+            "lr": cfg.lr,
+            "epochs": cfg.epochs,
+            "minibatches": cfg.minibatches,
+            "rows": job.per_update,
+        }
         for mode in ("joint", "per-dim"):
             learner = copy.deepcopy(job.learner)
             learner.cfg = dataclasses.replace(cfg, ratio=mode)
             torch.manual_seed(args.seed)
             metrics = learner.update(job.buf)
-            result[f"trained {mode}"] = {"outside after": outside(job, learner, args.clip),
-                                         "mean clip_frac during update": metrics["clip_frac"],
-                                         "approx_kl": metrics["approx_kl"]}
+            result[f"trained {mode}"] = {
+                "outside after": outside(job, learner, args.clip),
+                "mean clip_frac during update": metrics["clip_frac"],
+                "approx_kl": metrics["approx_kl"],
+            }
     print(json.dumps(result, indent=2))
 
 

@@ -53,15 +53,28 @@ def main() -> None:
             continue
         groups.setdefault(re.sub(r"-s\d+$", "", run.name), []).append((steps, values))
         reach = first_reach(steps, values, args.target) if args.target is not None else None
-        lines.append(row(run.name, steps[-1], values[-1], max(values), "not reached" if reach is None else f"{reach:,}"))
+        lines.append(
+            row(run.name, steps[-1], values[-1], max(values), "not reached" if reach is None else f"{reach:,}")
+        )
     for name, curves in groups.items():
         finals = np.array([v[-1] for _, v in curves])
         reaches = [first_reach(s, v, args.target) for s, v in curves] if args.target is not None else []
-        reach = (f"{sum(r is not None for r in reaches)} of {len(curves)}, latest {max(r for r in reaches if r is not None):,}"
-                 if any(r is not None for r in reaches) else "not reached")
-        lines.append(row(f"**{name}** (mean of {len(curves)})", min(s[-1] for s, _ in curves), float(finals.mean()),
-                         float(np.mean([max(v) for _, v in curves])), reach, f" (sd {finals.std(ddof=1):.1f})"
-                         if len(finals) > 1 else ""))
+        reach = (
+            f"{sum(r is not None for r in reaches)} of {len(curves)}, "
+            f"latest {max(r for r in reaches if r is not None):,}"
+            if any(r is not None for r in reaches)
+            else "not reached"
+        )
+        lines.append(
+            row(
+                f"**{name}** (mean of {len(curves)})",
+                min(s[-1] for s, _ in curves),
+                float(finals.mean()),
+                float(np.mean([max(v) for _, v in curves])),
+                reach,
+                f" (sd {finals.std(ddof=1):.1f})" if len(finals) > 1 else "",
+            )
+        )
     print("\n".join(lines))
     if args.plot is not None:
         plot(PlotConfig(runs=list(args.runs), out=args.plot, title="deterministic evaluation return"))

@@ -1,6 +1,7 @@
 """Regenerate docs/results.md from the outputs of the committed scripts.
 
-    python experiments/make_results.py [--demo demo_out] [--studies runs/se_drones runs/se_drones_mat runs/se_cheetah runs/se_cheetah_mat]
+    python experiments/make_results.py [--demo demo_out] \
+        [--studies runs/se_drones runs/se_drones_mat runs/se_cheetah runs/se_cheetah_mat]
 
 Inputs (each produced by the command named in its section of the page):
 - ``DEMO/summary.json``          from ``make demo`` (``ma2cl demo``)
@@ -30,27 +31,47 @@ def main() -> None:
 
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--demo", type=Path, default=ROOT / "demo_out", help="a `ma2cl demo` output directory")
-    ap.add_argument("--studies", type=Path, nargs="+", default=[ROOT / "runs" / s for s in ("se_drones", "se_drones_mat", "se_cheetah", "se_cheetah_mat")],
-                    help="output directories of experiments/sample_efficiency.py")
+    ap.add_argument(
+        "--studies",
+        type=Path,
+        nargs="+",
+        default=[ROOT / "runs" / s for s in ("se_drones", "se_drones_mat", "se_cheetah", "se_cheetah_mat")],
+        help="output directories of experiments/sample_efficiency.py",
+    )
     args = ap.parse_args()
-    out = ["# Results", "",
-           "Everything on this page was produced by committed scripts; each section names its command. "
-           "Unless said otherwise the machine is the project's 2-core x86_64 CPU machine without a GPU, "
-           "shared with other jobs while these ran (absolute rates drift; ratios are measured within one run).", ""]
+    out = [
+        "# Results",
+        "",
+        "Everything on this page was produced by committed scripts; each section names its command. "
+        "Unless said otherwise the machine is the project's 2-core x86_64 CPU machine without a GPU, "
+        "shared with other jobs while these ran (absolute rates drift; ratios are measured within one run).",
+        "",
+    ]
 
     out += ["## `make demo`", ""]
     summary_file = args.demo / "summary.json"
     if summary_file.is_file():
         s = json.loads(summary_file.read_text())
-        out += [f"`make demo` (= `ma2cl demo`) ran the whole pipeline in **{s['seconds']:.0f} s** after setup:", "",
-                "| stage | seconds | command |", "| --- | ---: | --- |"]
+        out += [
+            f"`make demo` (= `ma2cl demo`) ran the whole pipeline in **{s['seconds']:.0f} s** after setup:",
+            "",
+            "| stage | seconds | command |",
+            "| --- | ---: | --- |",
+        ]
         out += [f"| {name} | {sec:.1f} | `{cmd}` |" for (name, sec), cmd in zip(s["stages"].items(), s["commands"])]
-        out += ["", "Probe R^2 on the demo's test episodes (own state / teammates relative / global):", "",
-                "| encoder | own | teammates | global | mean |", "| --- | --- | --- | --- | --- |"]
+        out += [
+            "",
+            "Probe R^2 on the demo's test episodes (own state / teammates relative / global):",
+            "",
+            "| encoder | own | teammates | global | mean |",
+            "| --- | --- | --- | --- | --- |",
+        ]
         for name, r in s["probe"].items():
             c = r["categories"]
-            out.append(f"| {name} | {c.get('own', float('nan')):.3f} | {c.get('teammates', float('nan')):.3f} | "
-                       f"{c.get('global', float('nan')):.3f} | {r['mean']:.3f} |")
+            out.append(
+                f"| {name} | {c.get('own', float('nan')):.3f} | {c.get('teammates', float('nan')):.3f} | "
+                f"{c.get('global', float('nan')):.3f} | {r['mean']:.3f} |"
+            )
         out += ["", f"Fine-tuned MAPPO (from the MA2CL encoder) mean evaluation return: {s['mean_return']:.1f}.", ""]
     else:
         out += [f"(no {summary_file}: run `make demo`)", ""]
@@ -63,34 +84,48 @@ def main() -> None:
             continue
         res = json.loads(f.read_text())
         cfg = res["config"]
-        cmd = (f"python experiments/sample_efficiency.py --out {cfg['out']} --envs {' '.join(cfg['envs'])} "
-               f"--algos {' '.join(cfg['algos'])} --seeds {' '.join(map(str, cfg['seeds']))} --steps {cfg['steps']} "
-               f"--pretrain-steps {cfg['pretrain_steps']} --run-envs {cfg['run_envs']} --workers {cfg['workers']} --evals {cfg['evals']}")
+        cmd = (
+            f"python experiments/sample_efficiency.py --out {cfg['out']} --envs {' '.join(cfg['envs'])} "
+            f"--algos {' '.join(cfg['algos'])} --seeds {' '.join(map(str, cfg['seeds']))} --steps {cfg['steps']} "
+            f"--pretrain-steps {cfg['pretrain_steps']} --run-envs {cfg['run_envs']} --workers {cfg['workers']} "
+            f"--evals {cfg['evals']}"
+        )
         out += [f"Command: `{cmd}` ({res['seconds'] / 60:.0f} min).", ""]
         out += se.markdown(res).splitlines()
         for env_id in res["envs"]:
             tag = env_id.replace("/", "_")
             png = study / f"curves_{tag}.png"
             if png.is_file():
-                name = f"curves_{study.name}_{tag}.png"          # studies may share an environment
+                name = f"curves_{study.name}_{tag}.png"  # studies may share an environment
                 (DOCS / "img").mkdir(exist_ok=True)
                 shutil.copy(png, DOCS / "img" / name)
-                out += ["", f"![{env_id} learning curves](img/{name})",
-                        f"*Mean evaluation return and 95% t-interval over seeds ({env_id}); `{cmd}`.*"]
+                out += [
+                    "",
+                    f"![{env_id} learning curves](img/{name})",
+                    f"*Mean evaluation return and 95% t-interval over seeds ({env_id}); `{cmd}`.*",
+                ]
         out.append("")
 
-    out += ["## What a larger machine or a GPU would add", "",
-            "These budgets are 0.4-1.5% of the paper's (10M environment steps, 5 seeds). With 20 environments "
-            "per run in 2 worker processes, the runs here are bound by the PPO updates (per-op overhead on tiny "
-            "tensors, see docs/finetune.md) and, in the aux variants, by the MA2CL loss on every minibatch (aux "
-            "runs trained at 170-410 steps/s against 280-2,000 without). A GPU would pay off for the RGB path (the "
-            "CNN encoder is 78-91% of each MA2CL update here, and `ma2cl pretrain` switches to bf16 autocast and "
-            "`torch.compile` on CUDA) and for the aux loss and MAT's attention at the paper's batch sizes; more "
-            "cores would carry the paper's 20-40 rollout workers. "
-            "The commands above scale unchanged: raise `--steps`, `--seeds`, `--run-envs` and `--workers`.", ""]
-    out += ["## Probes", "",
-            "The probe study (4-drone KIN and RGB datasets; MA2CL, MAJOR and CURL encoders against a random "
-            "encoder and the raw observation) is in [probe.md](probe.md) with its commands (`bench/probe_study.sh`).", ""]
+    out += [
+        "## What a larger machine or a GPU would add",
+        "",
+        "These budgets are 0.4-1.5% of the paper's (10M environment steps, 5 seeds). With 20 environments "
+        "per run in 2 worker processes, the runs here are bound by the PPO updates (per-op overhead on tiny "
+        "tensors, see docs/finetune.md) and, in the aux variants, by the MA2CL loss on every minibatch (aux "
+        "runs trained at 170-410 steps/s against 280-2,000 without). A GPU would pay off for the RGB path (the "
+        "CNN encoder is 78-91% of each MA2CL update here, and `ma2cl pretrain` switches to bf16 autocast and "
+        "`torch.compile` on CUDA) and for the aux loss and MAT's attention at the paper's batch sizes; more "
+        "cores would carry the paper's 20-40 rollout workers. "
+        "The commands above scale unchanged: raise `--steps`, `--seeds`, `--run-envs` and `--workers`.",
+        "",
+    ]
+    out += [
+        "## Probes",
+        "",
+        "The probe study (4-drone KIN and RGB datasets; MA2CL, MAJOR and CURL encoders against a random "
+        "encoder and the raw observation) is in [probe.md](probe.md) with its commands (`bench/probe_study.sh`).",
+        "",
+    ]
     out += ["## Throughput of every stage", ""]
     tp = DOCS / "throughput.md"
     if tp.is_file():

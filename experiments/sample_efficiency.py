@@ -30,10 +30,11 @@ ENVS = {
     # env id -> (collection args, fine-tune args). The paper's presets apply except where named: a
     # batch of 1000 (--envs x --rollout) instead of 4000, so the small budgets a CPU affords still
     # see many updates; MA-MuJoCo runs use 4 minibatches and actor lr 5e-4.
-    "drones/flock": (["--obs", "kin", "--act", "pid", "--agents", "4", "--policy", "scripted", "--episodes", "40"],
-                     ["--obs", "kin", "--act", "pid", "--agents", "4"]),
-    "mamujoco/HalfCheetah-6x1": (["--policy", "random", "--episodes", "20"],
-                                 ["--minibatches", "4", "--lr", "5e-4"]),
+    "drones/flock": (
+        ["--obs", "kin", "--act", "pid", "--agents", "4", "--policy", "scripted", "--episodes", "40"],
+        ["--obs", "kin", "--act", "pid", "--agents", "4"],
+    ),
+    "mamujoco/HalfCheetah-6x1": (["--policy", "random", "--episodes", "20"], ["--minibatches", "4", "--lr", "5e-4"]),
 }
 ALGO_ARGS = {
     # MAT with MAPPO's PPO clip and epochs: the presets' clip 0.05 is the paper's value for 10M-step
@@ -88,23 +89,46 @@ def main() -> None:
     args = ap.parse_args()
     out: Path = args.out
     out.mkdir(parents=True, exist_ok=True)
-    results: dict = {"config": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()},
-                     "envs": {}}
+    results: dict = {"config": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()}, "envs": {}}
     t_start = time.perf_counter()
     for env_id in args.envs:
         collect_args, env_args = ENVS[env_id]
         tag = env_id.replace("/", "_")
         data = out / tag / "data"
         if not data.exists():
-            job("collect", "ma2cl.collect.collector", "CollectConfig", "collect",
-                [env_id, *collect_args, "--workers", "2", "--seed", "1000", "--out", str(data), "--no-progress"])
+            job(
+                "collect",
+                "ma2cl.collect.collector",
+                "CollectConfig",
+                "collect",
+                [env_id, *collect_args, "--workers", "2", "--seed", "1000", "--out", str(data), "--no-progress"],
+            )
         encoders = {}
         for algo in args.algos:
             enc = out / tag / f"pretrain_{ENCODER[algo]}"
             if not (enc / "checkpoints" / "last").exists():
-                job("pretrain", "ma2cl.pretrain.train", "PretrainConfig", "pretrain",
-                    [str(data), "--objective", "ma2cl", "--encoder", ENCODER[algo], "--steps", str(args.pretrain_steps),
-                     "--batch", "128", "--seed", "1000", "--out", str(enc), "--no-progress"])
+                job(
+                    "pretrain",
+                    "ma2cl.pretrain.train",
+                    "PretrainConfig",
+                    "pretrain",
+                    [
+                        str(data),
+                        "--objective",
+                        "ma2cl",
+                        "--encoder",
+                        ENCODER[algo],
+                        "--steps",
+                        str(args.pretrain_steps),
+                        "--batch",
+                        "128",
+                        "--seed",
+                        "1000",
+                        "--out",
+                        str(enc),
+                        "--no-progress",
+                    ],
+                )
             encoders[algo] = enc
         env_res: dict = {}
         for algo in args.algos:
@@ -114,20 +138,48 @@ def main() -> None:
                     run = out / tag / f"{algo}_{variant}_s{seed}"
                     if not (run / "checkpoints" / "last").exists():
                         extra = [a.replace("{enc}", str(encoders[algo])) for a in VARIANTS[variant]]
-                        job("finetune", "ma2cl.finetune.train", "FinetuneConfig", "finetune",
-                            [env_id, *env_args, *ALGO_ARGS[algo], "--algo", algo, "--steps", str(args.steps),
-                             "--envs", str(args.run_envs), "--rollout", str(max(BATCH // args.run_envs, 1)),
-                             "--workers", str(args.workers),
-                             "--eval-every", str(args.steps // args.evals), "--eval-episodes", "3",
-                             "--seed", str(seed), "--out", str(run), "--no-progress", *extra])
+                        job(
+                            "finetune",
+                            "ma2cl.finetune.train",
+                            "FinetuneConfig",
+                            "finetune",
+                            [
+                                env_id,
+                                *env_args,
+                                *ALGO_ARGS[algo],
+                                "--algo",
+                                algo,
+                                "--steps",
+                                str(args.steps),
+                                "--envs",
+                                str(args.run_envs),
+                                "--rollout",
+                                str(max(BATCH // args.run_envs, 1)),
+                                "--workers",
+                                str(args.workers),
+                                "--eval-every",
+                                str(args.steps // args.evals),
+                                "--eval-episodes",
+                                "3",
+                                "--seed",
+                                str(seed),
+                                "--out",
+                                str(run),
+                                "--no-progress",
+                                *extra,
+                            ],
+                        )
                     curves.append(eval_curve(run))
                 n = min(len(c[0]) for c in curves)
                 steps = curves[0][0][:n]
                 values = np.stack([c[1][:n] for c in curves])  # [seeds, evals]
                 env_res[f"{algo}/{variant}"] = {
-                    "steps": steps.tolist(), "mean": values.mean(0).tolist(),
-                    "ci95": [t_interval(values[:, i]) for i in range(n)], "final": values[:, -1].tolist(),
-                    "curve_mean": values.mean(1).tolist()}                  # per seed: mean over evaluations
+                    "steps": steps.tolist(),
+                    "mean": values.mean(0).tolist(),
+                    "ci95": [t_interval(values[:, i]) for i in range(n)],
+                    "final": values[:, -1].tolist(),
+                    "curve_mean": values.mean(1).tolist(),
+                }  # per seed: mean over evaluations
         for algo in args.algos:
             scratch = env_res.get(f"{algo}/scratch")
             if scratch is None:
@@ -138,7 +190,7 @@ def main() -> None:
                 r["steps_to_scratch_final"] = steps_to_reach(np.array(r["steps"]), np.array(r["mean"]), target)
         results["envs"][env_id] = env_res
         plot(env_id, env_res, out / f"curves_{tag}.png")
-    previous = out / "results.json"           # a re-run (more seeds, new tables) adds to the earlier time
+    previous = out / "results.json"  # a re-run (more seeds, new tables) adds to the earlier time
     earlier = json.loads(previous.read_text()).get("seconds", 0.0) if previous.is_file() else 0.0
     results["seconds"] = earlier + time.perf_counter() - t_start
     (out / "results.json").write_text(json.dumps(results, indent=2) + "\n")
@@ -172,17 +224,27 @@ def plot(env_id: str, env_res: dict, path: Path) -> None:
 
 def markdown(results: dict) -> str:
     cfg = results["config"]
-    lines = [f"Budget: {cfg['steps']} environment steps per run, seeds {cfg['seeds']}, "
-             f"{cfg['run_envs']} environments in {cfg['workers']} worker processes, MA2CL pretraining {cfg['pretrain_steps']} steps.", ""]
+    lines = [
+        f"Budget: {cfg['steps']} environment steps per run, seeds {cfg['seeds']}, "
+        f"{cfg['run_envs']} environments in {cfg['workers']} worker processes, "
+        f"MA2CL pretraining {cfg['pretrain_steps']} steps.",
+        "",
+    ]
     for env_id, env_res in results["envs"].items():
-        lines += [f"**{env_id}**", "", "| algorithm / variant | final return (mean +- 95% CI) | "
-                  "mean over all evaluations (area under the curve, mean +- 95% CI) | steps to reach scratch final |",
-                  "| --- | --- | --- | --- |"]
+        lines += [
+            f"**{env_id}**",
+            "",
+            "| algorithm / variant | final return (mean +- 95% CI) | "
+            "mean over all evaluations (area under the curve, mean +- 95% CI) | steps to reach scratch final |",
+            "| --- | --- | --- | --- |",
+        ]
         for key, r in env_res.items():
             fin, auc = np.array(r["final"]), np.array(r["curve_mean"])
             reach = r.get("steps_to_scratch_final")
-            lines.append(f"| {key} | {fin.mean():.1f} +- {t_interval(fin):.1f} | {auc.mean():.1f} +- {t_interval(auc):.1f} | "
-                         f"{'not reached' if reach is None else int(reach)} |")
+            lines.append(
+                f"| {key} | {fin.mean():.1f} +- {t_interval(fin):.1f} | {auc.mean():.1f} +- {t_interval(auc):.1f} | "
+                f"{'not reached' if reach is None else int(reach)} |"
+            )
         lines.append("")
     return "\n".join(lines)
 

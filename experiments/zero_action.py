@@ -1,6 +1,6 @@
 """Return of the zero-action policy (the baseline a trained policy must beat) on the evaluation seeds.
 
-    python experiments/zero_action.py drones/leader_follower --obs kin --act pid --episodes 10
+python experiments/zero_action.py drones/leader_follower --obs kin --act pid --episodes 10
 """
 
 from __future__ import annotations

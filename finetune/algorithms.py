@@ -25,31 +25,69 @@ if TYPE_CHECKING:
 
     from ma2cl.core.env import TeamSpec
 
-__all__ = ["ALGORITHMS", "MAPPO", "MAT", "AlgoName", "Algorithm", "Policy", "PolicyBuilder", "algorithm_help",
-           "algorithm_names", "get_algorithm", "register_algorithm"]
+__all__ = [
+    "ALGORITHMS",
+    "MAPPO",
+    "MAT",
+    "AlgoName",
+    "Algorithm",
+    "Policy",
+    "PolicyBuilder",
+    "algorithm_help",
+    "algorithm_names",
+    "get_algorithm",
+    "register_algorithm",
+]
+
 
 def _build_mappo(cfg, spec: TeamSpec, encoder: nn.Module) -> Policy:
     from ma2cl.finetune.mappo import MAPPOPolicy
 
-    return MAPPOPolicy(spec, encoder, critic_hidden=cfg.hidden, critic_layers=cfg.layers, gain=cfg.gain,
-                       init_std=cfg.init_std, init=cfg.init or "ours", fresh_encoder=cfg.encoder is None)
+    return MAPPOPolicy(
+        spec,
+        encoder,
+        critic_hidden=cfg.hidden,
+        critic_layers=cfg.layers,
+        gain=cfg.gain,
+        init_std=cfg.init_std,
+        init=cfg.init or "ours",
+        fresh_encoder=cfg.encoder is None,
+    )
 
 
 def _build_mat(cfg, spec: TeamSpec, encoder: nn.Module) -> Policy:
     from ma2cl.finetune.mat import MATPolicy
 
-    return MATPolicy(spec, encoder, blocks=cfg.blocks, heads=cfg.heads, gain=cfg.gain, init_std=cfg.init_std,
-                     init=cfg.init or "ours", fresh_encoder=cfg.encoder is None)
+    return MATPolicy(
+        spec,
+        encoder,
+        blocks=cfg.blocks,
+        heads=cfg.heads,
+        gain=cfg.gain,
+        init_std=cfg.init_std,
+        init=cfg.init or "ours",
+        fresh_encoder=cfg.encoder is None,
+    )
 
 
 MAPPO = Algorithm(
-    name="mappo", summary="shared actor on each agent's observation + centralised critic on the global state",
-    build=_build_mappo, presets=MAPPO_PRESETS, encoder_kinds=("mlp", "cnn"),
-    default_encoder={"state": "mlp", "image": "cnn"}, needs_global_state=True)
+    name="mappo",
+    summary="shared actor on each agent's observation + centralised critic on the global state",
+    build=_build_mappo,
+    presets=MAPPO_PRESETS,
+    encoder_kinds=("mlp", "cnn"),
+    default_encoder={"state": "mlp", "image": "cnn"},
+    needs_global_state=True,
+)
 
 MAT = Algorithm(
-    name="mat", summary="Multi-Agent Transformer (attention across agents, autoregressive decoder)",
-    build=_build_mat, presets=MAT_PRESETS, encoder_kinds=("mat",), default_encoder={"state": "mat", "image": "mat"})
+    name="mat",
+    summary="Multi-Agent Transformer (attention across agents, autoregressive decoder)",
+    build=_build_mat,
+    presets=MAT_PRESETS,
+    encoder_kinds=("mat",),
+    default_encoder={"state": "mat", "image": "mat"},
+)
 
 
 def _table(*entries: Algorithm) -> dict[str, Algorithm]:

@@ -47,36 +47,53 @@ class RolloutBuffer:
         """raw_values: [T+1, K, N] denormalised values of ``obs``; fills advantages and returns."""
         N = self.spec.n_agents
         rewards = self.rewards[..., None].expand(-1, -1, N).numpy()
-        adv, ret = gae(rewards, raw_values.numpy(), self.final_values.numpy(), self.terminated.numpy(),
-                       self.truncated.numpy(), gamma, lam)
+        adv, ret = gae(
+            rewards,
+            raw_values.numpy(),
+            self.final_values.numpy(),
+            self.terminated.numpy(),
+            self.truncated.numpy(),
+            gamma,
+            lam,
+        )
         self.advantages = torch.from_numpy(adv)
         self.returns = torch.from_numpy(ret)
 
     def flat(self) -> dict[str, Tensor]:
         """Training rows: every (t, k) as one row with all N agents; tensors [T*K, N, ...]."""
         T, K = self.steps, self.n_envs
+
         def f(x: Tensor) -> Tensor:
             return x[:T].reshape(T * K, *x.shape[2:])
-        return {"obs": f(self.obs), "global_state": f(self.global_state), "actions": f(self.actions),
-                "log_prob": f(self.log_prob), "values": f(self.values), "returns": f(self.returns),
-                "advantages": f(self.advantages), "active": f(self.active)}
+
+        return {
+            "obs": f(self.obs),
+            "global_state": f(self.global_state),
+            "actions": f(self.actions),
+            "log_prob": f(self.log_prob),
+            "values": f(self.values),
+            "returns": f(self.returns),
+            "advantages": f(self.advantages),
+            "active": f(self.active),
+        }
 
     def window_starts(self, k: int) -> np.ndarray:
         """(t, env) pairs [M, 2] whose window t-k..t lies inside one episode and inside this rollout."""
-        done = (self.terminated | self.truncated).numpy()                    # [T, K]
+        done = (self.terminated | self.truncated).numpy()  # [T, K]
         T = self.steps
         if k == 0:
             t, e = np.meshgrid(np.arange(T), np.arange(self.n_envs), indexing="ij")
             return np.stack([t.ravel(), e.ravel()], 1)
         # a window ending at t is valid when no episode ended at steps t-k .. t-1
-        csum = np.concatenate([np.zeros((1, self.n_envs), np.int64), np.cumsum(done, 0)])   # [T+1, K]
+        csum = np.concatenate([np.zeros((1, self.n_envs), np.int64), np.cumsum(done, 0)])  # [T+1, K]
         t = np.arange(k, T)
-        crossings = csum[t] - csum[t - k]                                                     # [T-k, K]
+        crossings = csum[t] - csum[t - k]  # [T-k, K]
         tt, ee = np.nonzero(crossings == 0)
         return np.stack([t[tt], ee], 1)
 
-    def sample_windows(self, k: int, batch: int, generator: torch.Generator | None = None,
-                       starts: np.ndarray | None = None) -> dict[str, Tensor] | None:
+    def sample_windows(
+        self, k: int, batch: int, generator: torch.Generator | None = None, starts: np.ndarray | None = None
+    ) -> dict[str, Tensor] | None:
         """An auxiliary batch like a dataset window batch: obs [B, k+1, N, ...], actions [B, k+1, N, A]
         ([B, k+1, N] int64 for discrete actions). Continuous actions are clipped to [-1, 1]: what the
         environment executed and what a dataset records (the buffer keeps the policy's unclipped samples).
@@ -90,7 +107,7 @@ class RolloutBuffer:
             return None
         idx = torch.randint(len(starts), (batch,), generator=generator).numpy()
         t, e = starts[idx, 0], starts[idx, 1]
-        steps = t[:, None] + np.arange(-k, 1)[None, :]                   # [B, k+1]
+        steps = t[:, None] + np.arange(-k, 1)[None, :]  # [B, k+1]
         envs = e[:, None].repeat(k + 1, 1)
         obs = self.obs[steps, envs]
         actions = self.actions[steps, envs]

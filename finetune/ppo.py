@@ -22,8 +22,15 @@ RatioMode = Literal["per-dim", "joint"]
 RATIO_MODES: tuple[str, ...] = ("per-dim", "joint")
 
 
-def gae(rewards: np.ndarray, values: np.ndarray, final_values: np.ndarray, terminated: np.ndarray,
-        truncated: np.ndarray, gamma: float, lam: float) -> tuple[np.ndarray, np.ndarray]:
+def gae(
+    rewards: np.ndarray,
+    values: np.ndarray,
+    final_values: np.ndarray,
+    terminated: np.ndarray,
+    truncated: np.ndarray,
+    gamma: float,
+    lam: float,
+) -> tuple[np.ndarray, np.ndarray]:
     """Generalised advantage estimation over a rollout with auto-resetting environments.
 
     rewards:      [T, K, N] reward after action t (the team reward, repeated per agent)
@@ -117,8 +124,15 @@ def per_dimension(x: Tensor, active: Tensor) -> Tensor:
     return x if x.dim() > active.dim() else x.unsqueeze(-1)
 
 
-def policy_loss(log_prob: Tensor, old_log_prob: Tensor, advantages: Tensor, active: Tensor, clip: float,
-                ratio: RatioMode = "joint", dims: Tensor | None = None) -> tuple[Tensor, dict[str, float]]:
+def policy_loss(
+    log_prob: Tensor,
+    old_log_prob: Tensor,
+    advantages: Tensor,
+    active: Tensor,
+    clip: float,
+    ratio: RatioMode = "joint",
+    dims: Tensor | None = None,
+) -> tuple[Tensor, dict[str, float]]:
     """Clipped surrogate -mean(min(r A, clip(r, 1-eps, 1+eps) A)) over active agents.
 
     log_prob, old_log_prob: [B, N, A] per action dimension (0 at padded entries), or [B, N] for discrete
@@ -129,18 +143,18 @@ def policy_loss(log_prob: Tensor, old_log_prob: Tensor, advantages: Tensor, acti
     (agents, or real dimensions); ``approx_kl`` is the joint estimate mean((r - 1) - log r) in both modes.
     """
     log_prob, old_log_prob = per_dimension(log_prob, active), per_dimension(old_log_prob, active)
-    joint_log_ratio = log_prob.sum(-1) - old_log_prob.sum(-1)                    # [B, N]
+    joint_log_ratio = log_prob.sum(-1) - old_log_prob.sum(-1)  # [B, N]
     if ratio == "joint":
         r, adv, weight = torch.exp(joint_log_ratio), advantages, active
     elif ratio == "per-dim":
-        r, adv = torch.exp(log_prob - old_log_prob), advantages.unsqueeze(-1)     # [B, N, A], [B, N, 1]
-        real = torch.ones_like(r[0]) if dims is None else dims                    # [N, A]
+        r, adv = torch.exp(log_prob - old_log_prob), advantages.unsqueeze(-1)  # [B, N, A], [B, N, 1]
+        real = torch.ones_like(r[0]) if dims is None else dims  # [N, A]
         weight = active.unsqueeze(-1) * real
     else:
         raise ValueError(f"ratio {ratio!r}: expected one of {RATIO_MODES}")
     surrogate = torch.min(r * adv, torch.clamp(r, 1.0 - clip, 1.0 + clip) * adv)
     if ratio == "per-dim":
-        surrogate = (surrogate * real).sum(-1)                                    # [B, N]
+        surrogate = (surrogate * real).sum(-1)  # [B, N]
     loss = -masked_mean(surrogate, active)
     with torch.no_grad():
         clip_frac = masked_mean(((r - 1.0).abs() > clip).float(), weight).item()
@@ -168,8 +182,15 @@ def huber(x: Tensor, delta: float) -> Tensor:
     return torch.where(a <= delta, 0.5 * x**2, delta * (a - 0.5 * delta))
 
 
-def value_loss(values: Tensor, old_values: Tensor, returns: Tensor, active: Tensor, clip: float,
-               huber_delta: float, value_norm: ValueNorm | None) -> Tensor:
+def value_loss(
+    values: Tensor,
+    old_values: Tensor,
+    returns: Tensor,
+    active: Tensor,
+    clip: float,
+    huber_delta: float,
+    value_norm: ValueNorm | None,
+) -> Tensor:
     """Clipped Huber value loss: mean(max(H(R - V), H(R - V_clipped))), V_clipped within old +- clip.
 
     values, old_values: [B, N] critic outputs (normalised when ``value_norm`` is given);

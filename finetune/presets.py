@@ -33,7 +33,8 @@ INIT_CHOICES = ("ours", "reference")
 
 def initial_std(algo: str, init: str) -> float:
     """The initial action std an unset ``--init-std`` resolves to: 0.5 with ``ours``; with ``reference`` MAT's
-    sigmoid(1) * 0.5 (its ``log_std`` parameter starts at ones) and MAPPO's 1.0 (``log_std`` at zeros)."""
+    sigmoid(1) * 0.5 (its ``log_std`` parameter starts at ones) and MAPPO's 1.0 (``log_std`` at zeros; also for
+    any other registered algorithm)."""
     if init != "reference":
         return 0.5
     return 0.5 / (1.0 + math.exp(-1.0)) if algo == "mat" else 1.0

@@ -76,6 +76,7 @@ class ProbeConfig:
 
 # ----------------------------------------------------------------------------- targets
 
+
 @dataclass
 class TargetSet:
     """Which label components are targets, and in which category."""
@@ -129,6 +130,7 @@ def rows_of_targets(ds, episodes: np.ndarray, targets: TargetSet) -> np.ndarray:
 
 # ----------------------------------------------------------------------------- features
 
+
 class RawFeatures:
     """The observation itself: [B, N, D] -> [B, N, D]; images [B, N, H, W, C] -> 4x4 average-pooled, flattened."""
 
@@ -149,7 +151,7 @@ def extract(featurizers: dict, ds, episodes: np.ndarray, batch: int, device) -> 
     out: dict[str, list[np.ndarray]] = {name: [] for name in featurizers}
     lengths = ds.episode_length[episodes]
     groups, cur, acc = [], [], 0
-    for e, length in zip(episodes, lengths):            # episodes grouped into about `batch` steps
+    for e, length in zip(episodes, lengths):  # episodes grouped into about `batch` steps
         cur.append(e)
         acc += int(length)
         if acc >= batch:
@@ -161,7 +163,7 @@ def extract(featurizers: dict, ds, episodes: np.ndarray, batch: int, device) -> 
         for g in groups:
             obs = torch.from_numpy(ds.read("obs", np.asarray(g, np.int64)))
             for name, f in featurizers.items():
-                parts = [f(obs[i:i + batch].to(device)) for i in range(0, len(obs), batch)]
+                parts = [f(obs[i : i + batch].to(device)) for i in range(0, len(obs), batch)]
                 z = torch.cat(parts).float().cpu().numpy()
                 out[name].append(z.reshape(-1, z.shape[-1]))
     return {name: np.concatenate(v) for name, v in out.items()}
@@ -169,8 +171,16 @@ def extract(featurizers: dict, ds, episodes: np.ndarray, batch: int, device) -> 
 
 # ----------------------------------------------------------------------------- ridge
 
-def ridge_probe(x_train: np.ndarray, y_train: np.ndarray, x_val: np.ndarray, y_val: np.ndarray,
-                x_test: np.ndarray, y_test: np.ndarray, alphas=DEFAULT_ALPHAS) -> dict[str, np.ndarray]:
+
+def ridge_probe(
+    x_train: np.ndarray,
+    y_train: np.ndarray,
+    x_val: np.ndarray,
+    y_val: np.ndarray,
+    x_test: np.ndarray,
+    y_test: np.ndarray,
+    alphas=DEFAULT_ALPHAS,
+) -> dict[str, np.ndarray]:
     """Ridge regression of every target column at once, regularisation chosen per target on val.
 
     x_*: [M, F] features, y_*: [M, T] targets. Features are standardised and targets centred with
@@ -185,16 +195,16 @@ def ridge_probe(x_train: np.ndarray, y_train: np.ndarray, x_val: np.ndarray, y_v
     xs = [(a - mu) / sd for a in (x_train, x_val, x_test)]
     ymu = y_train.mean(0)
     m = xs[0].shape[0]
-    cov = xs[0].T @ xs[0] / m                                     # [F, F]
+    cov = xs[0].T @ xs[0] / m  # [F, F]
     evals, evecs = np.linalg.eigh(cov)
     evals = np.clip(evals, 0.0, None)
-    proj = evecs.T @ (xs[0].T @ (y_train - ymu) / m)              # [F, T]
-    val_v = xs[1] @ evecs                                          # [Mv, F]
+    proj = evecs.T @ (xs[0].T @ (y_train - ymu) / m)  # [F, T]
+    val_v = xs[1] @ evecs  # [Mv, F]
     alphas = np.asarray(alphas, np.float64)
     best_mse: np.ndarray = np.full(y_train.shape[1], np.inf)
     best_alpha: np.ndarray = np.zeros(y_train.shape[1])
     for a in alphas:
-        coef_v = proj / (evals + a)[:, None]                      # weights in the eigenbasis [F, T]
+        coef_v = proj / (evals + a)[:, None]  # weights in the eigenbasis [F, T]
         mse = ((val_v @ coef_v + ymu - y_val) ** 2).mean(0)
         better = mse < best_mse
         best_mse = np.where(better, mse, best_mse)
@@ -208,6 +218,7 @@ def ridge_probe(x_train: np.ndarray, y_train: np.ndarray, x_val: np.ndarray, y_v
 
 
 # ----------------------------------------------------------------------------- the job
+
 
 def _subsample(ds, episodes: np.ndarray, max_steps: int) -> np.ndarray:
     if max_steps <= 0 or ds.episode_length[episodes].sum() <= max_steps:
@@ -243,8 +254,9 @@ def probe(cfg: ProbeConfig) -> dict:
         raise UserError(f"--alphas {cfg.alphas}: expected positive values")
     if cfg.device == "cuda" and not torch.cuda.is_available():
         raise UserError("--device cuda: no CUDA device is available")
-    device = torch.device("cuda" if cfg.device == "cuda" or (cfg.device == "auto" and torch.cuda.is_available())
-                          else "cpu")
+    device = torch.device(
+        "cuda" if cfg.device == "cuda" or (cfg.device == "auto" and torch.cuda.is_available()) else "cpu"
+    )
     ds = open_dataset(cfg.data)
     spec = ds.spec
 
@@ -267,8 +279,9 @@ def probe(cfg: ProbeConfig) -> dict:
             raise RuntimeError(f"splits {a} and {b} share episodes {shared[:5].tolist()}")
     for s, eps in splits.items():
         if len(eps) == 0:
-            raise UserError(f"{cfg.data}: the {s} split has no episodes (collect more episodes; the split "
-                            f"is 70/10/20 by episode)")
+            raise UserError(
+                f"{cfg.data}: the {s} split has no episodes (collect more episodes; the split is 70/10/20 by episode)"
+            )
     targets = target_set(spec)
     ys = {s: rows_of_targets(ds, eps, targets) for s, eps in splits.items()}
     train_sd = ys["train"].std(0)
@@ -280,21 +293,39 @@ def probe(cfg: ProbeConfig) -> dict:
     kept_cats = [c for c, k in zip(targets.categories, keep) if k]
     feats = {s: extract(featurizers, ds, eps, cfg.batch, device) for s, eps in splits.items()}
 
-    report: dict = {"data": str(cfg.data), "env_id": spec.env_id, "encoders": {}, "skipped": skipped,
-                    "rows": {s: int(len(y)) for s, y in ys.items()},
-                    "episodes": {s: int(len(e)) for s, e in splits.items()}}
+    report: dict = {
+        "data": str(cfg.data),
+        "env_id": spec.env_id,
+        "encoders": {},
+        "skipped": skipped,
+        "rows": {s: int(len(y)) for s, y in ys.items()},
+        "episodes": {s: int(len(e)) for s, e in splits.items()},
+    }
     for name in featurizers:
-        res = ridge_probe(feats["train"][name], ys["train"][:, keep], feats["val"][name], ys["val"][:, keep],
-                          feats["test"][name], ys["test"][:, keep], cfg.alphas)
-        tgt = {n: {"r2": float(r), "mse": float(m), "alpha": float(a)}
-               for n, r, m, a in zip(kept_names, res["r2"], res["mse"], res["alpha"])}
+        res = ridge_probe(
+            feats["train"][name],
+            ys["train"][:, keep],
+            feats["val"][name],
+            ys["val"][:, keep],
+            feats["test"][name],
+            ys["test"][:, keep],
+            cfg.alphas,
+        )
+        tgt = {
+            n: {"r2": float(r), "mse": float(m), "alpha": float(a)}
+            for n, r, m, a in zip(kept_names, res["r2"], res["mse"], res["alpha"])
+        }
         cats = {}
         for c in CATEGORIES:
             vals = [tgt[n]["r2"] for n, cc in zip(kept_names, kept_cats) if cc == c and np.isfinite(tgt[n]["r2"])]
             if vals:
                 cats[c] = float(np.mean(vals))
-        report["encoders"][name] = {"features": int(feats["train"][name].shape[1]), "targets": tgt,
-                                    "categories": cats, "mean": float(np.mean(list(cats.values())))}
+        report["encoders"][name] = {
+            "features": int(feats["train"][name].shape[1]),
+            "targets": tgt,
+            "categories": cats,
+            "mean": float(np.mean(list(cats.values()))),
+        }
     if cfg.out is not None:
         write_report(report, Path(cfg.out))
     print(json.dumps(report, indent=2) if cfg.json else markdown_table(report))
@@ -303,8 +334,10 @@ def probe(cfg: ProbeConfig) -> dict:
 
 def markdown_table(report: dict) -> str:
     cats = [c for c in CATEGORIES if any(c in e["categories"] for e in report["encoders"].values())]
-    lines = ["| encoder | " + " | ".join(f"{c} R^2" for c in cats) + " | mean |",
-             "| --- |" + " --- |" * (len(cats) + 1)]
+    lines = [
+        "| encoder | " + " | ".join(f"{c} R^2" for c in cats) + " | mean |",
+        "| --- |" + " --- |" * (len(cats) + 1),
+    ]
     for name, e in report["encoders"].items():
         cells = [f"{e['categories'][c]:.3f}" if c in e["categories"] else "-" for c in cats]
         lines.append(f"| {name} | " + " | ".join(cells) + f" | {e['mean']:.3f} |")
@@ -322,8 +355,9 @@ def write_report(report: dict, out: Path) -> None:
 
     out.mkdir(parents=True, exist_ok=True)
     write_json(out / "probe.json", report)
-    (out / "probe.md").write_text(f"Linear probes on {report['data']} ({report['env_id']}), test R^2\n\n"
-                                  + markdown_table(report) + "\n")
+    (out / "probe.md").write_text(
+        f"Linear probes on {report['data']} ({report['env_id']}), test R^2\n\n" + markdown_table(report) + "\n"
+    )
     names = list(report["encoders"])
     cats = [c for c in CATEGORIES if any(c in e["categories"] for e in report["encoders"].values())] + ["mean"]
     fig, ax = plt.subplots(figsize=(1.5 + 1.2 * len(cats) * max(1, len(names)) / 3, 3.5))
@@ -341,4 +375,3 @@ def write_report(report: dict, out: Path) -> None:
     fig.tight_layout()
     fig.savefig(out / "probe.png", dpi=120)
     plt.close(fig)
-

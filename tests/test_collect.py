@@ -15,9 +15,9 @@ import numpy as np
 import pytest
 
 from ma2cl.collect.collector import CollectConfig, collect
-from ma2cl.core.seeds import collection_episode_seed as episode_seed
 from ma2cl.collect.registry import MamujocoOptions
 from ma2cl.core.errors import UserError
+from ma2cl.core.seeds import collection_episode_seed as episode_seed
 from ma2cl.datasets.reader import open_dataset
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -34,7 +34,7 @@ def test_collect_matches_the_env_and_is_independent_of_workers(tmp_path):
     (worker,) = one["workers"]
     assert worker["steps"] == 120 and worker["seconds"] > 0
     collect(_cfg(tmp_path / "two", episodes=4, workers=2, seed=5))
-    here = collect(_cfg(tmp_path / "here", episodes=4, workers=0, seed=5))   # in this process
+    here = collect(_cfg(tmp_path / "here", episodes=4, workers=0, seed=5))  # in this process
     assert here["steps"] == 120 and [w["shard"] for w in here["workers"]] == ["shard-00-000.h5"]
     a, b, c = open_dataset(tmp_path / "one"), open_dataset(tmp_path / "two"), open_dataset(tmp_path / "here")
     assert len(b.shards) == 2 and len(a.shards) == 1 and len(c.shards) == 1
@@ -85,13 +85,31 @@ def _ma2cl(capsys, *args) -> tuple[int, str, str]:
 
 def test_sigkill_then_info_then_resume(tmp_path, capsys):
     out = tmp_path / "d"
-    args = ["collect", "mamujoco/HalfCheetah-6x1", "--episode-steps", "40", "--episodes", "400", "--workers", "2",
-            "--seed", "3", "--out", str(out), "--no-progress"]
+    args = [
+        "collect",
+        "mamujoco/HalfCheetah-6x1",
+        "--episode-steps",
+        "40",
+        "--episodes",
+        "400",
+        "--workers",
+        "2",
+        "--seed",
+        "3",
+        "--out",
+        str(out),
+        "--no-progress",
+    ]
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    p = subprocess.Popen([sys.executable, "-m", "ma2cl.core.cli", *args], env=env, start_new_session=True,
-                         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    p = subprocess.Popen(
+        [sys.executable, "-m", "ma2cl.core.cli", *args],
+        env=env,
+        start_new_session=True,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
     deadline = time.time() + 120
-    while time.time() < deadline:      # wait until both workers have committed something
+    while time.time() < deadline:  # wait until both workers have committed something
         shards = list(out.glob("shard-*.h5"))
         if len(shards) == 2 and sum(p.stat().st_size for p in shards) > 0:
             try:
@@ -100,7 +118,7 @@ def test_sigkill_then_info_then_resume(tmp_path, capsys):
             except UserError:
                 pass
         time.sleep(0.3)
-    os.killpg(p.pid, signal.SIGKILL)   # the parent and both workers, mid-episode
+    os.killpg(p.pid, signal.SIGKILL)  # the parent and both workers, mid-episode
     p.wait()
     code, stdout, stderr = _ma2cl(capsys, "info", str(out), "--json")
     assert code == 0, stderr
@@ -114,8 +132,10 @@ def test_sigkill_then_info_then_resume(tmp_path, capsys):
     final = top + 4
     code, stdout, stderr = _ma2cl(capsys, *[a if a != "400" else str(final) for a in args], "--resume")
     assert code == 0, stderr
-    assert stdout.splitlines()[-1] == f"collect: {out}: {final} episodes, {40 * final} steps " \
-                                      f"({final - killed_at} episodes collected now)"
+    assert (
+        stdout.splitlines()[-1] == f"collect: {out}: {final} episodes, {40 * final} steps "
+        f"({final - killed_at} episodes collected now)"
+    )
     ds = open_dataset(out)
     np.testing.assert_array_equal(ds.episode_index, np.arange(final))
     np.testing.assert_array_equal(ds.episode_seed, [episode_seed(3, e) for e in range(final)])
@@ -135,7 +155,7 @@ def test_vec_env_results_do_not_depend_on_the_number_of_workers():
     for workers in (0, 1, 2, 3):
         with VecTeamEnv(cfg, n_envs=5, seed=7, workers=workers) as vec:
             assert [len(ks) for ks in vec.slices] == ([5] if workers <= 1 else [2, 3] if workers == 2 else [2, 1, 2])
-            batches = [vec.reset()] + [vec.step(a) for a in actions]      # 9 steps of 4-step episodes: 2 resets
+            batches = [vec.reset()] + [vec.step(a) for a in actions]  # 9 steps of 4-step episodes: 2 resets
         runs[workers] = batches
     assert runs[0][4].truncated.all() and (runs[0][4].episode_length == 4).all()
     for workers in (1, 2, 3):

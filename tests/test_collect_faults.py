@@ -84,22 +84,39 @@ def _wait_until_each_shard_committed(out: Path, shards: int, proc: subprocess.Po
 @needs_proc
 def test_killing_only_the_main_process_stops_its_workers_and_resume_stores_each_index_once(tmp_path, capsys):
     out = tmp_path / "d"
-    args = ["collect", ENV.env, "--episode-steps", "20", "--episodes", "5000", "--workers", "2", "--seed", "3",
-            "--out", str(out), "--no-progress"]
-    main = subprocess.Popen([sys.executable, "-m", "ma2cl.core.cli", *args], start_new_session=True,
-                            env={**os.environ, "OMP_NUM_THREADS": "1"},
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    args = [
+        "collect",
+        ENV.env,
+        "--episode-steps",
+        "20",
+        "--episodes",
+        "5000",
+        "--workers",
+        "2",
+        "--seed",
+        "3",
+        "--out",
+        str(out),
+        "--no-progress",
+    ]
+    main = subprocess.Popen(
+        [sys.executable, "-m", "ma2cl.core.cli", *args],
+        start_new_session=True,
+        env={**os.environ, "OMP_NUM_THREADS": "1"},
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
     try:
         _wait_until_each_shard_committed(out, 2, main)
         below = _descendants(main.pid)
-        assert len(below) >= 3   # forkserver (+ resource tracker) and the two workers
-        for pid in below:        # frozen, the workers cannot react to the parent's death yet
+        assert len(below) >= 3  # forkserver (+ resource tracker) and the two workers
+        for pid in below:  # frozen, the workers cannot react to the parent's death yet
             os.kill(pid, signal.SIGSTOP)
-        os.kill(main.pid, signal.SIGKILL)   # only the main process, as the OOM killer does
+        os.kill(main.pid, signal.SIGKILL)  # only the main process, as the OOM killer does
         main.wait()
         resume = _cfg(out, episodes=5000, workers=2, seed=3, resume=True)
         with pytest.raises(UserError, match=rf"--out {out}: is being written by collect \(pid {main.pid} on host "):
-            collect(resume)      # the workers still hold the lock, though the main process is gone
+            collect(resume)  # the workers still hold the lock, though the main process is gone
         for pid in below:
             os.kill(pid, signal.SIGCONT)
         deadline = time.time() + 5
@@ -117,29 +134,40 @@ def test_killing_only_the_main_process_stops_its_workers_and_resume_stores_each_
         except ProcessLookupError:
             pass
     ds = open_dataset(out)
-    np.testing.assert_array_equal(ds.episode_index, np.arange(final))   # every index once, none lost
+    np.testing.assert_array_equal(ds.episode_index, np.arange(final))  # every index once, none lost
     np.testing.assert_array_equal(ds.episode_seed, [collection_episode_seed(3, e) for e in range(final)])
     assert ds.n_steps == 20 * final and not (out / LOCK_FILE).exists()
     assert capsys.readouterr().out.splitlines()[-1] == (
-        f"collect: {out}: {final} episodes, {20 * final} steps ({final - killed_at} episodes collected now)")
+        f"collect: {out}: {final} episodes, {20 * final} steps ({final - killed_at} episodes collected now)"
+    )
 
 
 def test_a_second_writer_is_refused_until_the_holder_dies(tmp_path):
     out = tmp_path / "d"
     out.mkdir()
     holder = subprocess.Popen(
-        [sys.executable, "-c", "import sys, time; from ma2cl.datasets.writer import DatasetLock; "
-         "DatasetLock(sys.argv[1]).acquire(); print('locked', flush=True); time.sleep(60)", str(out)],
-        stdout=subprocess.PIPE, text=True)
+        [
+            sys.executable,
+            "-c",
+            "import sys, time; from ma2cl.datasets.writer import DatasetLock; "
+            "DatasetLock(sys.argv[1]).acquire(); print('locked', flush=True); time.sleep(60)",
+            str(out),
+        ],
+        stdout=subprocess.PIPE,
+        text=True,
+    )
     try:
         assert holder.stdout.readline() == "locked\n"
-        with pytest.raises(UserError, match=rf"--out {out}: is being written by collect \(pid {holder.pid} on host "
-                                            rf"\S+, since \S+\); wait for it to end"):
+        with pytest.raises(
+            UserError,
+            match=rf"--out {out}: is being written by collect \(pid {holder.pid} on host "
+            rf"\S+, since \S+\); wait for it to end",
+        ):
             collect(_cfg(out, episodes=1))
     finally:
         holder.kill()
         holder.wait()
-    assert (out / LOCK_FILE).exists()   # left behind by the killed holder, but no longer locked
+    assert (out / LOCK_FILE).exists()  # left behind by the killed holder, but no longer locked
     collect(_cfg(out, episodes=1))
     assert open_dataset(out).n_episodes == 1 and not (out / LOCK_FILE).exists()
 
@@ -161,10 +189,12 @@ def _fill_the_disk_at_the_third_episode(monkeypatch, where: str) -> None:
 
     def flush_until_full(f):
         calls.append(f)
-        if len(calls) >= 5:   # two flushes per episode
-            raise RuntimeError("Unable to synchronously flush file (file write failed: time = Wed Dec 16 15:14:41 "
-                               "2026\n, filename = 'x.h5', file descriptor = 4, errno = 28, error message = 'No "
-                               "space left on device', buf = 0x5567, total write size = 71535)")
+        if len(calls) >= 5:  # two flushes per episode
+            raise RuntimeError(
+                "Unable to synchronously flush file (file write failed: time = Wed Dec 16 15:14:41 "
+                "2026\n, filename = 'x.h5', file descriptor = 4, errno = 28, error message = 'No "
+                "space left on device', buf = 0x5567, total write size = 71535)"
+            )
         flush(f)
 
     monkeypatch.setattr(h5py.File, "flush", flush_until_full)
@@ -176,9 +206,11 @@ def test_disk_full_keeps_the_committed_episodes_and_says_so(tmp_path, monkeypatc
     _fill_the_disk_at_the_third_episode(monkeypatch, where)
     with pytest.raises(UserError) as e:
         collect(_cfg(out, episodes=4))
-    assert str(e.value) == (f"--out {out}: disk full while writing shard-00-000.h5 (No space left on device); "
-                            f"the 2 episodes committed so far are kept: free space, then run the same command "
-                            f"with --resume to collect the rest")
+    assert str(e.value) == (
+        f"--out {out}: disk full while writing shard-00-000.h5 (No space left on device); "
+        f"the 2 episodes committed so far are kept: free space, then run the same command "
+        f"with --resume to collect the rest"
+    )
     monkeypatch.undo()
     assert open_dataset(out).n_episodes == 2 and not (out / LOCK_FILE).exists()
     capsys.readouterr()
@@ -219,9 +251,11 @@ def test_a_worker_killed_midway_is_one_line_that_counts_what_is_kept(tmp_path):
     killer.join()
     kept = open_dataset(out).n_episodes
     assert 0 < kept < 5000
-    assert str(e.value) == (f"collect: the worker writing {shard} died (killed by SIGKILL, e.g. out of memory); "
-                            f"the {kept} episodes committed so far are kept: run the same command with --resume "
-                            f"to collect the rest")
+    assert str(e.value) == (
+        f"collect: the worker writing {shard} died (killed by SIGKILL, e.g. out of memory); "
+        f"the {kept} episodes committed so far are kept: run the same command with --resume "
+        f"to collect the rest"
+    )
 
 
 def test_unusable_out_directories_are_refused_in_one_line(tmp_path):
@@ -235,15 +269,21 @@ def test_unusable_out_directories_are_refused_in_one_line(tmp_path):
     (run / "checkpoints").mkdir(parents=True)
     (run / "config.json").write_text("{}")
     for resume in (False, True):
-        with pytest.raises(UserError, match=rf"--out {run}: is the run directory of a training job "
-                                            r"\(it has config.json\)"):
+        with pytest.raises(
+            UserError,
+            match=rf"--out {run}: is the run directory of a training job "
+            r"\(it has config.json\)",
+        ):
             collect(_cfg(run, resume=resume))
     other = tmp_path / "other"
     other.mkdir()
     (other / "notes.txt").write_text("x")
     (other / "b.txt").write_text("x")
-    with pytest.raises(UserError, match=rf"--out {other}: is not empty and holds no dataset \(it has b.txt and 1 "
-                                        r"more\); collect into a new or empty directory"):
+    with pytest.raises(
+        UserError,
+        match=rf"--out {other}: is not empty and holds no dataset \(it has b.txt and 1 "
+        r"more\); collect into a new or empty directory",
+    ):
         collect(_cfg(other))
     assert sorted(p.name for p in other.iterdir()) == ["b.txt", "notes.txt"]
     empty = tmp_path / "empty"
@@ -278,28 +318,43 @@ def test_bad_config_files_and_flags_are_one_line_errors(tmp_path, capsys):
     bad = tmp_path / "config.json"
     bad.write_text(json.dumps({"episodes": "ten"}))
     assert _cli(capsys, "collect", "--config", str(bad)) == (
-        2, f"ma2cl: error: {bad}: field 'episodes': expected an integer, got 'ten' (str)\n")
+        2,
+        f"ma2cl: error: {bad}: field 'episodes': expected an integer, got 'ten' (str)\n",
+    )
     bad.write_text(json.dumps({"env": {"env": ENV.env, "episode_steps": 2.5}, "resume": "yes"}))
     code, err = _cli(capsys, "collect", "--config", str(bad))
-    assert code == 2 and err == f"ma2cl: error: {bad}: field 'env': field 'episode_steps': expected an integer, " \
-                                "got 2.5 (float)\n"
+    assert (
+        code == 2
+        and err == f"ma2cl: error: {bad}: field 'env': field 'episode_steps': expected an integer, got 2.5 (float)\n"
+    )
     bad.write_text('{"episodes": 3, "se')
     code, err = _cli(capsys, "collect", "--config", str(bad))
     assert code == 2 and err.startswith(f"ma2cl: error: --config {bad}: not valid JSON") and err.count("\n") == 1
     bad.write_bytes(b"\xff\xfe\x00garbage")
     code, err = _cli(capsys, "collect", "--config", str(bad))
     assert code == 2 and err.startswith(f"ma2cl: error: --config {bad}: not valid JSON") and err.count("\n") == 1
-    partial = tmp_path / "partial.json"   # a required field missing: from the command line, or named
+    partial = tmp_path / "partial.json"  # a required field missing: from the command line, or named
     partial.write_text(json.dumps({"json": True}))
     assert parse(InfoConfig, ["--config", str(partial), "some/dir"], prog="info") == InfoConfig(Path("some/dir"), True)
     with pytest.raises(UserError, match=rf"^{partial}: missing field\(s\) \['path'\] for InfoConfig$"):
         load_json(InfoConfig, partial)
     assert _cli(capsys, "collect", ENV.env, "--noise", "nan", "--out", str(tmp_path / "x")) == (
-        2, "ma2cl: error: --noise nan: expected a finite number\n")
+        2,
+        "ma2cl: error: --noise nan: expected a finite number\n",
+    )
     assert not (tmp_path / "x").exists()
     with pytest.raises(UserError, match=r"^--noise -1.0: expected a finite number >= 0 \(the scripted policy's"):
-        collect(CollectConfig(env=DronesOptions("drones/flock", episode_steps=5), policy="scripted", noise=-1.0,
-                              out=tmp_path / "s", episodes=1, workers=0, progress=False))
+        collect(
+            CollectConfig(
+                env=DronesOptions("drones/flock", episode_steps=5),
+                policy="scripted",
+                noise=-1.0,
+                out=tmp_path / "s",
+                episodes=1,
+                workers=0,
+                progress=False,
+            )
+        )
 
 
 @dataclass
@@ -319,4 +374,4 @@ def test_non_finite_float_flags_are_named():
         parse(_Job, ["--lr", "nan"], prog="job")
     with pytest.raises(UserError, match=r"^--loss.temperature -inf: expected a finite number$"):
         parse(_Job, ["--loss.temperature", "-inf"], prog="job")
-    assert parse(_Job, ["--lr", "0.5"], prog="job") == _Job(lr=0.5)   # inf stays allowed where it is the default
+    assert parse(_Job, ["--lr", "0.5"], prog="job") == _Job(lr=0.5)  # inf stays allowed where it is the default

@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+
 from ma2cl.datasets.reader import open_dataset
 
 HASHES = json.loads((Path(__file__).parent / "data" / "dataset_hashes.json").read_text())

@@ -10,8 +10,18 @@ from ma2cl.core.errors import UserError
 
 def test_demo_pipeline_end_to_end(tmp_path):
     out = tmp_path / "demo"
-    res = demo(DemoConfig(out=out, episodes=30, episode_steps=24, workers=2, pretrain_steps=20, finetune_steps=960, envs=2,
-                          eval_episodes=1))
+    res = demo(
+        DemoConfig(
+            out=out,
+            episodes=30,
+            episode_steps=24,
+            workers=2,
+            pretrain_steps=20,
+            finetune_steps=960,
+            envs=2,
+            eval_episodes=1,
+        )
+    )
     assert set(res["stages"]) == {"collect", "pretrain", "probe", "finetune", "eval"}
     report = json.loads((out / "probe" / "probe.json").read_text())
     assert set(report["encoders"]) == {"pretrain", "random", "raw"}

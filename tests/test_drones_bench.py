@@ -12,15 +12,34 @@ from ma2cl.core.errors import UserError
 
 
 def test_bench_command_line_parses_env_options_without_prefix():
-    cfg = parse(EnvBenchConfig, ["drones/leader_follower", "--obs", "kin", "--act", "rpm", "--agents", "3",
-                                 "--steps", "50", "--json"], prog="ma2cl bench env")
+    cfg = parse(
+        EnvBenchConfig,
+        ["drones/leader_follower", "--obs", "kin", "--act", "rpm", "--agents", "3", "--steps", "50", "--json"],
+        prog="ma2cl bench env",
+    )
     parsed = (cfg.env.env, cfg.env.act, cfg.env.agents, cfg.steps, cfg.json)
     assert parsed == ("drones/leader_follower", "rpm", 3, 50, True)
 
 
 def test_bench_env_reports_env_and_bare_rates(capsys):
-    cfg = parse(EnvBenchConfig, ["drones/flock", "--act", "rpm", "--agents", "2", "--steps", "60",
-                                 "--repeats", "1", "--episode-steps", "25", "--json"], prog="ma2cl bench env")
+    cfg = parse(
+        EnvBenchConfig,
+        [
+            "drones/flock",
+            "--act",
+            "rpm",
+            "--agents",
+            "2",
+            "--steps",
+            "60",
+            "--repeats",
+            "1",
+            "--episode-steps",
+            "25",
+            "--json",
+        ],
+        prog="ma2cl bench env",
+    )
     result = bench_env(cfg)
     printed = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert printed == result
@@ -29,8 +48,11 @@ def test_bench_env_reports_env_and_bare_rates(capsys):
 
 
 def test_bench_env_ratio_is_the_median_of_the_per_repeat_ratios(capsys):
-    cfg = parse(EnvBenchConfig, ["drones/flock", "--act", "rpm", "--agents", "2", "--steps", "40",
-                                 "--repeats", "3", "--episode-steps", "25"], prog="ma2cl bench env")
+    cfg = parse(
+        EnvBenchConfig,
+        ["drones/flock", "--act", "rpm", "--agents", "2", "--steps", "40", "--repeats", "3", "--episode-steps", "25"],
+        prog="ma2cl bench env",
+    )
     result = bench_env(cfg)
     env, bare = result["env_rates"], result["bare_rates"]
     assert len(env) == len(bare) == 3

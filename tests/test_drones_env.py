@@ -32,11 +32,16 @@ def test_kin_observation_is_normalised_and_clipped():
     env = _env(agents=2)
     env.reset(0)
     quat = np.array([p.getQuaternionFromEuler([0.1, -0.2, 0.3]), [0, 0, 0, 1]])
-    env.world.place(np.array([[3.0, -1.5, 2.5], [20.0, -20.0, 9.0]]), quat=quat,
-                    vel=np.array([[1.5, -0.3, 0.6], [5.0, -5.0, -5.0]]), ang_vel=np.array([[2.0, 0, -1.0], [30, 0, 0]]))
+    env.world.place(
+        np.array([[3.0, -1.5, 2.5], [20.0, -20.0, 9.0]]),
+        quat=quat,
+        vel=np.array([[1.5, -0.3, 0.6], [5.0, -5.0, -5.0]]),
+        ang_vel=np.array([[2.0, 0, -1.0], [30, 0, 0]]),
+    )
     step = env._observe(0.0, np.zeros(2), False)
-    np.testing.assert_allclose(step.obs[0], [0.2, -0.1, 0.5, 0.1 / np.pi, -0.2 / np.pi, 0.3 / np.pi,
-                                             0.5, -0.1, 0.2, 0.2, 0.0, -0.1], atol=1e-5)
+    np.testing.assert_allclose(
+        step.obs[0], [0.2, -0.1, 0.5, 0.1 / np.pi, -0.2 / np.pi, 0.3 / np.pi, 0.5, -0.1, 0.2, 0.2, 0.0, -0.1], atol=1e-5
+    )
     np.testing.assert_allclose(step.obs[1], [1, -1, 1, 0, 0, 0, 1, -1, -1, 1, 0, 0], atol=1e-6)
     assert step.obs.dtype == np.float32 and step.global_state.dtype == np.float32
     np.testing.assert_array_equal(step.global_state, step.obs.reshape(-1))
@@ -64,9 +69,9 @@ def test_teammates_relative_positions_in_index_order():
     pos = np.array([[0.0, 0.0, 1.0], [1.0, 2.0, 1.5], [-1.0, 0.5, 0.5]])
     env.world.place(pos)
     rel = env._observe(0.0, np.zeros(3), False).labels["teammates_rel_position"]
-    expected = np.array([[pos[1] - pos[0], pos[2] - pos[0]],
-                         [pos[0] - pos[1], pos[2] - pos[1]],
-                         [pos[0] - pos[2], pos[1] - pos[2]]])
+    expected = np.array(
+        [[pos[1] - pos[0], pos[2] - pos[0]], [pos[0] - pos[1], pos[2] - pos[1]], [pos[0] - pos[2], pos[1] - pos[2]]]
+    )
     np.testing.assert_allclose(rel, expected, atol=1e-6)
     env.close()
 
@@ -91,14 +96,17 @@ def _reward_oracle(task, variant, pos):
     return out
 
 
-@pytest.mark.parametrize("task,variant,expected", [
-    # r_0 = -||p - x_0||^2 with p = (0, 0, 1): 0.25 + 0.04 + 0.09 = 0.38
-    ("flock", "paper", [-0.38, -(0.3 + 0.2) ** 2, -(-0.4 - 0.3) ** 2]),
-    ("flock", "original", [-0.38, -(1.1 - 0.7) ** 2, -(0.2 - 1.1) ** 2]),
-    # p = (0, 0, 0.5): 0.25 + 0.04 + 0.04 = 0.33; followers -(1/3) ||x_i - x_0||^2
-    ("leader_follower", "paper", [-0.33, -(0.25 + 0.25 + 0.16) / 3, -(0.09 + 0.04 + 0.25) / 3]),
-    ("leader_follower", "original", [-0.33, -(0.4 ** 2) / 3, -(0.5 ** 2) / 3]),
-])
+@pytest.mark.parametrize(
+    "task,variant,expected",
+    [
+        # r_0 = -||p - x_0||^2 with p = (0, 0, 1): 0.25 + 0.04 + 0.09 = 0.38
+        ("flock", "paper", [-0.38, -((0.3 + 0.2) ** 2), -((-0.4 - 0.3) ** 2)]),
+        ("flock", "original", [-0.38, -((1.1 - 0.7) ** 2), -((0.2 - 1.1) ** 2)]),
+        # p = (0, 0, 0.5): 0.25 + 0.04 + 0.04 = 0.33; followers -(1/3) ||x_i - x_0||^2
+        ("leader_follower", "paper", [-0.33, -(0.25 + 0.25 + 0.16) / 3, -(0.09 + 0.04 + 0.25) / 3]),
+        ("leader_follower", "original", [-0.33, -(0.4**2) / 3, -(0.5**2) / 3]),
+    ],
+)
 def test_reward_formulas(task, variant, expected):
     rewards, team = tasks.RewardFunction(task, variant, 3)(POS)
     np.testing.assert_allclose(rewards, expected, rtol=1e-12)
@@ -175,19 +183,22 @@ def test_render_returns_the_chase_view():
     env.close()
 
 
-@pytest.mark.parametrize("kw,match", [
-    (dict(agents=1), "--agents 1"),
-    (dict(obs="depth"), "--obs 'depth'"),
-    (dict(act="torque"), "--act 'torque'"),
-    (dict(reward="dense"), "--reward 'dense'"),
-    (dict(episode_steps=-1), "--episode-steps -1"),
-    (dict(physics_hz=240, control_hz=50), "--physics-hz 240"),
-    (dict(frame_every=0), "--frame-every 0"),
-    (dict(env="drones/hover"), "drones/hover"),
-    (dict(agents=2.0), "--agents 2.0: expected an integer"),
-    (dict(agent_obsk=2), "^agent_obsk is an option of mamujoco/... environments, not of drones/flock$"),
-    (dict(frames=2), "^frames: unknown option for drones/flock; its options are episode_steps, obs, act"),
-])
+@pytest.mark.parametrize(
+    "kw,match",
+    [
+        (dict(agents=1), "--agents 1"),
+        (dict(obs="depth"), "--obs 'depth'"),
+        (dict(act="torque"), "--act 'torque'"),
+        (dict(reward="dense"), "--reward 'dense'"),
+        (dict(episode_steps=-1), "--episode-steps -1"),
+        (dict(physics_hz=240, control_hz=50), "--physics-hz 240"),
+        (dict(frame_every=0), "--frame-every 0"),
+        (dict(env="drones/hover"), "drones/hover"),
+        (dict(agents=2.0), "--agents 2.0: expected an integer"),
+        (dict(agent_obsk=2), "^agent_obsk is an option of mamujoco/... environments, not of drones/flock$"),
+        (dict(frames=2), "^frames: unknown option for drones/flock; its options are episode_steps, obs, act"),
+    ],
+)
 def test_bad_options_raise_user_errors(kw, match):
     with pytest.raises(UserError, match=match):
         _env(**kw)
@@ -293,11 +304,19 @@ def test_returned_steps_are_not_changed_by_later_steps():
 def test_action_rows_equal_check_actions_and_raise_the_same_errors():
     env = _env(act="rpm", agents=2)
     rng = np.random.default_rng(5)
-    for a in (rng.uniform(-1, 1, (2, 4)).astype(np.float32), rng.uniform(-2, 2, (2, 4)), np.ones((2, 4), np.int64),
-              np.array([[1.0, -1.0, 0.0, 2.0], [0.5, -3.0, 1.0, -1.0]], np.float32)):
+    for a in (
+        rng.uniform(-1, 1, (2, 4)).astype(np.float32),
+        rng.uniform(-2, 2, (2, 4)),
+        np.ones((2, 4), np.int64),
+        np.array([[1.0, -1.0, 0.0, 2.0], [0.5, -3.0, 1.0, -1.0]], np.float32),
+    ):
         assert env._action_rows(a) == env.check_actions(a).tolist()
-    for bad in (np.zeros((2, 3)), [[0.0] * 4] * 3, np.array([[0.0, np.nan, 0.0, 0.0], [0.0] * 4]),
-                np.array([[0.0] * 4, [np.inf, 0.0, 0.0, 0.0]], np.float32)):
+    for bad in (
+        np.zeros((2, 3)),
+        [[0.0] * 4] * 3,
+        np.array([[0.0, np.nan, 0.0, 0.0], [0.0] * 4]),
+        np.array([[0.0] * 4, [np.inf, 0.0, 0.0, 0.0]], np.float32),
+    ):
         with pytest.raises(UserError) as fast:
             env._action_rows(bad)
         with pytest.raises(UserError) as ref:
@@ -315,7 +334,7 @@ def test_world_state_arrays_are_made_from_the_pybullet_state():
         pos, quat = p.getBasePositionAndOrientation(body, physicsClientId=w.cid)
         vel, ang = p.getBaseVelocity(body, physicsClientId=w.cid)
         row = [*pos, *p.getEulerFromQuaternion(quat), *vel, *ang, *quat]
-        assert w.state[i].tolist() == row and w.kin_list[12 * i:12 * i + 12] == row[:12]
+        assert w.state[i].tolist() == row and w.kin_list[12 * i : 12 * i + 12] == row[:12]
         assert w.quat[i].tolist() == list(quat)
         assert w.rot[i].reshape(-1).tolist() == list(p.getMatrixFromQuaternion(quat))
     np.testing.assert_array_equal(w.pos, w.state[:, 0:3])

@@ -55,8 +55,11 @@ def test_damping_is_bullets_default_in_the_original_only(model):
     w = DroneWorld(2, physics_model=model)
     try:
         p.setGravity(0, 0, 0, physicsClientId=w.cid)
-        w.place(np.array([[0.0, 0.0, 1.0], [1.0, 1.0, 1.0]]), vel=np.array([[2.0, 0, 0], [0, 0, 0]]),
-                ang_vel=np.array([[0, 0, 0], [0, 0, 3.0]]))
+        w.place(
+            np.array([[0.0, 0.0, 1.0], [1.0, 1.0, 1.0]]),
+            vel=np.array([[2.0, 0, 0], [0, 0, 0]]),
+            ang_vel=np.array([[0, 0, 0], [0, 0, 3.0]]),
+        )
         w.step(np.zeros((2, 4)))
         lin, ang = 2.0, 3.0
         if model == "original":
@@ -93,8 +96,10 @@ def test_link_forces_lag_the_body_by_one_physics_step(original):
     try:
         start = np.array([[0.0, 0.0, 1.0], [1.0, 1.0, 1.0]])
         tilt = np.array([p.getQuaternionFromEuler([0.2, -0.1, 0.3])] * 2)
-        for quat, rpm in ((tilt, np.full((2, 4), v.HOVER_RPM)),
-                          (None, v.HOVER_RPM * (1 + 0.05 * np.array([[1, 0.5, -1, -0.2], [0.3, 1, -0.4, -1]])))):
+        for quat, rpm in (
+            (tilt, np.full((2, 4), v.HOVER_RPM)),
+            (None, v.HOVER_RPM * (1 + 0.05 * np.array([[1, 0.5, -1, -0.2], [0.3, 1, -0.4, -1]]))),
+        ):
             original.place(start, quat)
             other.place(start, quat)
             original.step(rpm)
@@ -146,8 +151,9 @@ def test_environment_option_selects_the_physics_model_and_the_published_gains():
             for _ in range(48):
                 step = env.step(np.zeros((2, 3)))
             assert np.abs(step.labels["position"] - start).max() < 1e-9
-            assert env.pid._gains[4][0] == pytest.approx(C.ATT_P[0] * (1.0 if model == "original" else
-                                                                       C.ATTITUDE_GAIN_SCALE[0]))
+            assert env.pid._gains[4][0] == pytest.approx(
+                C.ATT_P[0] * (1.0 if model == "original" else C.ATTITUDE_GAIN_SCALE[0])
+            )
         finally:
             env.close()
     with pytest.raises(UserError, match="--physics-model"):

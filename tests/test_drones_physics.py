@@ -31,8 +31,9 @@ def test_urdf_inertia_is_used_and_bullet_would_recompute_it(world):
     assert mass == pytest.approx(v.MASS)
     np.testing.assert_allclose(inertia, [v.IXX, v.IYY, v.IZZ], rtol=1e-9)
     other = p.loadURDF(v.urdf_path(), [5, 5, 1], physicsClientId=world.cid)  # without the flag
-    np.testing.assert_allclose(p.getDynamicsInfo(other, -1, physicsClientId=world.cid)[2],
-                               v.BULLET_CYLINDER_INERTIA, rtol=1e-6)
+    np.testing.assert_allclose(
+        p.getDynamicsInfo(other, -1, physicsClientId=world.cid)[2], v.BULLET_CYLINDER_INERTIA, rtol=1e-6
+    )
 
 
 def test_torque_flag_applies_body_frame_torques(world):
@@ -75,7 +76,7 @@ def test_wrench_equals_sum_of_per_propeller_forces(world):
     for i in range(2):
         f = v.KF * rpm[i] ** 2
         torque = sum(np.cross([x, y, 0.0], [0.0, 0.0, fj]) for (x, y), fj in zip(v.PROP_XY, f))
-        torque[2] += v.KM * (-rpm[i, 0] ** 2 + rpm[i, 1] ** 2 - rpm[i, 2] ** 2 + rpm[i, 3] ** 2)
+        torque[2] += v.KM * (-(rpm[i, 0] ** 2) + rpm[i, 1] ** 2 - rpm[i, 2] ** 2 + rpm[i, 3] ** 2)
         np.testing.assert_allclose(wrench[i], [0, 0, f.sum(), *torque], rtol=1e-12, atol=1e-15)
 
 
@@ -101,7 +102,7 @@ def test_ground_effect_wrench_equals_the_per_propeller_formula():
             h = np.maximum(w.pos[i, 2] + np.array([rot[2, :2] @ xy for xy in v.PROP_XY]), v.GND_EFF_H_CLIP)
             f = f + f * v.GND_EFF_COEFF * (v.PROP_RADIUS / (4 * h)) ** 2
             torque = sum(np.cross([x, y, 0.0], [0.0, 0.0, fj]) for (x, y), fj in zip(v.PROP_XY, f))
-            torque[2] += v.KM * (-rpm[i, 0] ** 2 + rpm[i, 1] ** 2 - rpm[i, 2] ** 2 + rpm[i, 3] ** 2)
+            torque[2] += v.KM * (-(rpm[i, 0] ** 2) + rpm[i, 1] ** 2 - rpm[i, 2] ** 2 + rpm[i, 3] ** 2)
             np.testing.assert_allclose(w.wrench(rpm)[i], [0, 0, f.sum(), *torque], rtol=1e-12, atol=1e-15)
     finally:
         w.close()
@@ -146,8 +147,11 @@ def _reference_pid(state, pos, rot, rpy, vel, target, dt, scale, target_vel=None
         rot_err = np.array([e[2, 1], e[0, 2], e[1, 0]])
         last = rpy[i] if state["last"] is None else state["last"][i]
         state["ai"][i] = np.clip(state["ai"][i] - rot_err * dt, -C.ATT_I_LIMIT, C.ATT_I_LIMIT)
-        torques = np.clip(scale * (-C.ATT_P * rot_err - C.ATT_D * (rpy[i] - last) / dt + C.ATT_I * state["ai"][i]),
-                          -C.TORQUE_LIMIT, C.TORQUE_LIMIT)
+        torques = np.clip(
+            scale * (-C.ATT_P * rot_err - C.ATT_D * (rpy[i] - last) / dt + C.ATT_I * state["ai"][i]),
+            -C.TORQUE_LIMIT,
+            C.TORQUE_LIMIT,
+        )
         pwm = np.clip(thrust_pwm + C.MIXER @ torques, C.MIN_PWM, C.MAX_PWM)
         out.append(C.PWM2RPM_SCALE * pwm + C.PWM2RPM_CONST)
     state["last"] = rpy.copy()
@@ -165,9 +169,11 @@ def test_pid_equals_per_drone_reference(n):
         rot = C.rpy_to_matrix(rpy)
         pos, vel = rng.normal(size=(n, 3)), rng.normal(size=(n, 3))
         target = pos + rng.uniform(-0.1, 0.1, (n, 3))
-        np.testing.assert_allclose(pid.rpm(pos, rot, rpy, vel, target),
-                                   _reference_pid(state, pos, rot, rpy, vel, target, dt, C.ATTITUDE_GAIN_SCALE),
-                                   rtol=1e-12)
+        np.testing.assert_allclose(
+            pid.rpm(pos, rot, rpy, vel, target),
+            _reference_pid(state, pos, rot, rpy, vel, target, dt, C.ATTITUDE_GAIN_SCALE),
+            rtol=1e-12,
+        )
     np.testing.assert_allclose(pid.pos_integral, state["pi"], rtol=1e-12, atol=1e-15)
     np.testing.assert_allclose(pid.att_integral, state["ai"], rtol=1e-12, atol=1e-15)
 
@@ -187,9 +193,20 @@ def test_pid_equals_per_drone_reference_with_target_yaw_and_velocity():
             yaw = 0.7 if scalar else rng.uniform(-3, 3, n)
             np.testing.assert_allclose(
                 pid.rpm(pos, rot, rpy, vel, target, target_vel=target_vel, target_yaw=yaw),
-                _reference_pid(state, pos, rot, rpy, vel, target, dt, C.ATTITUDE_GAIN_SCALE, target_vel,
-                               np.full(n, yaw) if scalar else yaw),
-                rtol=1e-12)
+                _reference_pid(
+                    state,
+                    pos,
+                    rot,
+                    rpy,
+                    vel,
+                    target,
+                    dt,
+                    C.ATTITUDE_GAIN_SCALE,
+                    target_vel,
+                    np.full(n, yaw) if scalar else yaw,
+                ),
+                rtol=1e-12,
+            )
 
 
 def test_pid_on_the_simulator_state_list_gives_the_array_rpm():
@@ -232,7 +249,7 @@ def test_controller_reaches_a_point_one_metre_up_and_stays(world):
     first_in = int(np.argmax(errors < 0.05))
     assert errors[first_in] < 0.05 and first_in / 48 < 3.0
     assert errors[first_in:].max() < 0.05  # no overshoot out of the band
-    assert errors[3 * 48:].max() < 0.02  # settled: within 2 cm from 3 s on
+    assert errors[3 * 48 :].max() < 0.02  # settled: within 2 cm from 3 s on
 
 
 def test_published_attitude_gains_oscillate_at_48hz_with_the_real_inertia(world):

@@ -31,6 +31,7 @@ from ma2cl.datasets.reader import open_dataset
 
 # ----------------------------------------------------------------------------- a toy family
 
+
 @dataclass
 class ToyOptions(EnvOptions):
     """toy/line and toy/ring: agents on a line, each moved by its action."""
@@ -51,10 +52,23 @@ class ToyEnv(TeamEnv):
     def __init__(self, cfg: ToyOptions):
         n, self.cfg = cfg.agents, cfg
         steps = cfg.episode_steps or 5
-        self.spec = TeamSpec(env_id=cfg.env, n_agents=n, obs_kind="state", obs_shape=(1,), obs_dtype="float32",
-                             obs_valid_size=(1,) * n, act_kind="continuous", act_size=1, act_valid_size=(1,) * n,
-                             global_state_size=n, labels={"position": (n, 1)}, control_hz=10.0, max_steps=steps,
-                             options={**to_dict(cfg), "episode_steps": steps}, label_agent_axis={"position": 0})
+        self.spec = TeamSpec(
+            env_id=cfg.env,
+            n_agents=n,
+            obs_kind="state",
+            obs_shape=(1,),
+            obs_dtype="float32",
+            obs_valid_size=(1,) * n,
+            act_kind="continuous",
+            act_size=1,
+            act_valid_size=(1,) * n,
+            global_state_size=n,
+            labels={"position": (n, 1)},
+            control_hz=10.0,
+            max_steps=steps,
+            options={**to_dict(cfg), "episode_steps": steps},
+            label_agent_axis={"position": 0},
+        )
         self.pos, self.t, self.closed = np.zeros((n, 1), np.float32), 0, False
 
     def _observe(self, reward: float) -> TeamStep:
@@ -63,8 +77,9 @@ class ToyEnv(TeamEnv):
 
     def _reset(self, seed):
         rng = np.random.default_rng(seed)
-        self.pos = (rng.uniform(-1, 1, self.pos.shape) if self.cfg.start == "random"
-                    else np.zeros(self.pos.shape)).astype(np.float32)
+        self.pos = (
+            rng.uniform(-1, 1, self.pos.shape) if self.cfg.start == "random" else np.zeros(self.pos.shape)
+        ).astype(np.float32)
         self.t = 0
         return self._observe(0.0)
 
@@ -94,10 +109,12 @@ def _run(args: list[str], capsys) -> tuple[int, str, str]:
 
 # ----------------------------------------------------------------------------- a new family end to end
 
+
 def test_a_family_registered_outside_the_library_collects_a_dataset(toy, tmp_path):
     opts = ToyOptions("toy/ring", agents=3, speed=0.25, start="random", episode_steps=6)
-    result = collect(CollectConfig(env=opts, policy="random", episodes=3, workers=0, seed=4, out=tmp_path / "ds",
-                                   progress=False))
+    result = collect(
+        CollectConfig(env=opts, policy="random", episodes=3, workers=0, seed=4, out=tmp_path / "ds", progress=False)
+    )
     assert result["episodes"] == 3 and result["steps"] == 18 and result["workers"][0]["steps"] == 18
     ds = open_dataset(tmp_path / "ds")
     assert ds.n_episodes == 3 and ds.spec.n_agents == 3 and ds.spec.env_id == "toy/ring"
@@ -105,7 +122,7 @@ def test_a_family_registered_outside_the_library_collects_a_dataset(toy, tmp_pat
     obs, actions = ds.read("obs"), ds.read("actions")
     assert obs.shape == (18, 3, 1) and actions.shape == (18, 3, 1)
     for e in range(3):  # the stored steps follow the toy's dynamics from its seeded start
-        o, a = obs[6 * e:6 * e + 6], actions[6 * e:6 * e + 6]
+        o, a = obs[6 * e : 6 * e + 6], actions[6 * e : 6 * e + 6]
         start = np.random.default_rng(collection_episode_seed(4, e)).uniform(-1, 1, (3, 1)).astype(np.float32)
         np.testing.assert_array_equal(o[0], start)
         np.testing.assert_array_equal(o[1:], o[:-1] + np.float32(0.25) * a[:-1])
@@ -118,9 +135,28 @@ def test_a_family_registered_outside_the_library_collects_a_dataset(toy, tmp_pat
 def test_a_registered_family_gets_its_options_on_the_command_line(toy, tmp_path, capsys):
     code, out, _ = _run(["collect", "toy/line", "--help"], capsys)
     assert code == 0 and "--speed" in out and "--start {zero,random}" in out and "--agent-obsk" not in out
-    code, _, err = _run(["collect", "toy/line", "--agents", "4", "--speed", "0.1", "--episode-steps", "3",
-                         "--policy", "zero", "--episodes", "2", "--workers", "0", "--out", str(tmp_path / "d"),
-                         "--no-progress"], capsys)
+    code, _, err = _run(
+        [
+            "collect",
+            "toy/line",
+            "--agents",
+            "4",
+            "--speed",
+            "0.1",
+            "--episode-steps",
+            "3",
+            "--policy",
+            "zero",
+            "--episodes",
+            "2",
+            "--workers",
+            "0",
+            "--out",
+            str(tmp_path / "d"),
+            "--no-progress",
+        ],
+        capsys,
+    )
     assert code == 0, err
     ds = open_dataset(tmp_path / "d")
     assert ds.spec.n_agents == 4 and ds.meta["env_options"]["speed"] == 0.1 and ds.n_steps == 6
@@ -145,8 +181,16 @@ def test_a_registered_policy_is_a_policy_choice(toy, tmp_path):
 
     register_policy("constant", lambda spec, noise, deterministic: Constant(spec))
     try:
-        collect(CollectConfig(env=ToyOptions(episode_steps=2), policy="constant", episodes=2, workers=0,
-                              out=tmp_path / "c", progress=False))
+        collect(
+            CollectConfig(
+                env=ToyOptions(episode_steps=2),
+                policy="constant",
+                episodes=2,
+                workers=0,
+                out=tmp_path / "c",
+                progress=False,
+            )
+        )
     finally:
         POLICIES.pop("constant")
     ds = open_dataset(tmp_path / "c")
@@ -157,19 +201,33 @@ def test_a_registered_policy_is_a_policy_choice(toy, tmp_path):
 
 # ----------------------------------------------------------------------------- options of another family
 
-@pytest.mark.parametrize("args,line", [
-    (["collect", "mamujoco/HalfCheetah-2x3", "--agents", "3"],
-     "--agents is an option of drones/... environments, not of mamujoco/HalfCheetah-2x3"),
-    (["collect", "drones/flock", "--agent-obsk", "3"],
-     "--agent-obsk is an option of mamujoco/... environments, not of drones/flock"),
-    (["collect", "--episodes", "3", "drones/flock", "--no-agent-id"],
-     "--no-agent-id is an option of mamujoco/... environments, not of drones/flock"),
-    (["finetune", "mamujoco/HalfCheetah-6x1", "--agent-obsk", "1", "--obs=rgb"],
-     "--obs is an option of drones/... environments, not of mamujoco/HalfCheetah-6x1"),
-    (["collect", "--agent-obsk", "2"],  # no id: the default environment, drones/flock
-     "--agent-obsk is an option of mamujoco/... environments, not of drones/flock"),
-    (["collect", "nowhere/x"], "unknown environment id 'nowhere/x'"),
-])
+
+@pytest.mark.parametrize(
+    "args,line",
+    [
+        (
+            ["collect", "mamujoco/HalfCheetah-2x3", "--agents", "3"],
+            "--agents is an option of drones/... environments, not of mamujoco/HalfCheetah-2x3",
+        ),
+        (
+            ["collect", "drones/flock", "--agent-obsk", "3"],
+            "--agent-obsk is an option of mamujoco/... environments, not of drones/flock",
+        ),
+        (
+            ["collect", "--episodes", "3", "drones/flock", "--no-agent-id"],
+            "--no-agent-id is an option of mamujoco/... environments, not of drones/flock",
+        ),
+        (
+            ["finetune", "mamujoco/HalfCheetah-6x1", "--agent-obsk", "1", "--obs=rgb"],
+            "--obs is an option of drones/... environments, not of mamujoco/HalfCheetah-6x1",
+        ),
+        (
+            ["collect", "--agent-obsk", "2"],  # no id: the default environment, drones/flock
+            "--agent-obsk is an option of mamujoco/... environments, not of drones/flock",
+        ),
+        (["collect", "nowhere/x"], "unknown environment id 'nowhere/x'"),
+    ],
+)
 def test_an_option_of_another_family_exits_2_with_one_line(args, line, capsys, tmp_path):
     code, out, err = _run([*args, "--out", str(tmp_path / "never")], capsys)
     assert code == 2 and err.count("\n") == 1 and err.startswith("ma2cl: error: " + line), err
@@ -186,11 +244,17 @@ def test_help_shows_the_options_of_the_ids_family(capsys):
 def test_documented_command_lines_parse_into_their_familys_options():
     from ma2cl.finetune.train import FinetuneConfig
 
-    cfg = parse(CollectConfig, "drones/flock --obs rgb --act pid --agents 4 --episode-steps 0 --policy scripted "
-                "--out d".split(), prog="ma2cl collect")
+    cfg = parse(
+        CollectConfig,
+        "drones/flock --obs rgb --act pid --agents 4 --episode-steps 0 --policy scripted --out d".split(),
+        prog="ma2cl collect",
+    )
     assert cfg.env == DronesOptions("drones/flock", obs="rgb", act="pid", agents=4) and cfg.policy == "scripted"
-    cfg = parse(FinetuneConfig, "mamujoco/HalfCheetah-6x1 --agent-obsk 1 --no-agent-id --algo mat".split(),
-                prog="ma2cl finetune")
+    cfg = parse(
+        FinetuneConfig,
+        "mamujoco/HalfCheetah-6x1 --agent-obsk 1 --no-agent-id --algo mat".split(),
+        prog="ma2cl finetune",
+    )
     assert cfg.env == MamujocoOptions("mamujoco/HalfCheetah-6x1", agent_obsk=1, agent_id=False)
     assert cfg.algo == "mat"
     # a flag value that looks like an id is not taken for the id
@@ -199,6 +263,7 @@ def test_documented_command_lines_parse_into_their_familys_options():
 
 
 # ----------------------------------------------------------------------------- saved configs
+
 
 def _flat(env: str, **changes) -> dict:
     """The env field of a config.json written when one flat options class served every family."""
@@ -212,8 +277,11 @@ def test_saved_flat_configs_load_as_the_familys_options(tmp_path):
     cfg = from_dict(CollectConfig, saved)
     assert cfg.env == MamujocoOptions("mamujoco/Hopper-3x1", agent_obsk=2, episode_steps=30)
     assert cfg.policy == "zero" and cfg.episodes == 7
-    with pytest.raises(UserError, match=r"config: field 'env': field 'agents': agents is an option of drones/\.\.\. "
-                                        r"environments, not of mamujoco/Hopper-3x1"):
+    with pytest.raises(
+        UserError,
+        match=r"config: field 'env': field 'agents': agents is an option of drones/\.\.\. "
+        r"environments, not of mamujoco/Hopper-3x1",
+    ):
         from_dict(CollectConfig, {**saved, "env": _flat("mamujoco/Hopper-3x1", agents=7)})
     drones = DronesOptions("drones/leader_follower", agents=3)
     assert options_from_json(_flat("drones/leader_follower", agents=3)) == drones
@@ -229,6 +297,7 @@ def test_saved_flat_configs_load_as_the_familys_options(tmp_path):
 
 
 # ----------------------------------------------------------------------------- ma2cl.make_env
+
 
 def test_make_env_builds_by_id_and_checks_keywords_as_the_command_line_does():
     env = ma2cl.make_env("drones/flock", obs="kin", act="rpm", agents=4)
@@ -260,6 +329,7 @@ def test_import_ma2cl_stays_light():
 
 # ----------------------------------------------------------------------------- TeamEnv guards
 
+
 def test_team_env_guards_name_the_env(toy):
     env = ma2cl.make_env("toy/line", episode_steps=2)
     with pytest.raises(UserError, match=r"^toy/line: step\(\) called before reset\(\)$"):
@@ -281,6 +351,7 @@ def test_team_env_guards_name_the_env(toy):
 
 
 # ----------------------------------------------------------------------------- behaviour policies
+
 
 def test_every_behaviour_policy_implements_the_one_protocol():
     from ma2cl.collect.drones.policy import ScriptedPolicy
@@ -305,8 +376,17 @@ def test_a_run_directory_is_loaded_by_the_registered_run_loader(toy, tmp_path, m
 
     monkeypatch.setattr(policies, "run_loader", lambda: loader)
     (tmp_path / "run").mkdir()
-    collect(CollectConfig(env=ToyOptions(episode_steps=2), policy=str(tmp_path / "run"), deterministic=True,
-                          episodes=1, workers=0, out=tmp_path / "ds", progress=False))
+    collect(
+        CollectConfig(
+            env=ToyOptions(episode_steps=2),
+            policy=str(tmp_path / "run"),
+            deterministic=True,
+            episodes=1,
+            workers=0,
+            out=tmp_path / "ds",
+            progress=False,
+        )
+    )
     # once to check the policy before collecting, once in the collecting process
     assert calls == [(tmp_path / "run", "toy/line", True)] * 2
     assert not open_dataset(tmp_path / "ds").read("actions").any()

@@ -19,8 +19,9 @@ from ma2cl.pretrain.encoders import EncoderConfig, build_encoder, sinusoidal_emb
 from ma2cl.pretrain.objectives import MA2CLOptions, MAJOROptions, build_objective
 from ma2cl.pretrain.synthetic import random_batch, state_spec
 
-SPEC = dataclasses.replace(state_spec(n_agents=3, obs_size=7, act_size=3, global_state_size=5),
-                           act_valid_size=(3, 1, 2))
+SPEC = dataclasses.replace(
+    state_spec(n_agents=3, obs_size=7, act_size=3, global_state_size=5), act_valid_size=(3, 1, 2)
+)
 
 
 def _cfg(algo: str, **kw) -> FinetuneConfig:
@@ -39,11 +40,13 @@ def _singular_values(w: torch.Tensor) -> torch.Tensor:
 
 
 def _assert_orthogonal(w: torch.Tensor, gain: float) -> None:
-    torch.testing.assert_close(_singular_values(w), torch.full((min(w.shape),), gain, dtype=torch.float64),
-                               rtol=1e-5, atol=1e-7)
+    torch.testing.assert_close(
+        _singular_values(w), torch.full((min(w.shape),), gain, dtype=torch.float64), rtol=1e-5, atol=1e-7
+    )
 
 
 # ----------------------------------------------------------------------------- --init: presets and old choice
+
 
 @pytest.mark.parametrize("algo", ["mat", "mappo"])
 @pytest.mark.parametrize("preset", ["default", "mamujoco", "maqc"])
@@ -65,17 +68,19 @@ def test_init_ours_builds_exactly_the_explicit_old_construction():
     torch.manual_seed(3)
     built = build_policy(_cfg("mappo", init="ours"), SPEC)
     torch.manual_seed(3)
-    explicit = MAPPOPolicy(SPEC, build_encoder(encoder_cfg, SPEC), critic_hidden=64, critic_layers=2, gain=0.01,
-                           init_std=0.5)
+    explicit = MAPPOPolicy(
+        SPEC, build_encoder(encoder_cfg, SPEC), critic_hidden=64, critic_layers=2, gain=0.01, init_std=0.5
+    )
     _same_state(built, explicit)
     assert _cfg("mat", init="ours").init_std == _cfg("mappo", init="ours").init_std == 0.5
 
 
 # ----------------------------------------------------------------------------- MAT reference
 
+
 def test_mat_reference_std_starts_at_sigmoid_one_half_and_never_exceeds_half():
     policy = build_policy(_cfg("mat"), SPEC)
-    assert torch.equal(policy.decoder.log_std.data, torch.ones(3))            # the reference's parameter
+    assert torch.equal(policy.decoder.log_std.data, torch.ones(3))  # the reference's parameter
     std = policy.decoder.action_log_std().exp()
     torch.testing.assert_close(std, torch.full((3,), 0.5 / (1 + math.exp(-1))))
     for value in (-30.0, 0.0, 5.0, 80.0):
@@ -104,10 +109,10 @@ def test_mat_reference_gains():
     policy = build_policy(_cfg("mat", blocks=2, heads=2), SPEC)
     e, relu = 64, math.sqrt(2)
     enc = policy.encoder
-    _assert_orthogonal(enc.base[1].weight, relu)                               # observation embedding
+    _assert_orthogonal(enc.base[1].weight, relu)  # observation embedding
     for block in enc.blocks:
-        for i in range(3):                                                     # q, k, v one at a time
-            _assert_orthogonal(block.attn.qkv.weight[i * e:(i + 1) * e], 0.01)
+        for i in range(3):  # q, k, v one at a time
+            _assert_orthogonal(block.attn.qkv.weight[i * e : (i + 1) * e], 0.01)
         _assert_orthogonal(block.attn.proj.weight, 0.01)
         _assert_orthogonal(block.mlp[0].weight, relu)
         _assert_orthogonal(block.mlp[2].weight, 0.01)
@@ -115,7 +120,7 @@ def test_mat_reference_gains():
     for block in policy.decoder.blocks:
         for attn in (block.self_attn, block.cross_attn):
             for i in range(3):
-                _assert_orthogonal(attn.in_proj_weight[i * e:(i + 1) * e], 0.01)
+                _assert_orthogonal(attn.in_proj_weight[i * e : (i + 1) * e], 0.01)
             _assert_orthogonal(attn.out_proj.weight, 0.01)
         _assert_orthogonal(block.mlp[2].weight, 0.01)
     _assert_orthogonal(policy.value_head[-1].weight, 0.01)
@@ -139,6 +144,7 @@ def test_mat_reference_keeps_a_pretrained_encoder(tmp_path):
 
 # ----------------------------------------------------------------------------- MAPPO reference
 
+
 def test_mappo_reference_std_one_and_relu_gains():
     policy = build_policy(_cfg("mappo"), SPEC)
     assert torch.equal(policy.log_std.data, torch.zeros(3))
@@ -151,10 +157,11 @@ def test_mappo_reference_std_one_and_relu_gains():
     _assert_orthogonal(policy.action_head.weight, 0.01)
     ours = build_policy(_cfg("mappo", init="ours"), SPEC)
     ours_linears = [m for m in ours.encoder.modules() if isinstance(m, nn.Linear)]
-    assert ours_linears[0].bias.any()                                          # PyTorch's default init
+    assert ours_linears[0].bias.any()  # PyTorch's default init
 
 
 # ----------------------------------------------------------------------------- MA2CL / MAJOR options
+
 
 def _objective(name: str, n=3, d=5, a=2, e=8, seed=0, **options):
     torch.manual_seed(seed)
@@ -176,7 +183,7 @@ def test_ma2cl_default_options_are_the_explicit_old_construction():
     _, explicit = _objective("ma2cl", recon_block="pre-ln", embedding_on="token")
     _same_state(default, explicit)
     assert all(block.pre_ln for block in default.recon)
-    assert default.agent_embedding.table.shape == (3, 8 + 2)                  # the whole [z_hat : a] token
+    assert default.agent_embedding.table.shape == (3, 8 + 2)  # the whole [z_hat : a] token
     batch = _ma2cl_batch(spec)
     torch.testing.assert_close(default.loss(batch)[0], explicit.loss(batch)[0], rtol=0, atol=0)
 
@@ -191,7 +198,7 @@ def _hand_loss(obj, batch, tokens_of):
         o[m], a_[m] = obs[i, 0, m], act[i, 0, m]
         z_hat = obj.projector(obj.encoder(o[None]))[0]
         q = obj.recon(tokens_of(z_hat, a_)[None])[0, m, :8]
-        keys = obj.target_projector(obj.target_encoder(obs[i:i + 1, 1]))[0]
+        keys = obj.target_projector(obj.target_encoder(obs[i : i + 1, 1]))[0]
         scores = keys @ (q @ obj.similarity.W)
         total = total - (scores[m] - torch.logsumexp(scores, 0))
     return total / obs.shape[0]
@@ -203,10 +210,11 @@ def test_ma2cl_embedding_on_latent_adds_a_width_e_embedding_to_z_hat_only():
     assert table.shape == (3, 8)
     batch = _ma2cl_batch(spec)
     loss, _ = obj.loss(batch)
-    torch.testing.assert_close(loss, _hand_loss(obj, batch, lambda z, a: torch.cat([z + table, a], 1)),
-                               rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(
+        loss, _hand_loss(obj, batch, lambda z, a: torch.cat([z + table, a], 1)), rtol=1e-5, atol=1e-5
+    )
     ours = _hand_loss(obj, batch, lambda z, a: torch.cat([z, a], 1) + sinusoidal_embedding(3, 10))
-    assert abs(float(loss.detach()) - float(ours.detach())) > 1e-4          # the option changes the computation
+    assert abs(float(loss.detach()) - float(ours.detach())) > 1e-4  # the option changes the computation
     _, learned = _objective("ma2cl", embedding_on="latent", agent_embedding="learned")
     assert learned.agent_embedding.table.shape == (3, 8)
 
@@ -217,21 +225,22 @@ def test_ma2cl_post_ln_reconstruction_block():
     for block in obj.recon:
         assert not block.pre_ln
         for i in range(3):
-            _assert_orthogonal(block.attn.qkv.weight[i * width:(i + 1) * width], 0.01)
+            _assert_orthogonal(block.attn.qkv.weight[i * width : (i + 1) * width], 0.01)
         _assert_orthogonal(block.attn.proj.weight, 0.01)
         _assert_orthogonal(block.mlp[2].weight, 0.01)
         _assert_orthogonal(block.mlp[0].weight, math.sqrt(2))
     tokens = torch.randn(4, 3, width) * 5 + 3
-    out = obj.recon(tokens)                                                    # ends in a LayerNorm: unit rows
+    out = obj.recon(tokens)  # ends in a LayerNorm: unit rows
     torch.testing.assert_close(out.mean(-1), torch.zeros(4, 3), atol=1e-5, rtol=0)
     torch.testing.assert_close(out.var(-1, unbiased=False), torch.ones(4, 3), atol=1e-3, rtol=0)
     batch = _ma2cl_batch(spec)
     loss, _ = obj.loss(batch)
     table = obj.agent_embedding.table
-    torch.testing.assert_close(loss, _hand_loss(obj, batch, lambda z, a: torch.cat([z, a], 1) + table),
-                               rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(
+        loss, _hand_loss(obj, batch, lambda z, a: torch.cat([z, a], 1) + table), rtol=1e-5, atol=1e-5
+    )
     _, pre = _objective("ma2cl")
-    assert pre.recon(tokens).var(-1, unbiased=False).sub(1).abs().max() > 0.1   # pre-LN output is not normalised
+    assert pre.recon(tokens).var(-1, unbiased=False).sub(1).abs().max() > 0.1  # pre-LN output is not normalised
 
 
 def test_major_mlp_predictor():
@@ -245,7 +254,7 @@ def test_major_mlp_predictor():
     loss, _ = obj.loss(batch)
     loss.backward()
     assert obj.predictor[0].weight.grad.abs().sum() > 0
-    with torch.no_grad():                                                      # by hand
+    with torch.no_grad():  # by hand
         z = obj.step(obj.encoder(batch["obs"][:, 0]), batch["actions"][:, 0])
         p = nn.functional.normalize(obj.predictor[2](nn.functional.gelu(obj.predictor[0](obj.projector(z)))), dim=-1)
         y = nn.functional.normalize(obj.target_projector(obj.target_encoder(batch["obs"][:, 1])), dim=-1)

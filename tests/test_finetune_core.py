@@ -63,7 +63,7 @@ def test_value_norm_hand_computation_and_roundtrip():
     mean, var = vn.mean_var()
     assert float(mean) == pytest.approx(2.0) and float(var) == pytest.approx(1.0)
     assert float(vn.normalize(torch.tensor(4.0))) == pytest.approx(2.0)
-    vn.update(torch.tensor([0.0, 0.0, 7.0]), mask=torch.tensor([1.0, 1.0, 0.0]))   # masked entry ignored
+    vn.update(torch.tensor([0.0, 0.0, 7.0]), mask=torch.tensor([1.0, 1.0, 0.0]))  # masked entry ignored
     mean, var = vn.mean_var()
     assert float(mean) == pytest.approx(0.5 / 0.75)
     assert float(var) == pytest.approx(1.25 / 0.75 - (0.5 / 0.75) ** 2)
@@ -83,7 +83,7 @@ def test_policy_loss_hand_computation():
     loss, info = policy_loss(logp, old, adv, torch.ones(1, 2), clip=0.2)
     assert float(loss) == pytest.approx(-0.2)
     assert info["clip_frac"] == pytest.approx(1.0)
-    loss, _ = policy_loss(logp, old, adv, torch.tensor([[1.0, 0.0]]), clip=0.2)   # inactive agent ignored
+    loss, _ = policy_loss(logp, old, adv, torch.tensor([[1.0, 0.0]]), clip=0.2)  # inactive agent ignored
     assert float(loss) == pytest.approx(-1.2)
 
 
@@ -96,9 +96,16 @@ def test_value_loss_hand_computation():
     assert float(loss) == pytest.approx(4.5)
     # with a ValueNorm the returns are normalised before comparing
     vn = ValueNorm(beta=0.5)
-    vn.update(torch.tensor([1.0, 3.0]))          # mean 2, std 1
-    loss = value_loss(torch.zeros(1, 1), torch.zeros(1, 1), torch.tensor([[4.0]]), torch.ones(1, 1), clip=10.0,
-                      huber_delta=10.0, value_norm=vn)
+    vn.update(torch.tensor([1.0, 3.0]))  # mean 2, std 1
+    loss = value_loss(
+        torch.zeros(1, 1),
+        torch.zeros(1, 1),
+        torch.tensor([[4.0]]),
+        torch.ones(1, 1),
+        clip=10.0,
+        huber_delta=10.0,
+        value_norm=vn,
+    )
     assert float(loss) == pytest.approx(0.5 * 2.0**2)
 
 
@@ -130,7 +137,7 @@ def test_mat_teacher_forced_log_probs_equal_autoregressive_sampler(kind):
     lp2, ent, values2 = policy.evaluate_actions(obs, torch.zeros(6, 5), actions)
     torch.testing.assert_close(lp2, log_prob, rtol=1e-5, atol=1e-5)
     torch.testing.assert_close(values2, values)
-    per_agent = (6, 3) if kind == "discrete" else (6, 3, 3)       # continuous: per action dimension
+    per_agent = (6, 3) if kind == "discrete" else (6, 3, 3)  # continuous: per action dimension
     assert log_prob.shape == ent.shape == per_agent and torch.isfinite(ent).all()
     # the decoder really is autoregressive: agent 2's distribution changes with agent 0's action
     other = actions.clone()
@@ -152,7 +159,7 @@ def test_padded_action_entries_do_not_count():
     actions, log_prob, _ = policy.act(obs, torch.randn(4, 5))
     assert (actions[:, 1, 1:] == 0).all() and (actions[:, 2, 2:] == 0).all()
     junk = actions.clone()
-    junk[:, 1, 1:] = 5.0                    # agent 1 has one real action entry
+    junk[:, 1, 1:] = 5.0  # agent 1 has one real action entry
     lp, ent, _ = policy.evaluate_actions(obs, torch.randn(4, 5), junk)
     torch.testing.assert_close(lp, log_prob)
     # entropy of a Gaussian per real entry: 0.5 + 0.5 log(2 pi) + log std; 0 at padded entries
@@ -182,8 +189,20 @@ def test_every_registered_algorithm_builds_acts_evaluates_and_updates(name, act_
     """The contract of the Policy protocol, for every entry of the registry and each action kind it supports."""
     torch.manual_seed(0)
     spec = _padded_spec(act_kind)
-    cfg = resolve(FinetuneConfig(env=EnvConfig(env="mamujoco/HalfCheetah-2x3"), algo=name, preset="default", envs=2,
-                                 rollout=4, epochs=1, minibatches=2, hidden=16, embed_dim=16, workers=0))
+    cfg = resolve(
+        FinetuneConfig(
+            env=EnvConfig(env="mamujoco/HalfCheetah-2x3"),
+            algo=name,
+            preset="default",
+            envs=2,
+            rollout=4,
+            epochs=1,
+            minibatches=2,
+            hidden=16,
+            embed_dim=16,
+            workers=0,
+        )
+    )
     learner = Learner(cfg, spec)
     policy = learner.policy
     assert all(hasattr(policy, m) for m in POLICY_MEMBERS) and describe_policy(policy)["algo"] == name
@@ -219,12 +238,19 @@ def test_fresh_encoder_kind_follows_the_observation_kind_not_the_env_id():
 
 def test_capabilities_of_an_entry_are_checked_before_building(monkeypatch):
     """A toy algorithm registered from the test: continuous actions only, mlp encoders only."""
-    toy = Algorithm(name="toy", summary="MAPPO's policy, continuous actions only", build=algorithms.MAPPO.build,
-                    presets={"maqc": {"envs": 3}}, encoder_kinds=("mlp",), default_encoder={"state": "mlp"},
-                    action_kinds=("continuous",), needs_global_state=True)
+    toy = Algorithm(
+        name="toy",
+        summary="MAPPO's policy, continuous actions only",
+        build=algorithms.MAPPO.build,
+        presets={"maqc": {"envs": 3}},
+        encoder_kinds=("mlp",),
+        default_encoder={"state": "mlp"},
+        action_kinds=("continuous",),
+        needs_global_state=True,
+    )
     monkeypatch.setitem(ALGORITHMS, "toy", toy)
     cfg = _cfg("toy")
-    assert cfg.preset == "default" and cfg.envs == 8         # auto: it has no mamujoco preset
+    assert cfg.preset == "default" and cfg.envs == 8  # auto: it has no mamujoco preset
     assert resolve(FinetuneConfig(env=EnvConfig(env="drones/flock"), algo="toy")).envs == 3
     with pytest.raises(UserError, match="--preset mamujoco: unknown for --algo toy; expected one of default, maqc"):
         _cfg("toy", preset="mamujoco")
@@ -262,7 +288,7 @@ def test_mappo_critic_uses_global_state_only():
 def _save_pretrained(tmp_path: Path, enc_cfg: EncoderConfig, spec) -> tuple[Path, torch.nn.Module]:
     torch.manual_seed(123)
     enc = build_encoder(enc_cfg, spec)
-    for p in enc.parameters():                          # make them clearly not a fresh initialisation
+    for p in enc.parameters():  # make them clearly not a fresh initialisation
         p.data.add_(0.1 * torch.randn_like(p))
     run = tmp_path / "pretrain"
     save_checkpoint(run, Checkpoint(10, {"encoder": enc}, {}, {}, {}, module_meta={"encoder": enc.describe()}))
@@ -277,7 +303,7 @@ def test_loaded_encoder_outputs_equal_pretrained(tmp_path, algo, kind):
     policy = build_policy(cfg, spec)
     obs = torch.randn(5, 3, 7)
     torch.testing.assert_close(policy.encoder(obs), enc(obs))
-    assert policy.encoder.embed_dim == 32        # the architecture comes from the checkpoint
+    assert policy.encoder.embed_dim == 32  # the architecture comes from the checkpoint
     assert set(policy.state_dict()) >= {"encoder." + k for k in enc.state_dict()}
 
 
@@ -293,11 +319,11 @@ def test_loaded_image_encoder_outputs_equal_pretrained(tmp_path):
 def test_encoder_mismatch_is_a_user_error(tmp_path):
     state = state_spec(n_agents=3, obs_size=7, act_size=2, global_state_size=5)
     run, _ = _save_pretrained(tmp_path, EncoderConfig(kind="mlp"), state)
-    with pytest.raises(UserError, match="kind 'mlp' cannot be the encoder of --algo mat"):   # wrong architecture
+    with pytest.raises(UserError, match="kind 'mlp' cannot be the encoder of --algo mat"):  # wrong architecture
         build_policy(dataclasses.replace(_cfg("mat"), encoder=run), state)
-    with pytest.raises(UserError, match="obs_shape"):                   # wrong observation size
+    with pytest.raises(UserError, match="obs_shape"):  # wrong observation size
         build_policy(dataclasses.replace(_cfg("mappo"), encoder=run), dataclasses.replace(state, obs_shape=(9,)))
-    with pytest.raises(UserError, match="obs_kind"):                    # wrong observation type
+    with pytest.raises(UserError, match="obs_kind"):  # wrong observation type
         build_policy(dataclasses.replace(_cfg("mappo"), encoder=run), image_spec(n_agents=3))
     with pytest.raises(UserError, match="not found"):
         resolve(FinetuneConfig(env=EnvConfig(env="mamujoco/HalfCheetah-2x3"), encoder=tmp_path / "missing"))
@@ -307,18 +333,25 @@ def test_encoder_mismatch_is_a_user_error(tmp_path):
 
 def test_presets_fill_only_unset_fields():
     cfg = resolve(FinetuneConfig(env=EnvConfig(env="mamujoco/HalfCheetah-2x3"), algo="mat", lr=1e-3))
-    assert cfg.preset == "mamujoco" and cfg.lr == 1e-3                  # explicit flag wins
+    assert cfg.preset == "mamujoco" and cfg.lr == 1e-3  # explicit flag wins
     assert (cfg.envs, cfg.rollout, cfg.epochs, cfg.minibatches, cfg.clip, cfg.entropy) == (40, 100, 10, 40, 0.05, 0.001)
     cfg = resolve(FinetuneConfig(env=EnvConfig(env="drones/flock"), algo="mappo"))
     assert (cfg.preset, cfg.lr, cfg.critic_lr, cfg.epochs, cfg.minibatches, cfg.aux_batch, cfg.aux_tau) == (
-        "maqc", 5e-4, 5e-3, 5, 4, 512, 0.01)
+        "maqc",
+        5e-4,
+        5e-3,
+        5,
+        4,
+        512,
+        0.01,
+    )
 
 
 def test_buffer_windows_never_cross_episodes():
     spec = state_spec(n_agents=2, obs_size=3, act_size=1)
     buf = RolloutBuffer(spec, steps=6, n_envs=2)
-    buf.truncated[2, 0] = True        # env 0: episode ends after step 2 -> obs[3] starts a new one
-    buf.terminated[0, 1] = True       # env 1: ends after step 0
+    buf.truncated[2, 0] = True  # env 0: episode ends after step 2 -> obs[3] starts a new one
+    buf.terminated[0, 1] = True  # env 1: ends after step 0
     for t in range(7):
         buf.obs[t] = t
     starts = {tuple(x) for x in buf.window_starts(1).tolist()}
@@ -328,4 +361,4 @@ def test_buffer_windows_never_cross_episodes():
     assert starts2 == {(2, 0), (5, 0), (3, 1), (4, 1), (5, 1)}
     batch = buf.sample_windows(1, 64)
     assert batch["obs"].shape == (64, 2, 2, 3) and batch["actions"].shape == (64, 2, 2, 1)
-    assert (batch["obs"][:, 1] - batch["obs"][:, 0] == 1).all()   # consecutive steps
+    assert (batch["obs"][:, 1] - batch["obs"][:, 0] == 1).all()  # consecutive steps

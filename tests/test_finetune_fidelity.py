@@ -29,21 +29,37 @@ CHEETAH = EnvConfig(env="mamujoco/HalfCheetah-2x3", episode_steps=8)
 
 def tiny(out: Path, env: EnvConfig = CHEETAH, **kw) -> FinetuneConfig:
     """2 updates of 2 envs x 8 steps, episodes of 8 steps, small networks."""
-    base = dict(env=env, steps=32, envs=2, rollout=8, epochs=1, minibatches=2, aux_batch=8, eval_every=0,
-                eval_episodes=1, checkpoint_every=10**9, workers=0, tensorboard=False, progress=False,
-                embed_dim=16, hidden=16, out=out)
+    base = dict(
+        env=env,
+        steps=32,
+        envs=2,
+        rollout=8,
+        epochs=1,
+        minibatches=2,
+        aux_batch=8,
+        eval_every=0,
+        eval_episodes=1,
+        checkpoint_every=10**9,
+        workers=0,
+        tensorboard=False,
+        progress=False,
+        embed_dim=16,
+        hidden=16,
+        out=out,
+    )
     base.update(kw)
     return FinetuneConfig(**base)
 
 
 # ----------------------------------------------------------------------------- A1: the PPO ratio
 
+
 def _hand_batch():
     """B=2 rows, N=2 agents, A=3 dimensions; agent 1 has 2 real dimensions; row 1 agent 0 is inactive."""
     old = torch.log(torch.tensor([[[0.5, 0.2, 0.1], [0.4, 0.3, 0.0]], [[0.1, 0.6, 0.2], [0.2, 0.2, 0.0]]]))
     new = torch.log(torch.tensor([[[0.6, 0.19, 0.1], [0.5, 0.3, 0.0]], [[0.3, 0.3, 0.2], [0.21, 0.1, 0.0]]]))
     dims = torch.tensor([[1.0, 1.0, 1.0], [1.0, 1.0, 0.0]])
-    old, new = old.nan_to_num(neginf=0.0) * dims, new.nan_to_num(neginf=0.0) * dims     # 0 at padded entries
+    old, new = old.nan_to_num(neginf=0.0) * dims, new.nan_to_num(neginf=0.0) * dims  # 0 at padded entries
     adv = torch.tensor([[1.5, -2.0], [0.7, 1.0]])
     active = torch.tensor([[1.0, 1.0], [0.0, 1.0]])
     return new, old, adv, active, dims
@@ -121,8 +137,22 @@ def _rollout(learner: Learner, spec, steps: int = 4, n_envs: int = 2, action_sca
 def _learner(algo: str = "mat", **kw) -> tuple[Learner, object]:
     torch.manual_seed(0)
     spec = state_spec(n_agents=2, obs_size=6, act_size=3, global_state_size=5)
-    cfg = resolve(FinetuneConfig(env=CHEETAH, algo=algo, preset="default", envs=2, rollout=4, epochs=2,
-                                 minibatches=2, hidden=16, embed_dim=16, workers=0, aux_batch=4, **kw))
+    cfg = resolve(
+        FinetuneConfig(
+            env=CHEETAH,
+            algo=algo,
+            preset="default",
+            envs=2,
+            rollout=4,
+            epochs=2,
+            minibatches=2,
+            hidden=16,
+            embed_dim=16,
+            workers=0,
+            aux_batch=4,
+            **kw,
+        )
+    )
     return Learner(cfg, spec), spec
 
 
@@ -133,16 +163,18 @@ def test_the_learner_uses_the_configured_ratio(ratio):
     batch["advantages"] = torch.randn(batch["advantages"].shape)
     with torch.no_grad():
         for p in learner.policy.actor_parameters():
-            p.add_(torch.randn_like(p) * 0.05)      # a moved policy, so ratios leave 1
+            p.add_(torch.randn_like(p) * 0.05)  # a moved policy, so ratios leave 1
         log_prob, _, _ = learner.policy.evaluate_actions(batch["obs"], batch["global_state"], batch["actions"])
         _, metrics = learner.loss(batch, None, None)
     for mode in ("per-dim", "joint"):
-        loss, _ = policy_loss(log_prob, batch["log_prob"], batch["advantages"], batch["active"], learner.cfg.clip,
-                              mode, learner.dims)
+        loss, _ = policy_loss(
+            log_prob, batch["log_prob"], batch["advantages"], batch["active"], learner.cfg.clip, mode, learner.dims
+        )
         assert (float(loss) == pytest.approx(metrics["policy_loss"], rel=1e-6)) == (mode == ratio), mode
 
 
 # ----------------------------------------------------------------------------- A3: ValueNorm per minibatch
+
 
 def _replayed_value_norm(data_returns: torch.Tensor, seed: int, epochs: int, minibatches: int) -> ValueNorm:
     """Each minibatch's returns fed in the update's order (its per-epoch permutations, from the same seed)."""
@@ -153,7 +185,7 @@ def _replayed_value_norm(data_returns: torch.Tensor, seed: int, epochs: int, min
     for _ in range(epochs):
         perm = torch.randperm(rows)
         for m in range(minibatches):
-            vn.update(data_returns[perm[m * mb:(m + 1) * mb]])
+            vn.update(data_returns[perm[m * mb : (m + 1) * mb]])
     return vn
 
 
@@ -183,13 +215,21 @@ def test_value_norm_is_updated_before_the_minibatch_value_loss():
     expected_vn.update(data["returns"], data["active"])
     with torch.no_grad():
         _, _, values = learner.policy.evaluate_actions(data["obs"], data["global_state"], data["actions"])
-    expected = value_loss(values, data["values"], data["returns"], data["active"], learner.cfg.value_clip,
-                          learner.cfg.huber_delta, expected_vn)
+    expected = value_loss(
+        values,
+        data["values"],
+        data["returns"],
+        data["active"],
+        learner.cfg.value_clip,
+        learner.cfg.huber_delta,
+        expected_vn,
+    )
     metrics = learner.minibatch_step(data, None, None, "test")
     assert metrics["value_loss"] == pytest.approx(float(expected), rel=1e-6)
 
 
 # ----------------------------------------------------------------------------- A5: the auxiliary loss's actions
+
 
 def test_the_auxiliary_loss_sees_the_clipped_actions(monkeypatch):
     learner, spec = _learner("mat", aux="ma2cl")
@@ -197,13 +237,15 @@ def test_the_auxiliary_loss_sees_the_clipped_actions(monkeypatch):
     assert buf.actions.abs().max() > 1.5
     seen: list[torch.Tensor] = []
     real_loss = learner.objective.loss
+
     def recording_loss(window):
         seen.append(window["actions"])
         return real_loss(window)
+
     monkeypatch.setattr(learner.objective, "loss", recording_loss)
     learner.update(buf)
     assert seen and all(a.abs().max() <= 1.0 for a in seen)
-    assert any((a.abs() == 1.0).any() for a in seen)                 # clipped, not rescaled
+    assert any((a.abs() == 1.0).any() for a in seen)  # clipped, not rescaled
     # the window is the buffer's actions clipped entry by entry, at the sampled positions
     starts = buf.window_starts(1)
     window = buf.sample_windows(1, 16, generator=torch.Generator().manual_seed(3), starts=starts)
@@ -215,12 +257,14 @@ def test_the_auxiliary_loss_sees_the_clipped_actions(monkeypatch):
 
 # ----------------------------------------------------------------------------- A6: preset learning rates
 
+
 def test_mappo_mamujoco_preset_uses_the_reference_learning_rates():
     cfg = resolve(FinetuneConfig(env=CHEETAH, algo="mappo"))
     assert cfg.preset == "mamujoco" and (cfg.lr, cfg.critic_lr) == (5e-4, 5e-4)
 
 
 # ----------------------------------------------------------------------------- B2: non-finite values
+
 
 def _pretrained_with_nan(tmp_path: Path) -> Path:
     spec = make_env(CHEETAH).spec
@@ -249,6 +293,7 @@ def test_a_non_finite_update_fails_fast_and_keeps_the_good_checkpoint(tmp_path, 
     import ma2cl.finetune.train as train
 
     real_update, calls = train.Learner.update, []
+
     def faulty_update(self, buf):
         calls.append(1)
         if len(calls) == 2:
@@ -259,6 +304,7 @@ def test_a_non_finite_update_fails_fast_and_keeps_the_good_checkpoint(tmp_path, 
             else:
                 param.register_hook(lambda g: g * float("nan"))
         return real_update(self, buf)
+
     monkeypatch.setattr(train.Learner, "update", faulty_update)
     run = tmp_path / "run"
     with pytest.raises(UserError) as err:
@@ -291,17 +337,20 @@ def test_non_finite_rewards_are_blamed_on_the_environment(tmp_path, monkeypatch)
     from ma2cl.collect.vec import VecTeamEnv
 
     real_step = VecTeamEnv.step
+
     def nan_step(self, actions):
         b = real_step(self, actions)
         b.reward[1] = float("nan")
         return b
+
     monkeypatch.setattr(VecTeamEnv, "step", nan_step)
     with pytest.raises(UserError, match=r"environment\(s\) \[1\] returned a non-finite reward at rollout step 0"):
         finetune(tiny(tmp_path / "run"))
 
 
-@pytest.mark.parametrize("flag,value", [("lr", float("nan")), ("critic_lr", float("inf")), ("clip", 0.0),
-                                        ("entropy", float("nan"))])
+@pytest.mark.parametrize(
+    "flag,value", [("lr", float("nan")), ("critic_lr", float("inf")), ("clip", 0.0), ("entropy", float("nan"))]
+)
 def test_non_finite_or_out_of_range_numbers_are_refused_naming_the_flag(tmp_path, flag, value):
     with pytest.raises(UserError, match=f"--{flag.replace('_', '-')} {value}: expected a finite number"):
         finetune(tiny(tmp_path / "run", **{flag: value}))
@@ -310,16 +359,20 @@ def test_non_finite_or_out_of_range_numbers_are_refused_naming_the_flag(tmp_path
 
 # ----------------------------------------------------------------------------- B5, B7, B8: the job
 
+
 @pytest.mark.parametrize("case", ["unknown env", "env option", "encoder kind", "missing encoder"])
 def test_a_failing_command_leaves_no_run_directory_and_the_corrected_one_runs(tmp_path, case):
     spec = make_env(CHEETAH).spec
     enc = build_encoder(EncoderConfig(kind="mlp", embed_dim=16, hidden=16), spec)
-    save_checkpoint(tmp_path / "mlp", Checkpoint(1, {"encoder": enc}, {}, {}, {},
-                                                 module_meta={"encoder": enc.describe()}))
-    bad = {"unknown env": dict(env=EnvConfig(env="mamujoco/NoSuchRobot-2x3")),
-           "env option": dict(env=EnvConfig(env="mamujoco/HalfCheetah-2x3", episode_steps=-1)),
-           "encoder kind": dict(algo="mat", encoder=tmp_path / "mlp"),
-           "missing encoder": dict(encoder=tmp_path / "nothing")}[case]
+    save_checkpoint(
+        tmp_path / "mlp", Checkpoint(1, {"encoder": enc}, {}, {}, {}, module_meta={"encoder": enc.describe()})
+    )
+    bad = {
+        "unknown env": dict(env=EnvConfig(env="mamujoco/NoSuchRobot-2x3")),
+        "env option": dict(env=EnvConfig(env="mamujoco/HalfCheetah-2x3", episode_steps=-1)),
+        "encoder kind": dict(algo="mat", encoder=tmp_path / "mlp"),
+        "missing encoder": dict(encoder=tmp_path / "nothing"),
+    }[case]
     run = tmp_path / "run"
     with pytest.raises(UserError):
         finetune(tiny(run, **bad))
@@ -330,8 +383,11 @@ def test_a_failing_command_leaves_no_run_directory_and_the_corrected_one_runs(tm
 def test_resume_below_the_finished_steps_says_so_and_changes_nothing(tmp_path, capsys):
     run = finetune(tiny(tmp_path / "run"))
     saved = (run / "config.json").read_text()
-    with pytest.raises(UserError, match=r"--steps 16: the run in --out .* has already trained 32 steps; pass "
-                                        r"--steps 32 or more"):
+    with pytest.raises(
+        UserError,
+        match=r"--steps 16: the run in --out .* has already trained 32 steps; pass "
+        r"--steps 32 or more",
+    ):
         finetune(tiny(run, resume=True, steps=16))
     assert (run / "config.json").read_text() == saved
     capsys.readouterr()

@@ -26,9 +26,24 @@ torch.set_num_threads(1)
 
 def tiny(env: EnvConfig, out: Path, **kw) -> FinetuneConfig:
     """A budget of 2 updates of 2 envs x 8 steps, episodes of 8 steps."""
-    base = dict(env=env, steps=32, envs=2, rollout=8, epochs=1, minibatches=2, aux_batch=8, eval_every=0,
-                eval_episodes=1, checkpoint_every=10**9, workers=0, tensorboard=False, progress=False,
-                embed_dim=16, hidden=16, out=out)
+    base = dict(
+        env=env,
+        steps=32,
+        envs=2,
+        rollout=8,
+        epochs=1,
+        minibatches=2,
+        aux_batch=8,
+        eval_every=0,
+        eval_episodes=1,
+        checkpoint_every=10**9,
+        workers=0,
+        tensorboard=False,
+        progress=False,
+        embed_dim=16,
+        hidden=16,
+        out=out,
+    )
     base.update(kw)
     return FinetuneConfig(**base)
 
@@ -71,11 +86,13 @@ def _pretrained(tmp_path: Path, kind: str, env: EnvConfig) -> tuple[Path, torch.
 def test_frozen_pretrained_encoder_stays_fixed_while_the_rest_trains(tmp_path, monkeypatch):
     import ma2cl.finetune.train as train
 
-    initial: dict[str, torch.Tensor] = {}          # the run's own weights before its first update
+    initial: dict[str, torch.Tensor] = {}  # the run's own weights before its first update
     real_init = train.Learner.__init__
+
     def recording_init(self, *args, **kwargs):
         real_init(self, *args, **kwargs)
         initial.update({k: v.detach().clone() for k, v in self.policy.state_dict().items()})
+
     monkeypatch.setattr(train.Learner, "__init__", recording_init)
     env = drones("kin")
     pre, enc = _pretrained(tmp_path, "mlp", env)
@@ -83,7 +100,7 @@ def test_frozen_pretrained_encoder_stays_fixed_while_the_rest_trains(tmp_path, m
     after = load_file(str(run / "checkpoints" / "last" / "encoder.safetensors"))
     for k, v in enc.state_dict().items():
         torch.testing.assert_close(after[k], v)
-        torch.testing.assert_close(initial[f"encoder.{k}"], v)         # the pretrained weights were loaded
+        torch.testing.assert_close(initial[f"encoder.{k}"], v)  # the pretrained weights were loaded
     policy = load_file(str(run / "checkpoints" / "last" / "policy.safetensors"))
     assert policy.keys() == initial.keys()
     for k in ("action_head.weight", "log_std"):
@@ -130,11 +147,13 @@ def test_resume_after_a_crash_is_exact(tmp_path, monkeypatch, algo):
     straight = finetune(tiny(env, tmp_path / "straight", **kw))
 
     real_update, calls = train.Learner.update, []
+
     def crashing_update(self, buf):
         calls.append(1)
         if len(calls) == 3:
             raise KeyboardInterrupt
         return real_update(self, buf)
+
     monkeypatch.setattr(train.Learner, "update", crashing_update)
     with pytest.raises(KeyboardInterrupt):
         finetune(tiny(env, tmp_path / "resumed", **kw))
@@ -162,7 +181,7 @@ def _assert_phase_timings_fit_between_log_rows(run: Path) -> None:
     previous one (recovered from the cumulative perf/steps_per_s): a timer that accumulated across updates,
     counted a phase twice or used other units would not; the env wait is a part of the rollout."""
     rows = [r for r in read_metrics(run) if "perf/rollout_s" in r]
-    elapsed = [r["step"] / r["perf/steps_per_s"] for r in rows]         # seconds since the first rollout began
+    elapsed = [r["step"] / r["perf/steps_per_s"] for r in rows]  # seconds since the first rollout began
     for r, begin, end in zip(rows, [0.0] + elapsed[:-1], elapsed):
         assert 0 < r["perf/env_s"] < r["perf/rollout_s"]
         assert r["perf/rollout_s"] + r["perf/update_s"] <= end - begin + 1e-9
@@ -189,7 +208,7 @@ def test_worker_processes_eval_cli_plot_and_behaviour_policy(tmp_path, capsys):
     policy.reset(step)
     a = policy.act(step)
     assert a.shape == (team.spec.n_agents, team.spec.act_size) and a.dtype == np.float32
-    np.testing.assert_array_equal(a, policy.act(step))          # deterministic
+    np.testing.assert_array_equal(a, policy.act(step))  # deterministic
     with pytest.raises(UserError, match="n_agents"):
         load_policy(run, dataclasses.replace(team.spec, n_agents=3))
 

@@ -48,8 +48,11 @@ def test_three_agent_root_labels_are_team_level(cheetah3):
     assert [n for n in names if n.startswith("root_pos/")] == ["root_pos/0", "root_pos/1", "root_pos/2"]
     features = lerobot_features(spec, layouts_of(spec))
     assert features["labels.root_pos"]["names"] is None and features["labels.root_vel"]["names"] is None
-    assert features["labels.joint_pos"]["names"][:3] == ["agent_0_joint_pos_0", "agent_0_joint_pos_1",
-                                                         "agent_1_joint_pos_0"]
+    assert features["labels.joint_pos"]["names"][:3] == [
+        "agent_0_joint_pos_0",
+        "agent_0_joint_pos_1",
+        "agent_1_joint_pos_0",
+    ]
 
 
 def test_drone_labels_are_per_agent():
@@ -71,8 +74,13 @@ def test_spec_round_trips_the_axes_and_reads_manifests_without_them(cheetah3):
     old = spec.to_json()
     del old["label_agent_axis"]
     # a manifest written before the field: the old shape rule, so [3] labels of 3 agents read per-agent
-    assert TeamSpec.from_json(old).label_agent_axis == {"joint_pos": 0, "joint_vel": 0, "root_pos": 0,
-                                                        "root_vel": 0, "teammates_joint_state": 0}
+    assert TeamSpec.from_json(old).label_agent_axis == {
+        "joint_pos": 0,
+        "joint_vel": 0,
+        "root_pos": 0,
+        "root_vel": 0,
+        "teammates_joint_state": 0,
+    }
 
 
 def test_every_label_must_declare_a_valid_axis():
@@ -91,8 +99,9 @@ class _OneLabel:
     def __init__(self, values: np.ndarray):
         n = values.shape[2]
         self.values = values
-        self.spec = state_spec(n_agents=n, labels={"x": values.shape[1:]}, label_agent_axis={"x": 1},
-                               global_state_size=0)
+        self.spec = state_spec(
+            n_agents=n, labels={"x": values.shape[1:]}, label_agent_axis={"x": 1}, global_state_size=0
+        )
 
     def read(self, field, episodes):
         return self.values if field == "labels/x" else np.zeros((len(self.values), 0), np.float32)

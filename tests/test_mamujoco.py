@@ -15,11 +15,20 @@ from ma2cl.collect.registry import EnvConfig, make_env
 from ma2cl.core.errors import UserError
 
 REQUIRED_IDS = [
-    "mamujoco/HalfCheetah-2x3", "mamujoco/HalfCheetah-6x1", "mamujoco/HalfCheetah-3x2",
-    "mamujoco/Ant-2x4", "mamujoco/Ant-4x2", "mamujoco/Ant-8x1",
-    "mamujoco/Walker2d-2x3", "mamujoco/Walker2d-6x1", "mamujoco/Walker2d-3x2",
-    "mamujoco/Hopper-3x1", "mamujoco/Humanoid-9|8", "mamujoco/Humanoid-17x1",
-    "mamujoco/Swimmer-2x1", "mamujoco/ManySegmentSwimmer-10x2",
+    "mamujoco/HalfCheetah-2x3",
+    "mamujoco/HalfCheetah-6x1",
+    "mamujoco/HalfCheetah-3x2",
+    "mamujoco/Ant-2x4",
+    "mamujoco/Ant-4x2",
+    "mamujoco/Ant-8x1",
+    "mamujoco/Walker2d-2x3",
+    "mamujoco/Walker2d-6x1",
+    "mamujoco/Walker2d-3x2",
+    "mamujoco/Hopper-3x1",
+    "mamujoco/Humanoid-9|8",
+    "mamujoco/Humanoid-17x1",
+    "mamujoco/Swimmer-2x1",
+    "mamujoco/ManySegmentSwimmer-10x2",
 ]
 STEPS = 60
 
@@ -31,8 +40,9 @@ def reference_env(env_id: str, agent_obsk: int = 1):
         from gymnasium_robotics import mamujoco_v1
     layout = LAYOUTS[env_id]
     with quiet_model_compiler():
-        return mamujoco_v1.parallel_env(layout.scenario, layout.name, agent_obsk=agent_obsk,
-                                        agent_factorization=_partition(layout))
+        return mamujoco_v1.parallel_env(
+            layout.scenario, layout.name, agent_obsk=agent_obsk, agent_factorization=_partition(layout)
+        )
 
 
 def raw_actions(ref, actions: np.ndarray) -> dict[str, np.ndarray]:
@@ -51,7 +61,7 @@ def assert_same_obs(step, ref_obs: dict, ref, n_id: int):
         size = ref_obs[agent].shape[0]
         assert step.obs.dtype == np.float32
         np.testing.assert_array_equal(step.obs[i, :size], ref_obs[agent].astype(np.float32))
-        np.testing.assert_array_equal(step.obs[i, size: step.obs.shape[1] - n_id], 0.0)
+        np.testing.assert_array_equal(step.obs[i, size : step.obs.shape[1] - n_id], 0.0)
         if n_id:
             np.testing.assert_array_equal(step.obs[i, -n_id:], np.eye(n_id, dtype=np.float32)[i])
 
@@ -89,8 +99,10 @@ def test_observations_equal_gymnasium_robotics(env_id):
     ref.close()
 
 
-@pytest.mark.parametrize("env_id,agent_obsk", [("mamujoco/Ant-4x2", 0), ("mamujoco/Walker2d-3x2", 2),
-                                               ("mamujoco/Hopper-3x1", 2), ("mamujoco/Humanoid-9|8", 0)])
+@pytest.mark.parametrize(
+    "env_id,agent_obsk",
+    [("mamujoco/Ant-4x2", 0), ("mamujoco/Walker2d-3x2", 2), ("mamujoco/Hopper-3x1", 2), ("mamujoco/Humanoid-9|8", 0)],
+)
 def test_observations_equal_for_other_depths_without_ids(env_id, agent_obsk):
     env = make(MamujocoOptions(env=env_id, agent_obsk=agent_obsk, agent_id=False))
     ref = reference_env(env_id, agent_obsk)
@@ -197,8 +209,9 @@ def test_labels_are_the_agents_joint_states():
     np.testing.assert_array_equal(step.labels["root_vel"], data.qvel[:3].astype(np.float32))
     mates = step.labels["teammates_joint_state"]
     assert mates.shape == (3, 2, 4)
-    np.testing.assert_array_equal(mates[0, 1], np.concatenate([step.labels["joint_pos"][2],
-                                                               step.labels["joint_vel"][2]]))
+    np.testing.assert_array_equal(
+        mates[0, 1], np.concatenate([step.labels["joint_pos"][2], step.labels["joint_vel"][2]])
+    )
     # heterogeneous joint counts are padded with 0
     het = make(MamujocoOptions(env="mamujoco/Humanoid-9|8"))
     assert het.reset(seed=0).labels["joint_pos"][1, 8] == 0.0
@@ -213,10 +226,10 @@ def test_obs_norm_was_removed_and_is_refused_in_one_line(tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert e.value.code == 2 and len(err) == 1 and "--obs-norm: removed" in err[0], err
     assert not (tmp_path / "d").exists()
-    with pytest.raises(UserError, match="--obs-norm: removed"):          # a saved config that turned it on
+    with pytest.raises(UserError, match="--obs-norm: removed"):  # a saved config that turned it on
         from_dict(MamujocoOptions, {"env": "mamujoco/HalfCheetah-2x3", "obs_norm": True}, "config.json")
     env = make(from_dict(MamujocoOptions, {"env": "mamujoco/HalfCheetah-2x3", "obs_norm": False}, "config.json"))
-    assert env.spec.options["obs_norm"] is False                         # specs (and datasets) are unchanged
+    assert env.spec.options["obs_norm"] is False  # specs (and datasets) are unchanged
     assert not hasattr(env, "get_obs_norm_state")
 
 
@@ -233,8 +246,13 @@ def test_bad_input_gives_user_errors():
     with pytest.raises(UserError, match="agents is an option of drones/"):
         EnvConfig(env="mamujoco/Ant-4x2", act="pid", agents=7)
     env = make_env(EnvConfig(env="mamujoco/Ant-4x2", act="pid", agents=4))
-    assert env.spec.n_agents == 4 and env.spec.options == {"env": "mamujoco/Ant-4x2", "episode_steps": 1000,
-                                                           "agent_obsk": 1, "agent_id": True, "obs_norm": False}
+    assert env.spec.n_agents == 4 and env.spec.options == {
+        "env": "mamujoco/Ant-4x2",
+        "episode_steps": 1000,
+        "agent_obsk": 1,
+        "agent_id": True,
+        "obs_norm": False,
+    }
     with pytest.raises(UserError, match="before reset"):
         env.step(np.zeros((4, 2)))
     env.reset(seed=0)

@@ -32,7 +32,7 @@ def test_output_shape_and_agent_permutation(kind, base, obs):
     torch.manual_seed(0)
     spec = _spec(obs)
     enc = build_encoder(EncoderConfig(kind=kind, base=base, embed_dim=32, heads=2 if kind == "mat" else 1), spec)
-    x = random_batch(spec, 5, k=0)["obs"][:, 0]                     # [B, N, ...]
+    x = random_batch(spec, 5, k=0)["obs"][:, 0]  # [B, N, ...]
     z = enc(x)
     assert z.shape == (5, 3, 32) and z.dtype == torch.float32
     # Shared weights, no agent index inside the encoder: permuting agents permutes the embeddings.
@@ -49,7 +49,7 @@ def test_per_agent_encoders_do_not_mix_agents_but_mat_does():
     spec = state_spec(n_agents=3, obs_size=9)
     x = torch.randn(4, 3, 9)
     y = x.clone()
-    y[:, 2] += 1.0                                                    # change agent 2 only
+    y[:, 2] += 1.0  # change agent 2 only
     mlp = build_encoder(EncoderConfig(kind="mlp"), spec)
     mat = build_encoder(EncoderConfig(kind="mat"), spec)
     torch.testing.assert_close(mlp(x)[:, :2], mlp(y)[:, :2])
@@ -83,7 +83,7 @@ def test_describe_is_json_and_fit_check_names_the_field():
     enc = build_encoder(EncoderConfig(kind="mat"), spec)
     desc = json.loads(json.dumps(enc.describe()))
     check_encoder_fits(desc, spec, "run/encoder.json")
-    check_encoder_fits(desc, state_spec(n_agents=2, obs_size=9), "run/encoder.json")   # N may differ
+    check_encoder_fits(desc, state_spec(n_agents=2, obs_size=9), "run/encoder.json")  # N may differ
     with pytest.raises(UserError, match="obs_shape"):
         check_encoder_fits(desc, state_spec(obs_size=10), "run/encoder.json")
     with pytest.raises(UserError, match="obs_kind"):
@@ -94,8 +94,17 @@ def test_describe_is_json_and_fit_check_names_the_field():
 def test_checkpoint_round_trip(tmp_path, kind, base, obs):
     spec = _spec(obs)
     enc = build_encoder(EncoderConfig(kind=kind, base=base), spec)
-    save_checkpoint(tmp_path, Checkpoint(step=3, modules={"encoder": enc}, optimizers={}, schedulers={},
-                                         state={}, module_meta={"encoder": enc.describe()}))
+    save_checkpoint(
+        tmp_path,
+        Checkpoint(
+            step=3,
+            modules={"encoder": enc},
+            optimizers={},
+            schedulers={},
+            state={},
+            module_meta={"encoder": enc.describe()},
+        ),
+    )
     loaded = load_encoder(tmp_path)
     assert loaded.cfg == enc.cfg and loaded.spec == spec
     x = random_batch(spec, 2, k=0)["obs"][:, 0]
@@ -121,12 +130,38 @@ def test_sinusoidal_embedding_rows_differ():
 
 # Safetensors keys are how encoders and policies are reused: these are the names checkpoints hold.
 SAVED_KEYS = {
-    "mlp": ["base.net.0.bias", "base.net.0.weight", "base.net.1.bias", "base.net.1.weight", "base.net.3.bias",
-            "base.net.3.weight", "base.net.4.bias", "base.net.4.weight", "base.net.6.bias", "base.net.6.weight"],
-    "mat": ["base.0.bias", "base.0.weight", "base.1.bias", "base.1.weight", "blocks.0.attn.proj.bias",
-            "blocks.0.attn.proj.weight", "blocks.0.attn.qkv.bias", "blocks.0.attn.qkv.weight", "blocks.0.ln1.bias",
-            "blocks.0.ln1.weight", "blocks.0.ln2.bias", "blocks.0.ln2.weight", "blocks.0.mlp.0.bias",
-            "blocks.0.mlp.0.weight", "blocks.0.mlp.2.bias", "blocks.0.mlp.2.weight", "ln.bias", "ln.weight"],
+    "mlp": [
+        "base.net.0.bias",
+        "base.net.0.weight",
+        "base.net.1.bias",
+        "base.net.1.weight",
+        "base.net.3.bias",
+        "base.net.3.weight",
+        "base.net.4.bias",
+        "base.net.4.weight",
+        "base.net.6.bias",
+        "base.net.6.weight",
+    ],
+    "mat": [
+        "base.0.bias",
+        "base.0.weight",
+        "base.1.bias",
+        "base.1.weight",
+        "blocks.0.attn.proj.bias",
+        "blocks.0.attn.proj.weight",
+        "blocks.0.attn.qkv.bias",
+        "blocks.0.attn.qkv.weight",
+        "blocks.0.ln1.bias",
+        "blocks.0.ln1.weight",
+        "blocks.0.ln2.bias",
+        "blocks.0.ln2.weight",
+        "blocks.0.mlp.0.bias",
+        "blocks.0.mlp.0.weight",
+        "blocks.0.mlp.2.bias",
+        "blocks.0.mlp.2.weight",
+        "ln.bias",
+        "ln.weight",
+    ],
 }
 
 
@@ -142,8 +177,14 @@ def test_both_attention_layouts_compute_the_same_function():
 
     torch.manual_seed(0)
     enc_style, torch_style = Attention(8, 2, layout="qkv"), Attention(8, 2, layout="torch")
-    torch_style.load_state_dict({"in_proj_weight": enc_style.qkv.weight, "in_proj_bias": enc_style.qkv.bias,
-                                 "out_proj.weight": enc_style.proj.weight, "out_proj.bias": enc_style.proj.bias})
+    torch_style.load_state_dict(
+        {
+            "in_proj_weight": enc_style.qkv.weight,
+            "in_proj_bias": enc_style.qkv.bias,
+            "out_proj.weight": enc_style.proj.weight,
+            "out_proj.bias": enc_style.proj.bias,
+        }
+    )
     x = torch.randn(3, 5, 8)
     for causal in (False, True):
         torch.testing.assert_close(enc_style(x, causal=causal), torch_style(x, causal=causal))

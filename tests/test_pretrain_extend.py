@@ -43,8 +43,9 @@ class NextStep(Objective):
         super().__init__(options, encoder, spec)
         self.window_k = 1
         e = encoder.embed_dim
-        self.predictor = nn.Sequential(nn.Linear(e, options.predictor_hidden), nn.GELU(),
-                                       nn.Linear(options.predictor_hidden, e))
+        self.predictor = nn.Sequential(
+            nn.Linear(e, options.predictor_hidden), nn.GELU(), nn.Linear(options.predictor_hidden, e)
+        )
 
     def loss(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict[str, Tensor]]:
         obs, _ = self.check_batch(batch)
@@ -56,10 +57,23 @@ class NextStep(Objective):
 
 
 def _cfg(data, out, **kw):
-    base = dict(data=data, out=out, objective="next_step", loss=NextStepOptions(predictor_hidden=8),
-                encoder=EncoderConfig(kind="mlp", embed_dim=16, hidden=16), steps=12, batch=16, lr=1e-3,
-                log_every=2, val_every=6, val_batches=1, checkpoint_every=6, keep_checkpoints=0, progress=False,
-                tensorboard=False)
+    base = dict(
+        data=data,
+        out=out,
+        objective="next_step",
+        loss=NextStepOptions(predictor_hidden=8),
+        encoder=EncoderConfig(kind="mlp", embed_dim=16, hidden=16),
+        steps=12,
+        batch=16,
+        lr=1e-3,
+        log_every=2,
+        val_every=6,
+        val_batches=1,
+        checkpoint_every=6,
+        keep_checkpoints=0,
+        progress=False,
+        tensorboard=False,
+    )
     return PretrainConfig(**(base | kw))
 
 
@@ -67,7 +81,7 @@ def test_registered_objective_is_listed_with_its_options():
     entry = get_objective("next_step")
     assert entry.objective is NextStep and entry.options is NextStepOptions and NextStep.name == "next_step"
     assert objective_names()[:3] == ("ma2cl", "major", "curl") and "next_step" in objective_names()
-    assert "next_step" not in objective_names(auxiliary=True)          # not offered as a fine-tuning aux loss
+    assert "next_step" not in objective_names(auxiliary=True)  # not offered as a fine-tuning aux loss
     assert set(objective_names(auxiliary=True)) == {"ma2cl", "major"}
 
 
@@ -78,7 +92,7 @@ def test_new_objective_trains_checkpoints_resumes_loads_and_probes(team_data, tm
     train = [r for r in rows if "loss" in r]
     assert [r["step"] for r in train] == list(range(2, 13, 2))
     assert train[-1]["loss"] != train[0]["loss"] and summary["step"] == 12
-    assert [r["step"] for r in rows if "val_loss" in r] == [6, 12]       # no accuracy: validation logs the loss
+    assert [r["step"] for r in rows if "val_loss" in r] == [6, 12]  # no accuracy: validation logs the loss
     saved = json.loads((run / "config.json").read_text())
     assert saved["objective"] == "next_step" and saved["loss"] == {"tau": 0.01, "predictor_hidden": 8}
     last = run / "checkpoints" / "last"
@@ -87,7 +101,7 @@ def test_new_objective_trains_checkpoints_resumes_loads_and_probes(team_data, tm
     objective_keys = set(load_file(str(last / "objective.safetensors")))
     assert "predictor.0.weight" in objective_keys and any(k.startswith("target_encoder.") for k in objective_keys)
 
-    trained = load_encoder(run)                                         # the encoder moved away from its init
+    trained = load_encoder(run)  # the encoder moved away from its init
     seed_everything(0)
     initial = build_encoder(EncoderConfig(kind="mlp", embed_dim=16, hidden=16), open_dataset(team_data).spec)
     assert set(trained.state_dict()) == set(initial.state_dict())
@@ -97,8 +111,19 @@ def test_new_objective_trains_checkpoints_resumes_loads_and_probes(team_data, tm
     assert pretrain(_cfg(team_data, run, steps=14, resume=True))["step"] == 14
 
     with pytest.raises(SystemExit) as e:
-        main(["probe", str(run), "--data", str(team_data), "--baseline", "raw", "--out", str(tmp_path / "probe"),
-              "--json"])
+        main(
+            [
+                "probe",
+                str(run),
+                "--data",
+                str(team_data),
+                "--baseline",
+                "raw",
+                "--out",
+                str(tmp_path / "probe"),
+                "--json",
+            ]
+        )
     assert e.value.code == 0
     report = json.loads((tmp_path / "probe" / "probe.json").read_text())
     assert set(report["encoders"]) == {"run", "raw"} and set(report["encoders"]["run"]["categories"]) >= {"own"}
@@ -110,15 +135,34 @@ def test_command_line_and_benchmark_offer_the_new_objective(team_data, tmp_path,
     assert e.value.code == 0
     assert "--loss.predictor-hidden" in capsys.readouterr().out
     with pytest.raises(SystemExit) as e:
-        main(["pretrain", str(team_data), "--objective", "next_step", "--loss.predictor-hidden", "4", "--steps", "2",
-              "--batch", "8", "--embed-dim", "8", "--out", str(tmp_path / "cli"), "--no-progress", "--no-tensorboard"])
+        main(
+            [
+                "pretrain",
+                str(team_data),
+                "--objective",
+                "next_step",
+                "--loss.predictor-hidden",
+                "4",
+                "--steps",
+                "2",
+                "--batch",
+                "8",
+                "--embed-dim",
+                "8",
+                "--out",
+                str(tmp_path / "cli"),
+                "--no-progress",
+                "--no-tensorboard",
+            ]
+        )
     assert e.value.code == 0
     assert json.loads((tmp_path / "cli" / "config.json").read_text())["loss"]["predictor_hidden"] == 4
 
     from ma2cl.bench.pretrain import PretrainBenchConfig, bench_pretrain
 
-    res = bench_pretrain(PretrainBenchConfig(objective="next_step", case="mlp", mlp_batches=(8,), iters=1, warmup=0,
-                                             device="cpu"))
+    res = bench_pretrain(
+        PretrainBenchConfig(objective="next_step", case="mlp", mlp_batches=(8,), iters=1, warmup=0, device="cpu")
+    )
     assert res["objective"] == "next_step" and res["results"][0]["objective_ms"] > 0
 
 

@@ -57,29 +57,52 @@ def nan_data(tmp_path_factory):
 
 def test_diverging_lr_fails_fast_naming_the_step_and_lr(team_data, tmp_path, capsys):
     out = tmp_path / "run"
-    code, _, err = _run(["pretrain", str(team_data), "--encoder", "mlp", "--steps", "40", "--lr", "1000",
-                         "--warmup", "0", "--checkpoint-every", "20", "--out", str(out), *FAST], capsys)
+    code, _, err = _run(
+        [
+            "pretrain",
+            str(team_data),
+            "--encoder",
+            "mlp",
+            "--steps",
+            "40",
+            "--lr",
+            "1000",
+            "--warmup",
+            "0",
+            "--checkpoint-every",
+            "20",
+            "--out",
+            str(out),
+            *FAST,
+        ],
+        capsys,
+    )
     assert code == 2 and len(err) == 1
     step = int(re.search(r"pretrain: step (\d+):", err[0]).group(1))
     assert 1 <= step <= 5 and "--lr 1000.0 is too high" in err[0] and "input batch is finite" in err[0]
     assert "no checkpoint was written" in err[0] and last_checkpoint(out) is None
-    for row in read_metrics(out):                     # nothing non-finite was logged as a number
+    for row in read_metrics(out):  # nothing non-finite was logged as a number
         assert all(v is None or isinstance(v, str) or np.isfinite(v) for v in row.values())
 
 
 def test_non_finite_input_names_the_dataset_episode_and_step(nan_data, tmp_path, capsys):
     out = tmp_path / "run"
-    code, _, err = _run(["pretrain", str(nan_data), "--encoder", "mlp", "--steps", "30", "--out", str(out),
-                         *FAST], capsys)
+    code, _, err = _run(
+        ["pretrain", str(nan_data), "--encoder", "mlp", "--steps", "30", "--out", str(out), *FAST], capsys
+    )
     assert code == 2 and len(err) == 1
     assert f"dataset {nan_data} holds non-finite values" in err[0] and "--lr" not in err[0]
     assert re.search(r"'obs' of episode \d+, step 5\b", err[0]), err[0]
 
 
-@pytest.mark.parametrize("poison_at, expected", [
-    (12, r"pretrain: step 13: the loss or gradient norm is NaN or infinite; its input batch is finite"),
-    (14, r"pretrain: step 14: non-finite weights \(encoder\.[^)]*\), not checkpointed; its input batch is finite"),
-], ids=["next-loss", "weights"])
+@pytest.mark.parametrize(
+    "poison_at, expected",
+    [
+        (12, r"pretrain: step 13: the loss or gradient norm is NaN or infinite; its input batch is finite"),
+        (14, r"pretrain: step 14: non-finite weights \(encoder\.[^)]*\), not checkpointed; its input batch is finite"),
+    ],
+    ids=["next-loss", "weights"],
+)
 def test_non_finite_weights_never_replace_a_good_checkpoint(team_data, tmp_path, monkeypatch, poison_at, expected):
     """Weights go to inf after update ``poison_at`` (whose loss and gradient are finite); checkpoints are due every
     7 steps: the one at step 14 is refused, by the next step's loss or by the check of the weights themselves;
@@ -97,8 +120,18 @@ def test_non_finite_weights_never_replace_a_good_checkpoint(team_data, tmp_path,
 
     monkeypatch.setattr(train_mod, "train_step", poisoned)
     out = tmp_path / "run"
-    cfg = train_mod.PretrainConfig(data=team_data, out=out, steps=21, batch=16, log_every=100, val_every=0,
-                                   checkpoint_every=7, keep_checkpoints=0, progress=False, tensorboard=False)
+    cfg = train_mod.PretrainConfig(
+        data=team_data,
+        out=out,
+        steps=21,
+        batch=16,
+        log_every=100,
+        val_every=0,
+        checkpoint_every=7,
+        keep_checkpoints=0,
+        progress=False,
+        tensorboard=False,
+    )
     cfg.encoder.kind = "mlp"
     with pytest.raises(train_mod.UserError, match=expected) as e:
         train_mod.pretrain(cfg)
@@ -116,16 +149,20 @@ def test_resume_with_fewer_steps_than_done_is_refused(team_data, tmp_path, capsy
     code, _, err = _run([*args, "--steps", "5", "--resume"], capsys)
     assert code == 2 and len(err) == 1
     assert "--resume --steps 5" in err[0] and "already done 10 steps" in err[0]
-    assert (out / "config.json").read_text() == config            # the run directory is untouched
+    assert (out / "config.json").read_text() == config  # the run directory is untouched
     assert _assert_finite_checkpoint(out) == 10
 
 
-@pytest.mark.parametrize("flags, expected", [
-    (["--loss.masked-agents", "9"], "--loss.masked-agents 9: expected 1..4"),
-    (["--loss.recon-blocks", "0"], "--loss.recon-blocks 0: expected >= 1"),
-    (["--encoder", "mat", "--heads", "3", "--embed-dim", "32"], "--heads 3: must divide --embed-dim 32"),
-])
+@pytest.mark.parametrize(
+    "flags, expected",
+    [
+        (["--loss.masked-agents", "9"], "--loss.masked-agents 9: expected 1..4"),
+        (["--loss.recon-blocks", "0"], "--loss.recon-blocks 0: expected >= 1"),
+        (["--encoder", "mat", "--heads", "3", "--embed-dim", "32"], "--heads 3: must divide --embed-dim 32"),
+    ],
+)
 def test_messages_name_flags(team_data, tmp_path, capsys, flags, expected):
-    code, _, err = _run(["pretrain", str(team_data), "--steps", "2", "--out", str(tmp_path / "r"), *flags, *FAST],
-                        capsys)
+    code, _, err = _run(
+        ["pretrain", str(team_data), "--steps", "2", "--out", str(tmp_path / "r"), *flags, *FAST], capsys
+    )
     assert code == 2 and len(err) == 1 and expected in err[0], err

@@ -34,13 +34,13 @@ def test_ma2cl_loss_equals_hand_computation(negatives):
     # By hand, one sample and one agent at a time.
     obs, act = batch["obs"], batch["actions"]
     total, hits = 0.0, 0
-    targets = [obj.target_projector(obj.target_encoder(obs[i:i + 1, 1]))[0] for i in range(b)]   # [N, E] each
+    targets = [obj.target_projector(obj.target_encoder(obs[i : i + 1, 1]))[0] for i in range(b)]  # [N, E] each
     for i in range(b):
         m = int(batch["mask_index"][i, 0])
         o = obs[i, 1].clone()
         a_ = act[i, 1].clone()
-        o[m], a_[m] = obs[i, 0, m], act[i, 0, m]                              # 'previous' masking
-        z_hat = obj.projector(obj.encoder(o[None]))[0]                          # [N, E]
+        o[m], a_[m] = obs[i, 0, m], act[i, 0, m]  # 'previous' masking
+        z_hat = obj.projector(obj.encoder(o[None]))[0]  # [N, E]
         tokens = torch.cat([z_hat, a_], dim=1) + obj.agent_embedding.table[:n]
         y_hat = obj.recon(tokens[None])[0, :, :8]
         q = y_hat[m]
@@ -123,14 +123,14 @@ def test_mask_sampler_is_uniform_over_agents():
 def test_window_batch_shape_is_checked_and_options_validated():
     spec, obj = _ma2cl()
     with pytest.raises(ValueError, match="batch\\['obs'\\]"):
-        obj.loss({"obs": torch.zeros(2, 1, 3, 5), "actions": torch.zeros(2, 1, 3, 2)})     # needs k+1 = 2 steps
+        obj.loss({"obs": torch.zeros(2, 1, 3, 5), "actions": torch.zeros(2, 1, 3, 2)})  # needs k+1 = 2 steps
     with pytest.raises(UserError, match="--loss.masked-agents 4"):
         _ma2cl(n=3, masked_agents=4)
     with pytest.raises(UserError, match="--loss.recon-heads 4"):
-        _ma2cl(e=8, a=2, recon_heads=4)                                                      # 10 % 4 != 0
+        _ma2cl(e=8, a=2, recon_heads=4)  # 10 % 4 != 0
     with pytest.raises(UserError, match="--objective"):
         build_objective("simclr", None, build_encoder(EncoderConfig(), spec), spec)
-    with pytest.raises(UserError, match="MAJOROptions"):                                   # another objective's options
+    with pytest.raises(UserError, match="MAJOROptions"):  # another objective's options
         build_objective("major", MA2CLOptions(), build_encoder(EncoderConfig(), spec), spec)
 
 
@@ -156,7 +156,7 @@ def test_ma2cl_retrieval_goes_from_chance_to_above_09(kind):
     enc = build_encoder(EncoderConfig(kind=kind, embed_dim=32), spec)
     obj = build_objective("ma2cl", None, enc, spec)
     accs = _train(obj, spec, steps=150, batch=64)
-    assert np.mean(accs[:3]) < 0.5                         # chance = 1/4
+    assert np.mean(accs[:3]) < 0.5  # chance = 1/4
     assert np.mean(accs[-10:]) > 0.9
 
 
@@ -204,7 +204,7 @@ def test_random_shift_translates_and_keeps_dtype():
     torch.manual_seed(0)
     out = random_shift(img, 2)
     assert out.dtype == torch.uint8 and out.shape == img.shape
-    for i in range(2):                                     # each output is a clamped translate of its input
+    for i in range(2):  # each output is a clamped translate of its input
         found = False
         for dy in range(-2, 3):
             for dx in range(-2, 3):

@@ -27,8 +27,19 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def _cfg(data, out, **kw):
-    base = dict(data=data, out=out, steps=20, batch=32, log_every=5, val_every=10, val_batches=2,
-                checkpoint_every=10, keep_checkpoints=0, progress=False, tensorboard=False)
+    base = dict(
+        data=data,
+        out=out,
+        steps=20,
+        batch=32,
+        log_every=5,
+        val_every=10,
+        val_batches=2,
+        checkpoint_every=10,
+        keep_checkpoints=0,
+        progress=False,
+        tensorboard=False,
+    )
     base.update(kw)
     return PretrainConfig(**base)
 
@@ -36,8 +47,26 @@ def _cfg(data, out, **kw):
 def test_cli_run_writes_metrics_and_a_loadable_encoder(team_data, tmp_path):
     out = tmp_path / "run"
     with pytest.raises(SystemExit) as e:
-        main(["pretrain", str(team_data), "--objective", "ma2cl", "--encoder", "mat", "--steps", "10",
-              "--batch", "16", "--out", str(out), "--log-every", "5", "--no-progress", "--no-tensorboard"])
+        main(
+            [
+                "pretrain",
+                str(team_data),
+                "--objective",
+                "ma2cl",
+                "--encoder",
+                "mat",
+                "--steps",
+                "10",
+                "--batch",
+                "16",
+                "--out",
+                str(out),
+                "--log-every",
+                "5",
+                "--no-progress",
+                "--no-tensorboard",
+            ]
+        )
     assert e.value.code == 0
     rows = read_metrics(out)
     train = [r for r in rows if "loss" in r]
@@ -80,31 +109,77 @@ def test_loss_flags_belong_to_the_chosen_objective(capsys):
 # A config.json as written before the encoder options were nested and the objective options split
 # per objective (flat encoder fields, one loss with every objective's options).
 FLAT_LAYOUT = {
-    "objective": "ma2cl", "encoder": "mat", "encoder_base": "auto", "embed_dim": 32, "hidden": 64, "layers": 2,
-    "blocks": 1, "heads": 2,
-    "loss": {"masked_agents": 1, "mask_strategy": "previous", "k": 1, "mask_noise_std": 1.0, "action_tokens": True,
-             "agent_embedding": "sinusoidal", "projector_hidden": 512, "recon_blocks": 1, "recon_heads": 1,
-             "tau": 0.01, "negatives": "batch", "target_projector_init": "copy", "major_steps": 1,
-             "major_blocks": 1, "major_heads": 1, "curl_shift": 4, "curl_noise_std": 0.1},
-    "steps": 5, "batch": 32, "lr": 0.0005, "weight_decay": 0.0, "adam_eps": 1e-06, "warmup": 100,
-    "final_lr_ratio": 0.1, "grad_clip": 1.0, "seed": 0, "workers": 0, "cache": True, "log_every": 5,
-    "val_every": 10, "val_batches": 2, "checkpoint_every": 5, "keep_checkpoints": 0, "resume": False,
-    "device": "auto", "amp": "auto", "compile": "auto", "tensorboard": False, "progress": False}
+    "objective": "ma2cl",
+    "encoder": "mat",
+    "encoder_base": "auto",
+    "embed_dim": 32,
+    "hidden": 64,
+    "layers": 2,
+    "blocks": 1,
+    "heads": 2,
+    "loss": {
+        "masked_agents": 1,
+        "mask_strategy": "previous",
+        "k": 1,
+        "mask_noise_std": 1.0,
+        "action_tokens": True,
+        "agent_embedding": "sinusoidal",
+        "projector_hidden": 512,
+        "recon_blocks": 1,
+        "recon_heads": 1,
+        "tau": 0.01,
+        "negatives": "batch",
+        "target_projector_init": "copy",
+        "major_steps": 1,
+        "major_blocks": 1,
+        "major_heads": 1,
+        "curl_shift": 4,
+        "curl_noise_std": 0.1,
+    },
+    "steps": 5,
+    "batch": 32,
+    "lr": 0.0005,
+    "weight_decay": 0.0,
+    "adam_eps": 1e-06,
+    "warmup": 100,
+    "final_lr_ratio": 0.1,
+    "grad_clip": 1.0,
+    "seed": 0,
+    "workers": 0,
+    "cache": True,
+    "log_every": 5,
+    "val_every": 10,
+    "val_batches": 2,
+    "checkpoint_every": 5,
+    "keep_checkpoints": 0,
+    "resume": False,
+    "device": "auto",
+    "amp": "auto",
+    "compile": "auto",
+    "tensorboard": False,
+    "progress": False,
+}
 
 
 def test_configs_saved_in_the_flat_layout_load_and_resume(team_data, tmp_path):
     from ma2cl.core.config import load_json, parse
 
     run = tmp_path / "run"
-    cfg = _cfg(team_data, run, steps=5, checkpoint_every=5, encoder=EncoderConfig(kind="mat", embed_dim=32, heads=2),
-               loss=MA2CLOptions(negatives="batch"))
+    cfg = _cfg(
+        team_data,
+        run,
+        steps=5,
+        checkpoint_every=5,
+        encoder=EncoderConfig(kind="mat", embed_dim=32, heads=2),
+        loss=MA2CLOptions(negatives="batch"),
+    )
     pretrain(cfg)
     (run / "config.json").write_text(json.dumps({"data": str(team_data), "out": str(run), **FLAT_LAYOUT}))
     loaded = load_json(PretrainConfig, run / "config.json")
     assert (loaded.encoder, loaded.loss, loaded.steps) == (cfg.encoder, cfg.loss, 5)
     again = parse(PretrainConfig, ["--config", str(run / "config.json"), "--steps", "10", "--resume"], prog="x")
     assert again.loss.negatives == "batch" and again.encoder.heads == 2
-    summary = pretrain(again)                                         # resumes: same options in the current layout
+    summary = pretrain(again)  # resumes: same options in the current layout
     assert summary["step"] == 10 and [r["step"] for r in read_metrics(run) if "loss" in r] == [5, 10]
     assert json.loads((run / "config.json").read_text())["encoder"]["kind"] == "mat"
     assert load_encoder(run).cfg == cfg.encoder
@@ -112,10 +187,21 @@ def test_configs_saved_in_the_flat_layout_load_and_resume(team_data, tmp_path):
 
 def test_retrieval_accuracy_rises_from_chance_to_above_09(team_data, tmp_path):
     torch.manual_seed(0)
-    summary = pretrain(_cfg(team_data, tmp_path / "run", steps=200, batch=64, log_every=10, lr=1e-3,
-                            val_every=0, checkpoint_every=0, encoder=EncoderConfig(embed_dim=32)))
+    summary = pretrain(
+        _cfg(
+            team_data,
+            tmp_path / "run",
+            steps=200,
+            batch=64,
+            log_every=10,
+            lr=1e-3,
+            val_every=0,
+            checkpoint_every=0,
+            encoder=EncoderConfig(embed_dim=32),
+        )
+    )
     rows = [r for r in read_metrics(tmp_path / "run") if "acc" in r]
-    assert rows[0]["acc"] < 0.5                           # chance is 1/4
+    assert rows[0]["acc"] < 0.5  # chance is 1/4
     assert rows[-1]["acc"] > 0.9 and summary["val_acc"] > 0.9
 
 
@@ -151,12 +237,13 @@ def test_resume_reproduces_an_uninterrupted_run(team_data, tmp_path, objective):
     shutil.rmtree(part / "checkpoints" / "000000020")
     (part / "checkpoints" / "last").unlink()
     (part / "checkpoints" / "last").symlink_to("000000010")
-    pretrain(_cfg(team_data, part, objective=objective, resume=True, workers=1))      # workers do not matter
+    pretrain(_cfg(team_data, part, objective=objective, resume=True, workers=1))  # workers do not matter
     for name in ("encoder", "objective"):
         a = load_file(str(full / "checkpoints" / "000000020" / f"{name}.safetensors"))
         b = load_file(str(part / "checkpoints" / "000000020" / f"{name}.safetensors"))
         for key in a:
             assert torch.equal(a[key], b[key]), (name, key)
+
     def strip(rows):
         return [{k: v for k, v in r.items() if k != "samples_per_s"} for r in rows]
 
@@ -179,21 +266,53 @@ def _losses(run: Path) -> np.ndarray:
 
 def test_two_process_ddp_matches_one_process(team_data, tmp_path):
     """Same global batch: the per-step loss of 2 gloo processes equals 1 process within 1e-4 (relative)."""
-    args = ["pretrain", str(team_data), "--objective", "ma2cl", "--encoder", "mat", "--steps", "12",
-            "--batch", "32", "--log-every", "1", "--val-every", "0", "--checkpoint-every", "12",
-            "--no-progress", "--no-tensorboard"]
-    with pytest.raises(SystemExit) as e:                   # one process: in this one (a subprocess costs an import)
+    args = [
+        "pretrain",
+        str(team_data),
+        "--objective",
+        "ma2cl",
+        "--encoder",
+        "mat",
+        "--steps",
+        "12",
+        "--batch",
+        "32",
+        "--log-every",
+        "1",
+        "--val-every",
+        "0",
+        "--checkpoint-every",
+        "12",
+        "--no-progress",
+        "--no-tensorboard",
+    ]
+    with pytest.raises(SystemExit) as e:  # one process: in this one (a subprocess costs an import)
         main([*args, "--out", str(tmp_path / "one")])
     assert e.value.code == 0
     env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONPATH=str(ROOT.parent))
     torchrun = Path(sys.executable).parent / "torchrun"
-    two = subprocess.run([str(torchrun), "--standalone", "--nproc-per-node", "2", "-m", "ma2cl.core.cli", *args,
-                          "--out", str(tmp_path / "two")], env=env, capture_output=True, text=True, timeout=300)
+    two = subprocess.run(
+        [
+            str(torchrun),
+            "--standalone",
+            "--nproc-per-node",
+            "2",
+            "-m",
+            "ma2cl.core.cli",
+            *args,
+            "--out",
+            str(tmp_path / "two"),
+        ],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert two.returncode == 0, two.stderr[-2000:]
     a, b = _losses(tmp_path / "one"), _losses(tmp_path / "two")
     assert len(a) == len(b) == 12
     np.testing.assert_allclose(b, a, rtol=1e-4, atol=1e-5)
-    assert a[0] != a[-1]                                   # it did train
+    assert a[0] != a[-1]  # it did train
     ea = load_file(str(tmp_path / "one" / "checkpoints" / "last" / "encoder.safetensors"))
     eb = load_file(str(tmp_path / "two" / "checkpoints" / "last" / "encoder.safetensors"))
     for key in ea:
@@ -203,7 +322,18 @@ def test_two_process_ddp_matches_one_process(team_data, tmp_path):
 def test_datasets_synthetic_images_train_with_cnn(tmp_path):
     spec = synthetic_spec(obs_kind="image", n_agents=2, hw=(48, 64), channels=4)
     write_dataset(tmp_path / "img", spec, synthetic_episodes(spec, [12] * 10))
-    s = pretrain(_cfg(tmp_path / "img", tmp_path / "run", encoder=EncoderConfig(kind="cnn", embed_dim=16), steps=3,
-                      batch=8, log_every=1, val_every=0, checkpoint_every=0, loss=MA2CLOptions(projector_hidden=32)))
+    s = pretrain(
+        _cfg(
+            tmp_path / "img",
+            tmp_path / "run",
+            encoder=EncoderConfig(kind="cnn", embed_dim=16),
+            steps=3,
+            batch=8,
+            log_every=1,
+            val_every=0,
+            checkpoint_every=0,
+            loss=MA2CLOptions(projector_hidden=32),
+        )
+    )
     assert np.isfinite(s["loss"])
     assert load_encoder(tmp_path / "run").cfg.kind == "cnn"

@@ -23,12 +23,13 @@ torch.set_num_threads(1)
 @pytest.mark.parametrize("sigma", [0.25, 0.5, 1.0])
 def test_ridge_r2_matches_the_noise_level(sigma):
     """x = [y + sigma*e, z] M: the best linear R^2 of each unit-variance target is 1 / (1 + sigma^2)."""
-    mix = np.random.default_rng(7).normal(size=(7, 7))                  # the same mixing for every split
+    mix = np.random.default_rng(7).normal(size=(7, 7))  # the same mixing for every split
 
     def make(seed, m):
         r = np.random.default_rng(seed)
         y = r.normal(size=(m, 3))
         return np.concatenate([y + sigma * r.normal(size=y.shape), r.normal(size=(m, 4))], 1) @ mix, y
+
     (xtr, ytr), (xva, yva), (xte, yte) = make(1, 20000), make(2, 4000), make(3, 20000)
     res = ridge_probe(xtr, ytr, xva, yva, xte, yte)
     np.testing.assert_allclose(res["r2"], 1.0 / (1.0 + sigma**2), atol=0.015)
@@ -67,12 +68,35 @@ def probe_data(tmp_path_factory):
 
 def test_probe_end_to_end_report(probe_data, tmp_path):
     run = tmp_path / "enc"
-    pretrain(PretrainConfig(data=probe_data, out=run, encoder=EncoderConfig(kind="mat"), steps=5, batch=16,
-                            progress=False, tensorboard=False, val_every=0))
+    pretrain(
+        PretrainConfig(
+            data=probe_data,
+            out=run,
+            encoder=EncoderConfig(kind="mat"),
+            steps=5,
+            batch=16,
+            progress=False,
+            tensorboard=False,
+            val_every=0,
+        )
+    )
     out = tmp_path / "report"
     with pytest.raises(SystemExit) as e:
-        main(["probe", str(run), "--data", str(probe_data), "--baseline", "random", "--baseline", "raw",
-              "--out", str(out), "--json"])
+        main(
+            [
+                "probe",
+                str(run),
+                "--data",
+                str(probe_data),
+                "--baseline",
+                "random",
+                "--baseline",
+                "raw",
+                "--out",
+                str(out),
+                "--json",
+            ]
+        )
     assert e.value.code == 0
     report = json.loads((out / "probe.json").read_text())
     assert set(report["encoders"]) == {"enc", "random", "raw"}

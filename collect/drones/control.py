@@ -113,9 +113,17 @@ class CascadedPID:
         self.n = n_drones
         self.dt = float(dt)
         scale = np.broadcast_to(np.asarray(attitude_gain_scale, dtype=np.float64), (3,))
-        self._gains = (POS_P.tolist(), POS_I.tolist(), POS_D.tolist(), POS_I_LIMIT.tolist(),
-                       (ATT_P * scale).tolist(), (ATT_I * scale).tolist(), (ATT_D * scale / self.dt).tolist(),
-                       ATT_I_LIMIT.tolist(), (PWM2RPM_SCALE * MIXER).tolist())
+        self._gains = (
+            POS_P.tolist(),
+            POS_I.tolist(),
+            POS_D.tolist(),
+            POS_I_LIMIT.tolist(),
+            (ATT_P * scale).tolist(),
+            (ATT_I * scale).tolist(),
+            (ATT_D * scale / self.dt).tolist(),
+            ATT_I_LIMIT.tolist(),
+            (PWM2RPM_SCALE * MIXER).tolist(),
+        )
         """Per axis: position P, I, D, integral limit; attitude P, I, D / dt, integral limit; the mixer
         in rpm per torque command (lists of floats)."""
         self.reset()
@@ -124,7 +132,11 @@ class CascadedPID:
         """Clear the integrals and the rate memory (start of an episode)."""
         # integrals per drone, the last state list (None before the first call) and its stride
         self._lists: tuple[list[list[float]], list[list[float]], list[float] | None, int] = (
-            [[0.0] * 3 for _ in range(self.n)], [[0.0] * 3 for _ in range(self.n)], None, 0)
+            [[0.0] * 3 for _ in range(self.n)],
+            [[0.0] * 3 for _ in range(self.n)],
+            None,
+            0,
+        )
 
     @property
     def pos_integral(self) -> np.ndarray:
@@ -136,9 +148,16 @@ class CascadedPID:
         """[N, 3]: the attitude-loop integral."""
         return np.array(self._lists[1])
 
-    def rpm(self, pos: np.ndarray, rot: np.ndarray, rpy: np.ndarray, vel: np.ndarray,
-            target_pos: np.ndarray, target_vel: np.ndarray | None = None,
-            target_yaw: np.ndarray | float = 0.0) -> np.ndarray:
+    def rpm(
+        self,
+        pos: np.ndarray,
+        rot: np.ndarray,
+        rpy: np.ndarray,
+        vel: np.ndarray,
+        target_pos: np.ndarray,
+        target_vel: np.ndarray | None = None,
+        target_yaw: np.ndarray | float = 0.0,
+    ) -> np.ndarray:
         """Motor speeds that track ``target_pos`` (and ``target_vel``).
 
         pos, rpy, vel, target_pos, target_vel: [N, 3] (world frame); rot: [N, 3, 3] body-to-world;
@@ -146,19 +165,38 @@ class CascadedPID:
         """
         return np.array(self.rpm_rows(pos, rot, rpy, vel, target_pos, target_vel, target_yaw))
 
-    def rpm_rows(self, pos: np.ndarray, rot: np.ndarray, rpy: np.ndarray, vel: np.ndarray,
-                 target_pos: np.ndarray, target_vel: np.ndarray | None = None,
-                 target_yaw: np.ndarray | float = 0.0) -> list[list[float]]:
+    def rpm_rows(
+        self,
+        pos: np.ndarray,
+        rot: np.ndarray,
+        rpy: np.ndarray,
+        vel: np.ndarray,
+        target_pos: np.ndarray,
+        target_vel: np.ndarray | None = None,
+        target_yaw: np.ndarray | float = 0.0,
+    ) -> list[list[float]]:
         """``rpm`` as N lists of 4 floats (what DroneWorld.step takes without converting)."""
         n = self.n
         flat = np.concatenate([pos, rpy, vel], axis=1).reshape(-1).tolist()
         yaws = [float(target_yaw)] * n if isinstance(target_yaw, (float, int)) else np.asarray(target_yaw).tolist()
-        return self.rpm_flat(flat, 9, rot.reshape(n, 9).tolist(), target_pos.tolist(),
-                             None if target_vel is None else target_vel.tolist(), yaws)
+        return self.rpm_flat(
+            flat,
+            9,
+            rot.reshape(n, 9).tolist(),
+            target_pos.tolist(),
+            None if target_vel is None else target_vel.tolist(),
+            yaws,
+        )
 
-    def rpm_flat(self, state: list[float], stride: int, rot: list, target_pos: list[list[float]],
-                 target_vel: list[list[float]] | None = None,
-                 target_yaw: list[float] | None = None) -> list[list[float]]:
+    def rpm_flat(
+        self,
+        state: list[float],
+        stride: int,
+        rot: list,
+        target_pos: list[list[float]],
+        target_vel: list[list[float]] | None = None,
+        target_yaw: list[float] | None = None,
+    ) -> list[list[float]]:
         """The controller on the simulator's flat state lists, without arrays: the published
         formulas written out (target axes z_t = u / |u|, y_t ~ z_t x x_c, x_t = y_t x z_t;
         rot_err = vee(Rt^T R - R^T Rt) from the six dot products it needs).
@@ -231,7 +269,13 @@ class CascadedPID:
             r1 = collective + m10 * q0 + m11 * q1 + m12 * q2
             r2 = collective + m20 * q0 + m21 * q1 + m22 * q2
             r3 = collective + m30 * q0 + m31 * q1 + m32 * q2
-            out.append([lo if r0 < lo else (hi if r0 > hi else r0), lo if r1 < lo else (hi if r1 > hi else r1),
-                        lo if r2 < lo else (hi if r2 > hi else r2), lo if r3 < lo else (hi if r3 > hi else r3)])
+            out.append(
+                [
+                    lo if r0 < lo else (hi if r0 > hi else r0),
+                    lo if r1 < lo else (hi if r1 > hi else r1),
+                    lo if r2 < lo else (hi if r2 > hi else r2),
+                    lo if r3 < lo else (hi if r3 > hi else r3),
+                ]
+            )
         self._lists = (integrals, att_integrals, state, stride)
         return out

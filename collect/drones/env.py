@@ -27,10 +27,10 @@ import numpy as np
 from ma2cl.collect.drones import tasks
 from ma2cl.collect.drones import vehicle as v
 from ma2cl.collect.drones.control import ATTITUDE_GAIN_SCALE, CascadedPID
-from ma2cl.collect.drones.sim import IMAGE_H, IMAGE_W, PHYSICS_MODELS, DroneWorld
-from ma2cl.core.env import TeamEnv, TeamSpec, TeamStep
 from ma2cl.collect.drones.options import DronesOptions, ids
+from ma2cl.collect.drones.sim import IMAGE_H, IMAGE_W, PHYSICS_MODELS, DroneWorld
 from ma2cl.core.config import to_dict
+from ma2cl.core.env import TeamEnv, TeamSpec, TeamStep
 from ma2cl.core.errors import UserError
 
 DEFAULT_EPISODE_SECONDS = 5.0
@@ -71,8 +71,10 @@ def check_config(cfg: DronesOptions) -> str:
     if cfg.episode_steps < 0:
         raise UserError(f"--episode-steps {cfg.episode_steps}: expected >= 0 (0 = 5 s at the control rate)")
     if cfg.control_hz <= 0 or cfg.physics_hz <= 0 or cfg.physics_hz % cfg.control_hz:
-        raise UserError(f"--physics-hz {cfg.physics_hz} / --control-hz {cfg.control_hz}: expected positive "
-                        f"rates with physics_hz a multiple of control_hz (e.g. 240 / 48)")
+        raise UserError(
+            f"--physics-hz {cfg.physics_hz} / --control-hz {cfg.control_hz}: expected positive "
+            f"rates with physics_hz a multiple of control_hz (e.g. 240 / 48)"
+        )
     if cfg.frame_every < 1:
         raise UserError(f"--frame-every {cfg.frame_every}: expected >= 1")
     return task
@@ -119,8 +121,9 @@ class DroneTeamEnv(TeamEnv):
         n = cfg.agents
         self.n = n
         self.max_steps = cfg.episode_steps or int(round(DEFAULT_EPISODE_SECONDS * cfg.control_hz))
-        self.world = DroneWorld(n, cfg.physics_hz, cfg.control_hz, cfg.ground_effect, cfg.drag, cfg.downwash,
-                                cfg.physics_model)
+        self.world = DroneWorld(
+            n, cfg.physics_hz, cfg.control_hz, cfg.ground_effect, cfg.drag, cfg.downwash, cfg.physics_model
+        )
         # rpm actions with kin observations need rotation matrices only for videos: computed on demand
         self.world.keep_rot = cfg.act != "rpm" or cfg.obs == "rgb" or self.world.effects
         self.pid = CascadedPID(n, 1.0 / cfg.control_hz, attitude_gain_scale(cfg.physics_model))
@@ -129,21 +132,41 @@ class DroneTeamEnv(TeamEnv):
         options = to_dict(cfg)
         options["episode_steps"] = self.max_steps
         self.spec = TeamSpec(
-            env_id=cfg.env, n_agents=n, obs_kind="state" if cfg.obs == "kin" else "image",
-            obs_shape=obs_shape, obs_dtype="float32" if cfg.obs == "kin" else "uint8",
-            obs_valid_size=(int(np.prod(obs_shape)),) * n, act_kind="continuous", act_size=act_size,
-            act_valid_size=(act_size,) * n, global_state_size=OBS_SIZE * n,
-            labels={"position": (n, 3), "velocity": (n, 3), "attitude": (n, 3), "angular_velocity": (n, 3),
-                    "teammates_rel_position": (n, n - 1, 3)},
-            control_hz=float(cfg.control_hz), max_steps=self.max_steps, options=options,
-            label_agent_axis={"position": 0, "velocity": 0, "attitude": 0, "angular_velocity": 0,
-                              "teammates_rel_position": 0})
+            env_id=cfg.env,
+            n_agents=n,
+            obs_kind="state" if cfg.obs == "kin" else "image",
+            obs_shape=obs_shape,
+            obs_dtype="float32" if cfg.obs == "kin" else "uint8",
+            obs_valid_size=(int(np.prod(obs_shape)),) * n,
+            act_kind="continuous",
+            act_size=act_size,
+            act_valid_size=(act_size,) * n,
+            global_state_size=OBS_SIZE * n,
+            labels={
+                "position": (n, 3),
+                "velocity": (n, 3),
+                "attitude": (n, 3),
+                "angular_velocity": (n, 3),
+                "teammates_rel_position": (n, n - 1, 3),
+            },
+            control_hz=float(cfg.control_hz),
+            max_steps=self.max_steps,
+            options=options,
+            label_agent_axis={
+                "position": 0,
+                "velocity": 0,
+                "attitude": 0,
+                "angular_velocity": 0,
+                "teammates_rel_position": 0,
+            },
+        )
         self.images = np.zeros((n, IMAGE_H, IMAGE_W, 4), dtype=np.uint8) if cfg.obs == "rgb" else None
         self.rewards = tasks.RewardFunction(self.task, cfg.reward, n)
         self._obs_scale = _full(OBS_INV_SCALE, n, np.float32)
         self._obs_lo, self._obs_hi = _full(OBS_LOW_NORMALISED, n, np.float32), _full(np.ones(OBS_SIZE), n, np.float32)
-        self._act_scale = _full({"rpm": RPM_ACTION_SCALE * v.HOVER_RPM, "pid": PID_ACTION_SCALE,
-                                 "vel": SPEED_LIMIT}[cfg.act], n)[:, :1].repeat(act_size, axis=1)
+        self._act_scale = _full(
+            {"rpm": RPM_ACTION_SCALE * v.HOVER_RPM, "pid": PID_ACTION_SCALE, "vel": SPEED_LIMIT}[cfg.act], n
+        )[:, :1].repeat(act_size, axis=1)
         self._hover = _full(np.full(4, v.HOVER_RPM), n)
         self._rpm_scale = RPM_ACTION_SCALE * v.HOVER_RPM
         self._rpm_lists = cfg.act == "rpm" and not self.world.effects
@@ -155,8 +178,15 @@ class DroneTeamEnv(TeamEnv):
         self._act_shape = (n, act_size)
         # teammates_rel_position = x_j - x_i from one gather of the [N, 12] float32 state: [2, N, N-1, 3]
         # flat indices of x_j and of x_i per (i, k-th teammate j, axis)
-        self._rel_index = np.array([[[[(j if which == 0 else i) * OBS_SIZE + axis for axis in range(3)]
-                                     for j in range(n) if j != i] for i in range(n)] for which in (0, 1)])
+        self._rel_index = np.array(
+            [
+                [
+                    [[(j if which == 0 else i) * OBS_SIZE + axis for axis in range(3)] for j in range(n) if j != i]
+                    for i in range(n)
+                ]
+                for which in (0, 1)
+            ]
+        )
         self.rng = np.random.default_rng(0)
         self.t = 0
 
@@ -181,8 +211,10 @@ class DroneTeamEnv(TeamEnv):
         elif self._pid_lists:  # the PID on the world's state lists
             scale, kin, rot = PID_ACTION_SCALE, w.kin_list, w.rot_rows
             assert rot is not None  # the world keeps the matrices for pid actions (keep_rot)
-            target = [[kin[12 * i + k] + x * scale for k, x in enumerate(row)]
-                      for i, row in enumerate(self._action_rows(actions))]
+            target = [
+                [kin[12 * i + k] + x * scale for k, x in enumerate(row)]
+                for i, row in enumerate(self._action_rows(actions))
+            ]
             w.step(self.pid.rpm_flat(kin, 12, rot, target))
         else:
             w.step(self.action_to_rpm(self.check_actions(actions), rows=True))  # float32 [N, A] in [-1, 1]
@@ -246,8 +278,9 @@ class DroneTeamEnv(TeamEnv):
             "angular_velocity": raw[ang_vel],
             "teammates_rel_position": np.subtract(mates[0], mates[1]),
         }
-        return TeamStep(obs, kin.reshape(-1), labels, reward, False, truncated,
-                        {"agent_rewards": agent_rewards, "t": self.t})
+        return TeamStep(
+            obs, kin.reshape(-1), labels, reward, False, truncated, {"agent_rewards": agent_rewards, "t": self.t}
+        )
 
 
 def make(cfg: DronesOptions) -> DroneTeamEnv:

@@ -65,8 +65,10 @@ class ScriptedPolicy:
     def __init__(self, spec: TeamSpec, noise: float, seed: int):
         task = spec.env_id.split("/", 1)[-1]
         if not spec.env_id.startswith("drones/") or task not in tasks.TASKS:
-            raise UserError(f"--policy scripted: environment '{spec.env_id}' is not a drones task "
-                            f"(expected drones/flock or drones/leader_follower)")
+            raise UserError(
+                f"--policy scripted: environment '{spec.env_id}' is not a drones task "
+                f"(expected drones/flock or drones/leader_follower)"
+            )
         if not np.isfinite(noise) or noise < 0:
             raise UserError(f"--noise {noise}: expected a finite number >= 0 (the scripted policy's exploration noise)")
         self.spec, self.task, self.noise = spec, task, float(noise)
@@ -124,8 +126,9 @@ class ScriptedPolicy:
         elif self.act_mode == "rpm":
             rpy = step.labels["attitude"].astype(np.float64)
             offset = np.clip(error / PID_ACTION_SCALE + self.noise * self.rng.standard_normal((self.n, 3)), -1, 1)
-            rpm = self.pid.rpm(pos, rpy_to_matrix(rpy), rpy, step.labels["velocity"].astype(np.float64),
-                               pos + RPM_TARGET_STEP * offset)
+            rpm = self.pid.rpm(
+                pos, rpy_to_matrix(rpy), rpy, step.labels["velocity"].astype(np.float64), pos + RPM_TARGET_STEP * offset
+            )
             a = desaturate((rpm / v.HOVER_RPM - 1.0) / RPM_ACTION_SCALE)
             a += (RPM_MOTOR_NOISE * self.noise) * self.rng.standard_normal((self.n, 4))
         else:

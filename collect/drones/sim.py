@@ -35,12 +35,24 @@ CAMERA_FAR = 1000.0
 DEPTH_MAX = 5.0
 """Depth channel: 255 * min(depth, DEPTH_MAX) / DEPTH_MAX, depth in metres along the view axis."""
 
-LANDMARKS = (("block.urdf", (1.0, 0.0)), ("cube_small.urdf", (0.0, 1.0)),
-             ("duck_vhacd.urdf", (-1.0, 0.0)), ("teddy_vhacd.urdf", (0.0, -1.0)))
+LANDMARKS = (
+    ("block.urdf", (1.0, 0.0)),
+    ("cube_small.urdf", (0.0, 1.0)),
+    ("duck_vhacd.urdf", (-1.0, 0.0)),
+    ("teddy_vhacd.urdf", (0.0, -1.0)),
+)
 """pybullet_data objects around the origin: fixed, URDF base frame at (x, y), lowest point on the ground."""
 
-DRONE_COLOURS = ((0.9, 0.2, 0.2, 1), (0.2, 0.5, 0.9, 1), (0.2, 0.8, 0.3, 1), (0.95, 0.75, 0.1, 1),
-                 (0.7, 0.3, 0.8, 1), (0.1, 0.8, 0.8, 1), (0.95, 0.5, 0.1, 1), (0.5, 0.5, 0.5, 1))
+DRONE_COLOURS = (
+    (0.9, 0.2, 0.2, 1),
+    (0.2, 0.5, 0.9, 1),
+    (0.2, 0.8, 0.3, 1),
+    (0.95, 0.75, 0.1, 1),
+    (0.7, 0.3, 0.8, 1),
+    (0.1, 0.8, 0.8, 1),
+    (0.95, 0.5, 0.1, 1),
+    (0.5, 0.5, 0.5, 1),
+)
 
 PHYSICS_MODELS = ("ours", "original")
 """Base physics models (see the module docstring); ``ours`` is the default."""
@@ -61,8 +73,9 @@ THRUST_WRENCH_SCALES = (1.0, _ARM_Y, _ARM_X, 0.0)
 """Magnitudes of force z and torque x, y, z per newton of thrust at a propeller (no yaw torque)."""
 RPM_WRENCH_SCALES = (v.KF, v.KF * _ARM_Y, v.KF * _ARM_X, v.KM)
 """Magnitudes of force z and torque x, y, z per rpm^2 of a motor (thrust plus yaw reaction)."""
-assert np.array_equal(np.sign(v.PROP_XY[:, 1]), WRENCH_SIGNS[1]) and np.array_equal(-np.sign(v.PROP_XY[:, 0]),
-                                                                                     WRENCH_SIGNS[2])
+assert np.array_equal(np.sign(v.PROP_XY[:, 1]), WRENCH_SIGNS[1]) and np.array_equal(
+    -np.sign(v.PROP_XY[:, 0]), WRENCH_SIGNS[2]
+)
 assert np.array_equal(v.YAW_SIGN, WRENCH_SIGNS[3]) and np.array_equal(np.abs(v.PROP_XY), np.full((4, 2), _ARM_X))
 
 
@@ -75,9 +88,16 @@ class DroneWorld:
     _rot: np.ndarray | None
     _quat: np.ndarray | None
 
-    def __init__(self, n_drones: int, physics_hz: int = 240, control_hz: int = 48,
-                 ground_effect: bool = False, drag: bool = False, downwash: bool = False,
-                 physics_model: str = "ours"):
+    def __init__(
+        self,
+        n_drones: int,
+        physics_hz: int = 240,
+        control_hz: int = 48,
+        ground_effect: bool = False,
+        drag: bool = False,
+        downwash: bool = False,
+        physics_model: str = "ours",
+    ):
         if physics_model not in PHYSICS_MODELS:
             raise ValueError(f"physics_model {physics_model!r}: expected one of {', '.join(PHYSICS_MODELS)}")
         self.n = n_drones
@@ -129,8 +149,13 @@ class DroneWorld:
         return body
 
     # state ---------------------------------------------------------------------------------
-    def place(self, pos: np.ndarray, quat: np.ndarray | None = None, vel: np.ndarray | None = None,
-              ang_vel: np.ndarray | None = None) -> None:
+    def place(
+        self,
+        pos: np.ndarray,
+        quat: np.ndarray | None = None,
+        vel: np.ndarray | None = None,
+        ang_vel: np.ndarray | None = None,
+    ) -> None:
         """Set the drones' state: pos [N, 3]; quat [N, 4] (x, y, z, w; default level); vel and
         ang_vel [N, 3] in the world frame (default at rest)."""
         c = self.cid
@@ -154,8 +179,12 @@ class DroneWorld:
         matrix entries, row-major, with ``keep_rot``). The arrays are made from them when first used
         (one ``np.array`` each): the environment's plain-float paths need none of them."""
         c, keep_rot = self.cid, self.keep_rot
-        get_pose, get_vel, euler, matrix = (p.getBasePositionAndOrientation, p.getBaseVelocity,
-                                            p.getEulerFromQuaternion, p.getMatrixFromQuaternion)
+        get_pose, get_vel, euler, matrix = (
+            p.getBasePositionAndOrientation,
+            p.getBaseVelocity,
+            p.getEulerFromQuaternion,
+            p.getMatrixFromQuaternion,
+        )
         kin, quats, rots = [], [], []
         for b in self.ids:
             pos, quat = get_pose(b, physicsClientId=c)
@@ -212,8 +241,9 @@ class DroneWorld:
     def rot(self) -> np.ndarray:
         """[N, 3, 3] body-to-world rotation matrices (columns: body axes in the world frame)."""
         if self._rot is None:
-            self._rot = (quat_to_matrix(self.quat) if self.rot_rows is None
-                         else np.array(self.rot_rows).reshape(self.n, 3, 3))
+            self._rot = (
+                quat_to_matrix(self.quat) if self.rot_rows is None else np.array(self.rot_rows).reshape(self.n, 3, 3)
+            )
         return self._rot
 
     # forces and stepping ----------------------------------------------------------------------
@@ -237,8 +267,10 @@ class DroneWorld:
             h = np.maximum(prop_z, v.GND_EFF_H_CLIP)
             level = (np.abs(self.rpy[:, 0]) < np.pi / 2) & (np.abs(self.rpy[:, 1]) < np.pi / 2)
             boost = (v.KF * v.GND_EFF_COEFF) * sq * np.square(v.PROP_RADIUS / (4 * h)) * level[:, None]
-            out += [force + torque for _, force, torque in _wrench_calls(range(self.n), boost.tolist(),
-                                                                         THRUST_WRENCH_SCALES, square=False)]
+            out += [
+                force + torque
+                for _, force, torque in _wrench_calls(range(self.n), boost.tolist(), THRUST_WRENCH_SCALES, square=False)
+            ]
         if self.drag:
             spin = (2 * np.pi / 60) * rpm.sum(axis=1, keepdims=True)
             body_vel = np.einsum("nji,nj->ni", self.rot, self.vel)
@@ -325,8 +357,15 @@ class DroneWorld:
         for i in range(self.n):
             view = p.computeViewMatrix(eyes[i].tolist(), targets[i].tolist(), [0, 0, 1], physicsClientId=c)
             _, _, rgba, depth, _ = p.getCameraImage(
-                IMAGE_W, IMAGE_H, view, self._projection, shadow=0, renderer=p.ER_TINY_RENDERER,
-                flags=p.ER_NO_SEGMENTATION_MASK, physicsClientId=c)
+                IMAGE_W,
+                IMAGE_H,
+                view,
+                self._projection,
+                shadow=0,
+                renderer=p.ER_TINY_RENDERER,
+                flags=p.ER_NO_SEGMENTATION_MASK,
+                physicsClientId=c,
+            )
             rgba = np.asarray(rgba, dtype=np.uint8).reshape(IMAGE_H, IMAGE_W, 4)
             out[i, :, :, :3] = rgba[:, :, :3]
             if fourth == "depth":
@@ -339,11 +378,20 @@ class DroneWorld:
         c = self.cid
         centre = self.pos.mean(axis=0)
         spread = float(np.linalg.norm(self.pos - centre, axis=1).max())
-        view = p.computeViewMatrixFromYawPitchRoll(centre.tolist(), 0.6 + 2.0 * spread, -60.0, -25.0, 0.0, 2,
-                                                   physicsClientId=c)
+        view = p.computeViewMatrixFromYawPitchRoll(
+            centre.tolist(), 0.6 + 2.0 * spread, -60.0, -25.0, 0.0, 2, physicsClientId=c
+        )
         proj = p.computeProjectionMatrixFOV(60.0, width / height, 0.01, 100.0)
-        _, _, rgba, _, _ = p.getCameraImage(width, height, view, proj, shadow=0, renderer=p.ER_TINY_RENDERER,
-                                            flags=p.ER_NO_SEGMENTATION_MASK, physicsClientId=c)
+        _, _, rgba, _, _ = p.getCameraImage(
+            width,
+            height,
+            view,
+            proj,
+            shadow=0,
+            renderer=p.ER_TINY_RENDERER,
+            flags=p.ER_NO_SEGMENTATION_MASK,
+            physicsClientId=c,
+        )
         return np.asarray(rgba, dtype=np.uint8).reshape(height, width, 4)[:, :, :3].copy()
 
     def close(self) -> None:
@@ -352,8 +400,12 @@ class DroneWorld:
         self.cid = None
 
 
-def _wrench_calls(bodies, values: list[list[float]], scales: tuple[float, float, float, float] = RPM_WRENCH_SCALES,
-                  square: bool = True) -> list[tuple[int, list[float], list[float]]]:
+def _wrench_calls(
+    bodies,
+    values: list[list[float]],
+    scales: tuple[float, float, float, float] = RPM_WRENCH_SCALES,
+    square: bool = True,
+) -> list[tuple[int, list[float], list[float]]]:
     """The net body wrench per drone as (body, force, torque) lists (what DroneWorld.step passes to
     PyBullet), from per-propeller values: N rows of 4 rpm (``square``: the values are squared, and
     the default scales give thrust and yaw reaction torque) or of 4 thrusts (THRUST_WRENCH_SCALES,
@@ -365,13 +417,19 @@ def _wrench_calls(bodies, values: list[list[float]], scales: tuple[float, float,
     for body, (r0, r1, r2, r3) in zip(bodies, values):
         s0, s1, s2, s3 = (r0 * r0, r1 * r1, r2 * r2, r3 * r3) if square else (r0, r1, r2, r3)
         p01, p23 = s0 + s1, s2 + s3
-        calls.append((body, [0.0, 0.0, fz * (p01 + p23)],
-                      [cx * (p01 - p23), cy * ((s1 + s2) - (s0 + s3)), cz * ((s1 + s3) - (s0 + s2))]))
+        calls.append(
+            (
+                body,
+                [0.0, 0.0, fz * (p01 + p23)],
+                [cx * (p01 - p23), cy * ((s1 + s2) - (s0 + s3)), cz * ((s1 + s3) - (s0 + s2))],
+            )
+        )
     return calls
 
 
-def _link_calls(bodies, rpm: list[list[float]]) -> list[tuple[int, list[float], list[float], list[float],
-                                                               list[float], list[float]]]:
+def _link_calls(
+    bodies, rpm: list[list[float]]
+) -> list[tuple[int, list[float], list[float], list[float], list[float], list[float]]]:
     """The original model's per-link calls per drone: (body, the thrusts [0, 0, KF rpm_j^2] of
     propellers 0-3, the yaw torque [0, 0, -t0 + t1 - t2 + t3] with t_j = KM rpm_j^2), in the order
     and with the operations of the original simulator."""
@@ -379,8 +437,16 @@ def _link_calls(bodies, rpm: list[list[float]]) -> list[tuple[int, list[float], 
     calls = []
     for body, (r0, r1, r2, r3) in zip(bodies, rpm):
         s0, s1, s2, s3 = r0 * r0, r1 * r1, r2 * r2, r3 * r3
-        calls.append((body, [0.0, 0.0, s0 * kf], [0.0, 0.0, s1 * kf], [0.0, 0.0, s2 * kf], [0.0, 0.0, s3 * kf],
-                      [0.0, 0.0, -(s0 * km) + s1 * km - s2 * km + s3 * km]))
+        calls.append(
+            (
+                body,
+                [0.0, 0.0, s0 * kf],
+                [0.0, 0.0, s1 * kf],
+                [0.0, 0.0, s2 * kf],
+                [0.0, 0.0, s3 * kf],
+                [0.0, 0.0, -(s0 * km) + s1 * km - s2 * km + s3 * km],
+            )
+        )
     return calls
 
 

@@ -57,8 +57,13 @@ class RewardFunction:
         """The same from a flat list with drone i's position at flat[i * stride:][0:3] (the
         simulator's ``kin_list``, stride 12), without converting it."""
         if self._flat_stride != stride:  # the terms with flat offsets (drone * stride + axis)
-            self._flat_terms = [tuple((i * stride + axis, -1 if j < 0 else j * stride + axis, self.target[axis], weight)
-                                      for axis, weight in axes) for i, j, axes in self.terms]
+            self._flat_terms = [
+                tuple(
+                    (i * stride + axis, -1 if j < 0 else j * stride + axis, self.target[axis], weight)
+                    for axis, weight in axes
+                )
+                for i, j, axes in self.terms
+            ]
             self._flat_stride = stride
         out = []
         for axes in self._flat_terms:

@@ -87,13 +87,17 @@ def start_positions(n_drones: int) -> np.ndarray:
 
 
 def _massless_inertial(xyz: str) -> str:
-    return (f'<inertial><origin xyz="{xyz}"/><mass value="0"/>'
-            '<inertia ixx="0" ixy="0" ixz="0" iyy="0" iyz="0" izz="0"/></inertial>')
+    return (
+        f'<inertial><origin xyz="{xyz}"/><mass value="0"/>'
+        '<inertia ixx="0" ixy="0" ixz="0" iyy="0" iyz="0" izz="0"/></inertial>'
+    )
 
 
 def _fixed_joint(name: str, child: str) -> str:
-    return (f'<joint name="{name}" type="fixed"><parent link="base_link"/><child link="{child}"/>'
-            '<origin xyz="0 0 0"/></joint>')
+    return (
+        f'<joint name="{name}" type="fixed"><parent link="base_link"/><child link="{child}"/>'
+        '<origin xyz="0 0 0"/></joint>'
+    )
 
 
 def urdf_text() -> str:

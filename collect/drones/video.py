@@ -34,16 +34,24 @@ def compose_frame(chase: np.ndarray, onboard: np.ndarray) -> np.ndarray:
     chase view (scaled to the row's width) above the onboard RGB images side by side."""
     import cv2
 
-    row = np.concatenate([np.repeat(np.repeat(img[:, :, :3], ONBOARD_ZOOM, 0), ONBOARD_ZOOM, 1)
-                          for img in onboard], axis=1)
+    row = np.concatenate(
+        [np.repeat(np.repeat(img[:, :, :3], ONBOARD_ZOOM, 0), ONBOARD_ZOOM, 1) for img in onboard], axis=1
+    )
     width = row.shape[1]
     height = int(round(chase.shape[0] * width / chase.shape[1]))
     top = cv2.resize(chase, (width, height), interpolation=cv2.INTER_AREA)
     return np.concatenate([top, row], axis=0)
 
 
-def record_episode(cfg: DronesOptions, path: Path, seed: int = 0, act: Callable[[TeamStep], np.ndarray] | None = None,
-                   noise: float = 0.1, every: int = 2, max_steps: int = 0) -> int:
+def record_episode(
+    cfg: DronesOptions,
+    path: Path,
+    seed: int = 0,
+    act: Callable[[TeamStep], np.ndarray] | None = None,
+    noise: float = 0.1,
+    every: int = 2,
+    max_steps: int = 0,
+) -> int:
     """Fly one episode and save it; returns the number of frames written.
 
     act: a policy ``act(step) -> [N, A]``; default the scripted policy with ``noise``.

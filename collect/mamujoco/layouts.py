@@ -44,8 +44,11 @@ _ALL = [
     Layout("Walker2d", "2x3"),
     Layout("Walker2d", "6x1", EACH_JOINT),
     # hips, knees, ankles: each agent drives the mirrored pair of one joint type
-    Layout("Walker2d", "3x2", (("thigh_joint", "thigh_left_joint"), ("leg_joint", "leg_left_joint"),
-                               ("foot_joint", "foot_left_joint"))),
+    Layout(
+        "Walker2d",
+        "3x2",
+        (("thigh_joint", "thigh_left_joint"), ("leg_joint", "leg_left_joint"), ("foot_joint", "foot_left_joint")),
+    ),
     Layout("Hopper", "3x1"),
     Layout("Humanoid", "9|8"),
     Layout("Humanoid", "17x1", EACH_JOINT),
@@ -64,8 +67,12 @@ def parse_id(env_id: str) -> Layout:
     scenario, _, layout = name.partition("-")
     scenarios = sorted({la.scenario for la in _ALL})
     if scenario not in scenarios:
-        raise UserError(f"unknown MaMuJoCo scenario '{scenario}' in environment id '{env_id}': expected "
-                        f"mamujoco/<Scenario>-<layout> with Scenario one of {', '.join(scenarios)}")
+        raise UserError(
+            f"unknown MaMuJoCo scenario '{scenario}' in environment id '{env_id}': expected "
+            f"mamujoco/<Scenario>-<layout> with Scenario one of {', '.join(scenarios)}"
+        )
     valid = [la.name for la in _ALL if la.scenario == scenario]
-    raise UserError(f"unknown layout '{layout}' for {scenario} in environment id '{env_id}': expected one of "
-                    + ", ".join(f"mamujoco/{scenario}-{v}" for v in valid))
+    raise UserError(
+        f"unknown layout '{layout}' for {scenario} in environment id '{env_id}': expected one of "
+        + ", ".join(f"mamujoco/{scenario}-{v}" for v in valid)
+    )

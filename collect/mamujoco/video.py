@@ -29,8 +29,9 @@ Policy = Callable[[np.ndarray], np.ndarray]
 """obs [N, D] float32 -> actions [N, A] in [-1, 1]."""
 
 
-def record_episode(env: TeamEnv, seed: int, steps: int, policy: Policy | None = None,
-                   every: int = 1) -> tuple[list[np.ndarray], float]:
+def record_episode(
+    env: TeamEnv, seed: int, steps: int, policy: Policy | None = None, every: int = 1
+) -> tuple[list[np.ndarray], float]:
     """Run one episode (at most ``steps`` steps) and return (frames, team return).
 
     ``policy`` defaults to uniform random actions seeded by ``seed``; a frame is kept every
@@ -39,8 +40,10 @@ def record_episode(env: TeamEnv, seed: int, steps: int, policy: Policy | None = 
     rng = np.random.default_rng(seed)
     spec = env.spec
     if policy is None:
+
         def policy(obs):
             return rng.uniform(-1.0, 1.0, size=(spec.n_agents, spec.act_size)).astype(np.float32)
+
     step = env.reset(seed=seed)
     frames, ret = [env.render()], 0.0
     for t in range(1, steps + 1):
@@ -81,8 +84,10 @@ def main(argv: list[str] | None = None) -> Path:
     with make_env(cfg.env) as env:
         policy = None
         if cfg.zero_actions:
+
             def policy(obs):
                 return np.zeros((env.spec.n_agents, env.spec.act_size), np.float32)
+
         frames, ret = record_episode(env, cfg.seed, cfg.steps, policy, cfg.every)
         path = write_video(cfg.out, frames, fps=env.spec.control_hz / cfg.every)
     print(f"{path}: {len(frames)} frames, return {ret:.1f}")
