@@ -33,8 +33,9 @@ setup:
 	$(PY) -c "import pybullet as p; assert p.isNumpyEnabled() == 1, 'pybullet built without NumPy'"; \
 	echo "$(SETUP_KEY)" > $(STAMP); echo "setup: done ($(VENV))"
 
+# the tests run in one process per core (pytest-xdist); `pytest tests/test_x.py` runs one file in-process
 test: setup lint
-	$(PY) -m pytest
+	$(PY) -m pytest -n auto
 
 # ruff (lint and format check) on everything; mypy on the library folders, which it reads as the
 # package `ma2cl` through a link (the repository root is the package).

@@ -20,10 +20,10 @@ import numpy as np
 
 from ma2cl.bench.env import bare_steps_per_s
 from ma2cl.collect.mamujoco.env import ids, make
-from ma2cl.collect.registry import EnvConfig, EnvOptions
+from ma2cl.collect.mamujoco.options import MamujocoOptions
 
 
-def adapter_steps_per_s(cfg: EnvOptions, steps: int, seed: int, cpu_time: bool = False) -> float:
+def adapter_steps_per_s(cfg: MamujocoOptions, steps: int, seed: int, cpu_time: bool = False) -> float:
     clock = time.process_time if cpu_time else time.perf_counter
     env = make(cfg)
     spec = env.spec
@@ -47,13 +47,13 @@ def main() -> None:
     parser.add_argument("--wall", action="store_true", help="time by wall clock instead of CPU time")
     parser.add_argument("--json", action="store_true", help="also print the rows as one JSON line")
     args = parser.parse_args()
-    rows = []
+    rows: list[dict] = []
     for env_id in args.ids or ids():
-        cfg = EnvConfig(env=env_id)
+        cfg = MamujocoOptions(env=env_id)
         raw, ours = 0.0, 0.0
-        for r in range(args.repeats):  # alternate, so both loops see the same machine load
-            raw = max(raw, bare_steps_per_s(cfg, args.steps, seed=r, cpu_time=not args.wall))
-            ours = max(ours, adapter_steps_per_s(cfg, args.steps, seed=r, cpu_time=not args.wall))
+        for rep in range(args.repeats):  # alternate, so both loops see the same machine load
+            raw = max(raw, bare_steps_per_s(cfg, args.steps, seed=rep, cpu_time=not args.wall))
+            ours = max(ours, adapter_steps_per_s(cfg, args.steps, seed=rep, cpu_time=not args.wall))
         rows.append({"env": env_id, "raw_steps_per_s": raw, "adapter_steps_per_s": ours, "ratio": ours / raw})
     print(
         f"machine: {platform.machine()}, {os.cpu_count()} cores, 1 core per loop, "
@@ -62,9 +62,9 @@ def main() -> None:
     )
     print("| env | raw parallel_env steps/s | adapter steps/s | adapter / raw |")
     print("| --- | ---: | ---: | ---: |")
-    for r in rows:
-        name = r["env"].replace("|", "\\|")  # Markdown cells cannot hold a bare |
-        print(f"| {name} | {r['raw_steps_per_s']:,.0f} | {r['adapter_steps_per_s']:,.0f} | {r['ratio']:.2f}x |")
+    for row in rows:
+        name = row["env"].replace("|", "\\|")  # Markdown cells cannot hold a bare |
+        print(f"| {name} | {row['raw_steps_per_s']:,.0f} | {row['adapter_steps_per_s']:,.0f} | {row['ratio']:.2f}x |")
     if args.json:
         print(json.dumps(rows))
 

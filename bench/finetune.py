@@ -74,11 +74,12 @@ def raw_env_sps(env: EnvOptions, n_envs: int, workers: int, steps: int, seed: in
 
 def bench_shape(env: EnvOptions, algo: str, cfg: FinetuneBenchConfig) -> tuple[int, int]:
     """(E environments, rollout steps per environment): the flags, else the preset's batch."""
-    from ma2cl.finetune.train import FinetuneConfig, resolve
+    from ma2cl.finetune.train import FinetuneConfig, given, resolve
 
     preset = resolve(FinetuneConfig(env=env, algo=algo, preset=cfg.preset))
-    n_envs = cfg.vec_envs or preset.envs
-    rollout = cfg.rollout or max(preset.envs * preset.rollout // n_envs, 1)
+    envs, steps = given(preset.envs), given(preset.rollout)
+    n_envs = cfg.vec_envs or envs
+    rollout = cfg.rollout or max(envs * steps // n_envs, 1)
     return n_envs, rollout
 
 

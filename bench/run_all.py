@@ -18,6 +18,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -51,19 +52,11 @@ def machine() -> str:
     return f"{os.cpu_count()} cores ({cpu}), {gpu}, Python {platform.python_version()}"
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--quick", action="store_true", help="shorter measurements (noisier)")
-    ap.add_argument("--out", type=Path, default=ROOT / "docs" / "throughput.md", help="Markdown file to write")
-    args = ap.parse_args()
-    q = args.quick
-    rows: list[tuple[str, str, str, str, str, str]] = []  # stage, what, rate, baseline, ratio, command
+Add = Callable[..., None]
+"""add(stage, what, rate, baseline name, baseline rate, ratio, command): one row of the table."""
 
-    def add(stage, what, rate, base_name, base, ratio, cmd):
-        rows.append(
-            (stage, what, f"{rate:,.0f}", f"{base_name} {base:,.0f}", f"{ratio:.2f}x", "ma2cl " + shlex.join(cmd))
-        )
 
+def env_rows(add: Add, q: bool) -> None:
     steps = "500" if q else "2000"
     for env in (
         ["drones/flock", "--obs", "kin", "--act", "rpm"],
@@ -78,6 +71,8 @@ def main() -> None:
     r = run(cmd)
     add("env", "mamujoco/HalfCheetah-6x1", r["steps_per_s"], "raw parallel_env", r["bare_steps_per_s"], r["ratio"], cmd)
 
+
+def collect_rows(add: Add, q: bool) -> None:
     for env in (["drones/flock", "--policy", "scripted"], ["mamujoco/HalfCheetah-6x1", "--policy", "random"]):
         cmd = ["bench", "collect", *env, "--episodes", "2" if q else "6"]
         r = run(cmd)
@@ -100,6 +95,8 @@ def main() -> None:
             cmd,
         )
 
+
+def sample_rows(add: Add, q: bool) -> None:
     with tempfile.TemporaryDirectory() as tmp:
         for name, env in (("state", ["drones/flock", "--obs", "kin"]), ("image", ["drones/flock", "--obs", "rgb"])):
             data = Path(tmp) / name
@@ -146,6 +143,8 @@ def main() -> None:
                 cmd,
             )
 
+
+def pretrain_rows(add: Add, q: bool) -> None:
     cmd = ["bench", "pretrain", "--case", "all"] + (["--iters", "5"] if q else ["--iters", "15"])
     r = run(cmd)
     for case in r["results"]:
@@ -161,6 +160,8 @@ def main() -> None:
             cmd,
         )
 
+
+def finetune_rows(add: Add, q: bool) -> None:
     with tempfile.TemporaryDirectory() as tmp:
         out_json = Path(tmp) / "finetune.json"
         cmd = ["bench", "finetune", "--workers", "2", "--updates", "2" if q else "3"]
@@ -178,6 +179,8 @@ def main() -> None:
                 cmd,
             )
 
+
+def write_table(rows: list[tuple[str, ...]], out: Path, q: bool) -> None:
     lines = [
         "# Throughput of every stage",
         "",
@@ -190,8 +193,25 @@ def main() -> None:
         "| --- | --- | ---: | --- | ---: | --- |",
     ]
     lines += [f"| {a} | {b} | {c} | {d} | {e} | `{f}` |" for a, b, c, d, e, f in rows]
-    args.out.write_text("\n".join(lines) + "\n")
+    out.write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--quick", action="store_true", help="shorter measurements (noisier)")
+    ap.add_argument("--out", type=Path, default=ROOT / "docs" / "throughput.md", help="Markdown file to write")
+    args = ap.parse_args()
+    rows: list[tuple[str, ...]] = []  # stage, what, rate, baseline, ratio, command
+
+    def add(stage, what, rate, base_name, base, ratio, cmd):
+        rows.append(
+            (stage, what, f"{rate:,.0f}", f"{base_name} {base:,.0f}", f"{ratio:.2f}x", "ma2cl " + shlex.join(cmd))
+        )
+
+    for stage_rows in (env_rows, collect_rows, sample_rows, pretrain_rows, finetune_rows):
+        stage_rows(add, args.quick)
+    write_table(rows, args.out, args.quick)
 
 
 if __name__ == "__main__":

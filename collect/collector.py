@@ -27,9 +27,9 @@ import shutil
 import signal
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from collections.abc import Callable
 from typing import Annotated
 
 import numpy as np
@@ -38,11 +38,11 @@ import tyro
 from ma2cl.collect.drones.options import DronesOptions
 from ma2cl.collect.policies import BehaviourPolicy, make_policy
 from ma2cl.collect.registry import EnvOptions, make_env, options_from_json
-from ma2cl.core.env import TeamEnv, TeamSpec
 from ma2cl.core.config import to_dict
+from ma2cl.core.env import TeamEnv, TeamSpec
 from ma2cl.core.errors import UserError
-from ma2cl.core.seeds import collection_episode_seed
 from ma2cl.core.progress import progress
+from ma2cl.core.seeds import collection_episode_seed
 from ma2cl.datasets.format import MANIFEST, Episode
 from ma2cl.datasets.writer import LOCK_FILE, DatasetLock, ShardWriter, shard_name, write_manifest
 
@@ -105,14 +105,27 @@ def run_episode(env: TeamEnv, policy: BehaviourPolicy, seed: int) -> Episode:
             break
         if len(rewards) > limit:
             raise RuntimeError(f"{spec.env_id}: episode did not end within {limit} steps (max_steps={spec.max_steps})")
-    return Episode(obs=np.stack(obs), actions=np.stack(actions), reward=np.asarray(rewards, np.float32),
-                   terminated=np.asarray(term, bool), truncated=np.asarray(trunc, bool),
-                   global_state=np.stack(gs).astype(np.float32),
-                   labels={k: np.stack(v) for k, v in labels.items()}, final_obs=step.obs, seed=int(seed))
+    return Episode(
+        obs=np.stack(obs),
+        actions=np.stack(actions),
+        reward=np.asarray(rewards, np.float32),
+        terminated=np.asarray(term, bool),
+        truncated=np.asarray(trunc, bool),
+        global_state=np.stack(gs).astype(np.float32),
+        labels={k: np.stack(v) for k, v in labels.items()},
+        final_obs=step.obs,
+        seed=int(seed),
+    )
 
 
-def collect_shard(env: TeamEnv, policy: BehaviourPolicy, writer, indices: list[int], seed: int,
-                  on_episode: Callable[[int, Episode], None] | None = None) -> int:
+def collect_shard(
+    env: TeamEnv,
+    policy: BehaviourPolicy,
+    writer,
+    indices: list[int],
+    seed: int,
+    on_episode: Callable[[int, Episode], None] | None = None,
+) -> int:
     """Roll out episode ``e`` for each ``e`` in ``indices`` (seed ``collection_episode_seed(seed, e)``)
     and append it to ``writer`` (a ``ShardWriter`` or anything with its ``append(episode, index)``);
     ``on_episode(e, episode)`` runs after each append. Returns the number of steps. This is what
@@ -143,8 +156,9 @@ class _WorkerDied(Exception):
         self.shard, self.exitcode = shard, exitcode
 
 
-def _write_shard(cfg: CollectConfig, shard: Path, indices: list[int],
-                 on_episode: Callable[[int, Episode], None]) -> tuple[int, float]:
+def _write_shard(
+    cfg: CollectConfig, shard: Path, indices: list[int], on_episode: Callable[[int, Episode], None]
+) -> tuple[int, float]:
     """Collect episodes ``indices`` into the new shard ``shard`` (what each worker runs; --workers 0:
     this process): (steps, seconds, environment creation excluded). An OSError while writing (disk
     full, permissions) is raised as _ShardWriteFailed."""
@@ -167,6 +181,7 @@ def _exit_with_parent(lifeline) -> None:
     then ends this one at once (what it committed is kept, as after kill -9). A forkserver worker's
     parent is the server process, which outlives the collecting process while workers run, so
     neither ``os.getppid()`` nor Linux's PR_SET_PDEATHSIG would notice."""
+
     def wait() -> None:
         try:
             lifeline.recv_bytes()
@@ -183,8 +198,9 @@ def _worker(cfg: CollectConfig, shard: Path, indices: list[int], events, lifelin
     _exit_with_parent(lifeline)
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     try:
-        steps, seconds = _write_shard(cfg, shard, indices,
-                                      lambda e, ep: events.put(("episode", e, ep.length, ep.episode_return)))
+        steps, seconds = _write_shard(
+            cfg, shard, indices, lambda e, ep: events.put(("episode", e, ep.length, ep.episode_return))
+        )
         events.put(("done", shard.name, steps, seconds))
     except KeyboardInterrupt:
         pass
@@ -192,7 +208,7 @@ def _worker(cfg: CollectConfig, shard: Path, indices: list[int], events, lifelin
         known = isinstance(e, (UserError, _ShardWriteFailed))
         events.put(("error", shard.name, e if known else RuntimeError(f"{type(e).__name__}: {e}")))
         events.close()
-        events.join_thread()   # sent before this process exits (HDF5 may crash at exit after a failed write)
+        events.join_thread()  # sent before this process exits (HDF5 may crash at exit after a failed write)
 
 
 def _family_options(saved: dict, key: str, source: str) -> dict:
@@ -213,23 +229,30 @@ def _existing(cfg: CollectConfig, spec: TeamSpec) -> tuple[set[int], int, int]:
     saved_spec = _family_options(ds.spec.to_json(), "options", f"{cfg.out / MANIFEST}: spec")
     if saved_spec != spec.to_json():
         diff = [k for k, v in spec.to_json().items() if saved_spec.get(k) != v]
-        raise UserError(f"--resume: {cfg.out / MANIFEST} was collected with another environment (field(s) {diff} "
-                        f"differ); resume with the same environment options")
+        raise UserError(
+            f"--resume: {cfg.out / MANIFEST} was collected with another environment (field(s) {diff} "
+            f"differ); resume with the same environment options"
+        )
     saved = _family_options(manifest.get("meta", {}).get("collector", {}), "env", f"{cfg.out / MANIFEST}: collector")
     now = to_dict(cfg)
     diff = [k for k in now if k not in RESUME_IGNORED and k in saved and saved[k] != now[k]]
     if diff:
-        raise UserError(f"--resume: {cfg.out / MANIFEST} was collected with different option(s) {diff} "
-                        f"(saved: {[saved[k] for k in diff]}); resume with the same options")
-    attempts = [int(m.group(1)) for p in cfg.out.glob("shard-*.h5")
-                if (m := re.fullmatch(r"shard-(\d+)-\d+\.h5", p.name))]
+        raise UserError(
+            f"--resume: {cfg.out / MANIFEST} was collected with different option(s) {diff} "
+            f"(saved: {[saved[k] for k in diff]}); resume with the same options"
+        )
+    attempts = [
+        int(m.group(1)) for p in cfg.out.glob("shard-*.h5") if (m := re.fullmatch(r"shard-(\d+)-\d+\.h5", p.name))
+    ]
     for stale in cfg.out.glob(".shard-*.tmp"):
         stale.unlink()
     done = set(ds.episode_index.tolist())
     extra = sorted(i for i in done if i >= cfg.episodes)
     if extra:
-        raise UserError(f"--episodes {cfg.episodes}: {cfg.out} already holds episode index {extra[0]} "
-                        f"({len(done)} episodes); ask for at least {max(done) + 1}")
+        raise UserError(
+            f"--episodes {cfg.episodes}: {cfg.out} already holds episode index {extra[0]} "
+            f"({len(done)} episodes); ask for at least {max(done) + 1}"
+        )
     return done, (max(attempts) + 1 if attempts else 0), ds.n_steps
 
 
@@ -239,33 +262,39 @@ def collect(cfg: CollectConfig) -> dict:
     out = _check_request(cfg)
     spec, policy = _probe(cfg)
     with _lock_output(out) as lock:
-        _check_out(cfg, out)   # again, under the lock: another job may have written there meanwhile
+        _check_out(cfg, out)  # again, under the lock: another job may have written there meanwhile
         done, attempt, steps_held = _start_attempt(cfg, out, spec, policy)
         todo = [e for e in range(cfg.episodes) if e not in done]
         if not todo:
             print(f"collect: {out} already holds all {cfg.episodes} episodes")
             return {"episodes": 0, "steps": 0, "seconds": 0.0, "steps_per_s": 0.0, "workers": []}
-        tally = _Tally(progress(total=cfg.episodes, desc="collect", unit="ep", initial=len(done),
-                                enabled=cfg.progress))
+        tally = _Tally(progress(total=cfg.episodes, desc="collect", unit="ep", initial=len(done), enabled=cfg.progress))
         try:
             if cfg.workers == 0:
                 _collect_here(cfg, out / shard_name(attempt, 0), todo, tally)
             else:
-                _collect_in_workers(cfg, [out / shard_name(attempt, w) for w in range(min(cfg.workers, len(todo)))],
-                                    todo, tally, lock)
+                _collect_in_workers(
+                    cfg, [out / shard_name(attempt, w) for w in range(min(cfg.workers, len(todo)))], todo, tally, lock
+                )
         except (_ShardWriteFailed, _WorkerDied) as e:
             raise UserError(_failure_message(out, e, len(done) + tally.episodes)) from None
         finally:
             tally.bar.close()
     seconds = time.perf_counter() - tally.t0
-    print(f"collect: {out}: {len(done) + tally.episodes} episodes, {steps_held + tally.steps} steps "
-          f"({tally.episodes} episodes collected now)")
-    return {"episodes": tally.episodes, "steps": tally.steps, "seconds": seconds,
-            "steps_per_s": tally.steps / max(seconds, 1e-9), "workers": tally.workers}
+    print(
+        f"collect: {out}: {len(done) + tally.episodes} episodes, {steps_held + tally.steps} steps "
+        f"({tally.episodes} episodes collected now)"
+    )
+    return {
+        "episodes": tally.episodes,
+        "steps": tally.steps,
+        "seconds": seconds,
+        "steps_per_s": tally.steps / max(seconds, 1e-9),
+        "workers": tally.workers,
+    }
 
 
-def _start_attempt(cfg: CollectConfig, out: Path, spec: TeamSpec,
-                   policy: BehaviourPolicy) -> tuple[set[int], int, int]:
+def _start_attempt(cfg: CollectConfig, out: Path, spec: TeamSpec, policy: BehaviourPolicy) -> tuple[set[int], int, int]:
     """Record this attempt in the manifest (written here on a first collection; checked against the
     dataset on --resume): (the episode indices already held, the attempt number, the steps held)."""
     from ma2cl.core.jsonio import read_json
@@ -274,8 +303,11 @@ def _start_attempt(cfg: CollectConfig, out: Path, spec: TeamSpec,
     attempt_meta = {"started": started, "workers": cfg.workers, "episodes": cfg.episodes}
     try:
         if not cfg.resume:
-            write_manifest(out, spec, {"policy": policy.describe(), "collector": to_dict(cfg),
-                                       "attempts": [{"attempt": 0, **attempt_meta}]})
+            write_manifest(
+                out,
+                spec,
+                {"policy": policy.describe(), "collector": to_dict(cfg), "attempts": [{"attempt": 0, **attempt_meta}]},
+            )
             return set(), 0, 0
         done, attempt, steps_held = _existing(cfg, spec)
         manifest = read_json(out / MANIFEST)
@@ -355,22 +387,28 @@ def _check_out(cfg: CollectConfig, out: Path) -> None:
     except OSError as e:
         raise UserError(f"--out {out}: cannot be read ({_os_reason(e)})") from None
     if is_file:
-        raise UserError(f"--out {out}: is a file; expected a directory (a new or empty one, or a dataset "
-                        f"with --resume)")
+        raise UserError(
+            f"--out {out}: is a file; expected a directory (a new or empty one, or a dataset with --resume)"
+        )
     has_dataset = MANIFEST in entries
     run_entries = [name for name in RUN_MARKERS if name in entries]
     if run_entries and not has_dataset:
-        raise UserError(f"--out {out}: is the run directory of a training job (it has {run_entries[0]}); "
-                        f"collect into a new or empty directory")
+        raise UserError(
+            f"--out {out}: is the run directory of a training job (it has {run_entries[0]}); "
+            f"collect into a new or empty directory"
+        )
     if cfg.resume and not has_dataset:
         raise UserError(f"--resume: {out / MANIFEST} not found (nothing to resume; drop --resume to start)")
     if not cfg.resume and (has_dataset or any(re.fullmatch(r"shard-.*\.h5", name) for name in entries)):
-        raise UserError(f"--out {out}: already holds a dataset; pass --resume to continue it or choose another "
-                        f"directory")
+        raise UserError(
+            f"--out {out}: already holds a dataset; pass --resume to continue it or choose another directory"
+        )
     if not cfg.resume and entries:
         more = f" and {len(entries) - 1} more" if len(entries) > 1 else ""
-        raise UserError(f"--out {out}: is not empty and holds no dataset (it has {entries[0]}{more}); collect "
-                        f"into a new or empty directory")
+        raise UserError(
+            f"--out {out}: is not empty and holds no dataset (it has {entries[0]}{more}); collect "
+            f"into a new or empty directory"
+        )
 
 
 def _lock_output(out: Path) -> DatasetLock:
@@ -401,8 +439,9 @@ class _Tally:
         self.episodes += 1
         self.steps += length
         self.bar.update(1)
-        self.bar.set_postfix_str(f"{self.steps / max(time.perf_counter() - self.t0, 1e-9):.0f} steps/s, "
-                                 f"return {episode_return:.3g}")
+        self.bar.set_postfix_str(
+            f"{self.steps / max(time.perf_counter() - self.t0, 1e-9):.0f} steps/s, return {episode_return:.3g}"
+        )
 
     def shard_done(self, shard: str, steps: int, seconds: float) -> None:
         self.workers.append({"shard": shard, "steps": steps, "seconds": seconds})
@@ -414,8 +453,9 @@ def _collect_here(cfg: CollectConfig, shard: Path, todo: list[int], tally: _Tall
     tally.shard_done(shard.name, steps, seconds)
 
 
-def _collect_in_workers(cfg: CollectConfig, shards: list[Path], todo: list[int], tally: _Tally,
-                        lock: DatasetLock) -> None:
+def _collect_in_workers(
+    cfg: CollectConfig, shards: list[Path], todo: list[int], tally: _Tally, lock: DatasetLock
+) -> None:
     """One worker process per shard; worker w collects ``todo[w::W]``. The workers share ``lock`` and end
     when this process ends: they hold the read end of a pipe whose write end only this process has."""
     ctx = mp.get_context("forkserver")
@@ -423,11 +463,11 @@ def _collect_in_workers(cfg: CollectConfig, shards: list[Path], todo: list[int],
     lifeline, keep_alive = ctx.Pipe(duplex=False)
     procs = []
     for w, shard in enumerate(shards):
-        p = ctx.Process(target=_worker, args=(cfg, shard, todo[w::len(shards)], events, lifeline, lock), daemon=True)
+        p = ctx.Process(target=_worker, args=(cfg, shard, todo[w :: len(shards)], events, lifeline, lock), daemon=True)
         p.start()
         procs.append(p)
     lifeline.close()
-    tally.t0 = time.perf_counter()   # throughput from here, as the workers start up
+    tally.t0 = time.perf_counter()  # throughput from here, as the workers start up
     finished, checked, reported = 0, time.monotonic(), set()
     try:
         while finished < len(procs):
@@ -435,10 +475,13 @@ def _collect_in_workers(cfg: CollectConfig, shards: list[Path], todo: list[int],
                 msg = events.get(timeout=1.0)
             except queue.Empty:
                 msg = None
-            if msg is None or time.monotonic() - checked > 1.0:   # (the others' messages may never pause)
+            if msg is None or time.monotonic() - checked > 1.0:  # (the others' messages may never pause)
                 checked = time.monotonic()
-                dead = [(shard, p.exitcode) for shard, p in zip(shards, procs)
-                        if not p.is_alive() and p.exitcode and shard.name not in reported]
+                dead = [
+                    (shard, p.exitcode)
+                    for shard, p in zip(shards, procs)
+                    if not p.is_alive() and p.exitcode and shard.name not in reported
+                ]
                 if dead:
                     raise _WorkerDied(dead[0][0].name, int(dead[0][1] or 0))
             if msg is None:
@@ -457,7 +500,7 @@ def _collect_in_workers(cfg: CollectConfig, shards: list[Path], todo: list[int],
                 p.terminate()
         for p in procs:
             p.join(timeout=10)
-            if p.is_alive():   # it would keep the lock on --out
+            if p.is_alive():  # it would keep the lock on --out
                 p.kill()
                 p.join()
         keep_alive.close()

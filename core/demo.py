@@ -59,128 +59,104 @@ def _stage(title: str, module: str, cls: str, fn: str, args: list[str], log: lis
     return result
 
 
-def demo(cfg: DemoConfig) -> dict:
-    out = cfg.out
+def _fresh_out(out: Path) -> None:
+    """Create ``out``, replacing an earlier demo's output (never anything else)."""
     if out.exists() and any(out.iterdir()):
         if not (out / MARKER).exists():
             raise UserError(f"--out {out}: exists and is not a previous demo; choose another directory")
         shutil.rmtree(out)
     out.mkdir(parents=True, exist_ok=True)
     (out / MARKER).write_text("written by ma2cl demo\n")
-    data, pre, probe_dir, ft = out / "data", out / "pretrain", out / "probe", out / "finetune"
+
+
+def _commands(
+    cfg: DemoConfig, data: Path, pre: Path, probe_dir: Path, ft: Path
+) -> list[tuple[str, str, str, str, list]]:
+    """The pipeline: (title, module, config class, function, command-line arguments) per stage."""
     seed = ["--seed", str(cfg.seed)]
     env = [cfg.env, "--episode-steps", str(cfg.episode_steps)]
     if cfg.env.startswith("drones/"):  # the drones options of the default (other families have their own)
         env[1:1] = ["--obs", "kin", "--act", "pid", "--agents", "4"]
-    log: list = []
-    t0 = time.perf_counter()
+    collect = [*env, "--policy", "scripted", "--episodes", str(cfg.episodes), "--workers", str(cfg.workers)]
+    pretrain = [
+        str(data),
+        "--objective",
+        "ma2cl",
+        "--encoder",
+        "mlp",
+        "--steps",
+        str(cfg.pretrain_steps),
+        "--batch",
+        "128",
+        "--val-every",
+        str(max(cfg.pretrain_steps // 2, 1)),
+    ]
+    probe = [str(pre), "--data", str(data), "--baseline", "random", "--baseline", "raw"]
+    finetune = [
+        *env,
+        "--algo",
+        "mappo",
+        "--encoder",
+        str(pre),
+        "--steps",
+        str(cfg.finetune_steps),
+        "--envs",
+        str(cfg.envs),
+        "--eval-every",
+        str(max(cfg.finetune_steps // 4, 1)),
+        "--eval-episodes",
+        "2",
+    ]
+    return [
+        ("collect", "ma2cl.collect.collector", "CollectConfig", "collect", [*collect, "--out", str(data), *seed]),
+        ("pretrain", "ma2cl.pretrain.train", "PretrainConfig", "pretrain", [*pretrain, "--out", str(pre), *seed]),
+        ("probe", "ma2cl.pretrain.probe", "ProbeConfig", "probe", [*probe, "--out", str(probe_dir), *seed]),
+        ("finetune", "ma2cl.finetune.train", "FinetuneConfig", "finetune", [*finetune, "--out", str(ft), *seed]),
+        (
+            "eval",
+            "ma2cl.finetune.evaluate",
+            "EvalConfig",
+            "evaluate",
+            [str(ft), "--episodes", str(cfg.eval_episodes), *seed],
+        ),
+    ]
 
-    _stage(
-        "collect",
-        "ma2cl.collect.collector",
-        "CollectConfig",
-        "collect",
-        [
-            *env,
-            "--policy",
-            "scripted",
-            "--episodes",
-            str(cfg.episodes),
-            "--workers",
-            str(cfg.workers),
-            "--out",
-            str(data),
-            *seed,
-        ],
-        log,
-    )
-    _stage(
-        "pretrain",
-        "ma2cl.pretrain.train",
-        "PretrainConfig",
-        "pretrain",
-        [
-            str(data),
-            "--objective",
-            "ma2cl",
-            "--encoder",
-            "mlp",
-            "--steps",
-            str(cfg.pretrain_steps),
-            "--batch",
-            "128",
-            "--val-every",
-            str(max(cfg.pretrain_steps // 2, 1)),
-            "--out",
-            str(pre),
-            *seed,
-        ],
-        log,
-    )
-    report = _stage(
-        "probe",
-        "ma2cl.pretrain.probe",
-        "ProbeConfig",
-        "probe",
-        [str(pre), "--data", str(data), "--baseline", "random", "--baseline", "raw", "--out", str(probe_dir), *seed],
-        log,
-    )
-    _stage(
-        "finetune",
-        "ma2cl.finetune.train",
-        "FinetuneConfig",
-        "finetune",
-        [
-            *env,
-            "--algo",
-            "mappo",
-            "--encoder",
-            str(pre),
-            "--steps",
-            str(cfg.finetune_steps),
-            "--envs",
-            str(cfg.envs),
-            "--eval-every",
-            str(max(cfg.finetune_steps // 4, 1)),
-            "--eval-episodes",
-            "2",
-            "--out",
-            str(ft),
-            *seed,
-        ],
-        log,
-    )
-    result = _stage(
-        "eval",
-        "ma2cl.finetune.evaluate",
-        "EvalConfig",
-        "evaluate",
-        [str(ft), "--episodes", str(cfg.eval_episodes), *seed],
-        log,
-    )
-    total = time.perf_counter() - t0
 
-    enc = report["encoders"]
-    names = list(enc)
+def _print_summary(log: list, total: float, enc: dict, cfg: DemoConfig, result: dict, outputs: str) -> None:
     print("\n=== summary")
     for title, cmd, seconds in log:
         print(f"  {title:<9} {seconds:7.1f} s   {cmd}")
     print(f"  total     {total:7.1f} s")
     print("  probe R^2 (own / teammates / global / mean):")
-    for name in names:
-        c = enc[name]["categories"]
-        print(
-            f"    {name:<10} "
-            + " / ".join(f"{c.get(k, float('nan')):.3f}" for k in ("own", "teammates", "global"))
-            + f" / {enc[name]['mean']:.3f}"
-        )
+    for name, e in enc.items():
+        c = e["categories"]
+        shares = " / ".join(f"{c.get(k, float('nan')):.3f}" for k in ("own", "teammates", "global"))
+        print(f"    {name:<10} {shares} / {e['mean']:.3f}")
     print(f"  fine-tuned MAPPO mean return over {cfg.eval_episodes} episodes: {result['mean_return']:.2f}")
-    print(f"  outputs: dataset {data}, encoder {pre}, probe report {probe_dir}, policy {ft}")
+    print(f"  outputs: {outputs}")
+
+
+def demo(cfg: DemoConfig) -> dict:
+    """Collect -> pretrain -> probe -> fine-tune -> eval on a small default; writes OUT/summary.json."""
+    out = cfg.out
+    _fresh_out(out)
+    data, pre, probe_dir, ft = out / "data", out / "pretrain", out / "probe", out / "finetune"
+    log: list = []
+    t0 = time.perf_counter()
+    results = {
+        title: _stage(title, module, cls, fn, args, log)
+        for title, module, cls, fn, args in _commands(cfg, data, pre, probe_dir, ft)
+    }
+    total = time.perf_counter() - t0
+    enc, result = results["probe"]["encoders"], results["eval"]
+    _print_summary(
+        log, total, enc, cfg, result, f"dataset {data}, encoder {pre}, probe report {probe_dir}, policy {ft}"
+    )
     summary = {
         "seconds": total,
         "stages": {t: s for t, _, s in log},
         "commands": [c for _, c, _ in log],
-        "probe": {n: {"categories": enc[n]["categories"], "mean": enc[n]["mean"]} for n in names},
+        "probe": {n: {"categories": e["categories"], "mean": e["mean"]} for n, e in enc.items()},
         "mean_return": result["mean_return"],
         "out": str(out),
         "config": to_dict(cfg),

@@ -50,8 +50,13 @@ def run_episodes(policy, env_cfg: EnvOptions, seeds: list[int], video: Path | No
             env.close()
     if video is not None:
         write_video(video, frames, fps=min(int(envs[0].spec.control_hz), 60) or 30)
-    return {"mean_return": float(returns.mean()), "std_return": float(returns.std()),
-            "returns": returns.tolist(), "lengths": lengths.tolist(), "seeds": list(seeds)}
+    return {
+        "mean_return": float(returns.mean()),
+        "std_return": float(returns.std()),
+        "returns": returns.tolist(),
+        "lengths": lengths.tolist(),
+        "seeds": list(seeds),
+    }
 
 
 @dataclass
@@ -84,13 +89,19 @@ def evaluate(cfg: EvalConfig) -> dict:
     torch.set_num_threads(cfg.threads)
     train_cfg, policy, ckpt = load_trained(cfg.run)
     torch.manual_seed(cfg.seed)
-    result = run_episodes(TrainedPolicy(policy, deterministic=not cfg.stochastic), train_cfg.env,
-                          eval_seeds(cfg.seed, cfg.episodes), video=cfg.video)
+    result = run_episodes(
+        TrainedPolicy(policy, deterministic=not cfg.stochastic),
+        train_cfg.env,
+        eval_seeds(cfg.seed, cfg.episodes),
+        video=cfg.video,
+    )
     result["checkpoint"] = str(ckpt)
     result["env"] = train_cfg.env.env
     if cfg.json:
         print(json.dumps(result))
     else:
-        print(f"{cfg.run}: mean return {result['mean_return']:.2f} +- {result['std_return']:.2f} over "
-              f"{cfg.episodes} episodes ({train_cfg.env.env}, checkpoint {ckpt.name})")
+        print(
+            f"{cfg.run}: mean return {result['mean_return']:.2f} +- {result['std_return']:.2f} over "
+            f"{cfg.episodes} episodes ({train_cfg.env.env}, checkpoint {ckpt.name})"
+        )
     return result

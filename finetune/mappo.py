@@ -31,8 +31,17 @@ class MAPPOPolicy(nn.Module):
 
     algo = "mappo"
 
-    def __init__(self, spec: TeamSpec, encoder: nn.Module, critic_hidden: int = 64, critic_layers: int = 2,
-                 gain: float = 0.01, init_std: float = 0.5, init: InitName = "ours", fresh_encoder: bool = False):
+    def __init__(
+        self,
+        spec: TeamSpec,
+        encoder: nn.Module,
+        critic_hidden: int = 64,
+        critic_layers: int = 2,
+        gain: float = 0.01,
+        init_std: float = 0.5,
+        init: InitName = "ours",
+        fresh_encoder: bool = False,
+    ):
         """``init``: ours, or reference = MAPPO's reference initialisation: with ``fresh_encoder``, every
         ``Linear`` and ``Conv2d`` of ``encoder`` orthogonal with ReLU gain sqrt(2) and zero bias
         (:func:`reference_init_encoder`; a pretrained encoder keeps its weights). The action head (gain
@@ -47,13 +56,18 @@ class MAPPOPolicy(nn.Module):
         self.action_head = init_linear(nn.Linear(e, spec.act_size), gain=gain)
         if spec.act_kind == "continuous":
             self.log_std = nn.Parameter(torch.full((spec.act_size,), float(torch.tensor(init_std).log())))
-        self.critic = mlp([spec.global_state_size, *[critic_hidden] * critic_layers, 1], nn.ReLU, input_norm=True,
-                          hidden_norm=True, gains=[2**0.5] * critic_layers + [1.0])
+        self.critic = mlp(
+            [spec.global_state_size, *[critic_hidden] * critic_layers, 1],
+            nn.ReLU,
+            input_norm=True,
+            hidden_norm=True,
+            gains=[2**0.5] * critic_layers + [1.0],
+        )
         self.register_buffer("act_mask", action_mask(spec), persistent=False)
 
     def distribution(self, obs: Tensor):
-        features = self.encoder(obs)                       # [B, N, E]
-        out = self.action_head(features)                   # [B, N, A]
+        features = self.encoder(obs)  # [B, N, E]
+        out = self.action_head(features)  # [B, N, A]
         if self.spec.act_kind == "discrete":
             return Categorical(out)
         return Gaussian(out, self.log_std, self.act_mask)

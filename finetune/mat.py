@@ -37,8 +37,9 @@ class DecodeBlock(nn.Module):
     def forward(self, x: Tensor, rep: Tensor) -> Tensor:
         """Teacher-forced: x [B, N, E] embedded shifted actions, rep [B, N, E] -> [B, N, E]."""
         x = self.ln1(x + self.self_attn.attend(*self.self_attn.query_keys_values(x), causal=True))
-        x = self.ln2(rep + self.cross_attn.attend(self.cross_attn.query(rep), *self.cross_attn.keys_values(x),
-                                                  causal=True))
+        x = self.ln2(
+            rep + self.cross_attn.attend(self.cross_attn.query(rep), *self.cross_attn.keys_values(x), causal=True)
+        )
         return self.ln3(x + self.mlp(x))
 
     def start(self, rep: Tensor) -> dict[str, Tensor]:
@@ -46,8 +47,14 @@ class DecodeBlock(nn.Module):
         b, n, e = rep.shape
         h = self.self_attn.heads
         empty = lambda: rep.new_zeros(b, h, n, e // h)  # noqa: E731
-        return {"rep": rep, "rep_q": self.cross_attn.query(rep), "self_k": empty(), "self_v": empty(),
-                "cross_k": empty(), "cross_v": empty()}
+        return {
+            "rep": rep,
+            "rep_q": self.cross_attn.query(rep),
+            "self_k": empty(),
+            "self_v": empty(),
+            "cross_k": empty(),
+            "cross_v": empty(),
+        }
 
     def step(self, x: Tensor, i: int, cache: dict[str, Tensor]) -> Tensor:
         """Position i only: x [B, 1, E] (the embedded action of agent i - 1) -> [B, 1, E].
@@ -56,14 +63,21 @@ class DecodeBlock(nn.Module):
         their keys and values are in ``cache``, which this call extends by position i.
         """
         q, k, v = self.self_attn.query_keys_values(x)
-        cache["self_k"][:, :, i:i + 1], cache["self_v"][:, :, i:i + 1] = k, v
-        x = self.ln1(x + self.self_attn.attend(q, cache["self_k"][:, :, :i + 1], cache["self_v"][:, :, :i + 1],
-                                               causal=False))
+        cache["self_k"][:, :, i : i + 1], cache["self_v"][:, :, i : i + 1] = k, v
+        x = self.ln1(
+            x + self.self_attn.attend(q, cache["self_k"][:, :, : i + 1], cache["self_v"][:, :, : i + 1], causal=False)
+        )
         k, v = self.cross_attn.keys_values(x)
-        cache["cross_k"][:, :, i:i + 1], cache["cross_v"][:, :, i:i + 1] = k, v
-        x = self.ln2(cache["rep"][:, i:i + 1] + self.cross_attn.attend(
-            cache["rep_q"][:, :, i:i + 1], cache["cross_k"][:, :, :i + 1], cache["cross_v"][:, :, :i + 1],
-            causal=False))
+        cache["cross_k"][:, :, i : i + 1], cache["cross_v"][:, :, i : i + 1] = k, v
+        x = self.ln2(
+            cache["rep"][:, i : i + 1]
+            + self.cross_attn.attend(
+                cache["rep_q"][:, :, i : i + 1],
+                cache["cross_k"][:, :, : i + 1],
+                cache["cross_v"][:, :, : i + 1],
+                causal=False,
+            )
+        )
         return self.ln3(x + self.mlp(x))
 
 
@@ -73,13 +87,22 @@ class MATDecoder(nn.Module):
     A' = A for continuous actions (zero start vector), A + 1 for discrete (one-hot, slot 0 = start).
     """
 
-    def __init__(self, spec: TeamSpec, embed_dim: int, blocks: int, heads: int, gain: float,
-                 init_std: float | None = None, init: InitName = "ours"):
+    def __init__(
+        self,
+        spec: TeamSpec,
+        embed_dim: int,
+        blocks: int,
+        heads: int,
+        gain: float,
+        init_std: float | None = None,
+        init: InitName = "ours",
+    ):
         super().__init__()
         self.spec, self.init = spec, init
         a_in = spec.act_size + 1 if spec.act_kind == "discrete" else spec.act_size
-        self.action_embed = mlp([a_in, embed_dim], nn.GELU, activate_last=True, gains=[2**0.5],
-                                bias=spec.act_kind != "discrete")
+        self.action_embed = mlp(
+            [a_in, embed_dim], nn.GELU, activate_last=True, gains=[2**0.5], bias=spec.act_kind != "discrete"
+        )
         self.ln = nn.LayerNorm(embed_dim)
         self.blocks = nn.ModuleList(DecodeBlock(embed_dim, heads) for _ in range(blocks))
         self.head = mlp([embed_dim, embed_dim, spec.act_size], nn.GELU, hidden_norm=True, gains=[2**0.5, gain])
@@ -123,9 +146,11 @@ def _std_parameter(init_std: float | None, init: InitName) -> float:
     if init_std is None:
         return 1.0
     if not 0.0 < init_std < REFERENCE_STD_CAP:
-        raise UserError(f"--init-std {init_std}: MAT with --init reference keeps the std below {REFERENCE_STD_CAP} "
-                        f"(sigmoid(log_std) * {REFERENCE_STD_CAP}); expected a value in (0, 0.5)")
-    return math.log(init_std / (REFERENCE_STD_CAP - init_std))   # logit(init_std / 0.5)
+        raise UserError(
+            f"--init-std {init_std}: MAT with --init reference keeps the std below {REFERENCE_STD_CAP} "
+            f"(sigmoid(log_std) * {REFERENCE_STD_CAP}); expected a value in (0, 0.5)"
+        )
+    return math.log(init_std / (REFERENCE_STD_CAP - init_std))  # logit(init_std / 0.5)
 
 
 def reference_init_encoder(encoder: nn.Module) -> None:
@@ -146,8 +171,17 @@ class MATPolicy(nn.Module):
 
     algo = "mat"
 
-    def __init__(self, spec: TeamSpec, encoder: nn.Module, blocks: int = 1, heads: int = 1, gain: float = 0.01,
-                 init_std: float | None = None, init: InitName = "ours", fresh_encoder: bool = False):
+    def __init__(
+        self,
+        spec: TeamSpec,
+        encoder: nn.Module,
+        blocks: int = 1,
+        heads: int = 1,
+        gain: float = 0.01,
+        init_std: float | None = None,
+        init: InitName = "ours",
+        fresh_encoder: bool = False,
+    ):
         """``init``: ours, or reference = MAT's reference initialisation and std parametrisation
         (``sigmoid(log_std) * 0.5``); ``init_std`` None = 0.5 (ours), sigmoid(1) * 0.5 (reference); with
         ``fresh_encoder`` the reference also re-initialises ``encoder`` (:func:`reference_init_encoder`; a
@@ -208,8 +242,8 @@ class MATPolicy(nn.Module):
             actions = torch.zeros(b, n, dtype=torch.long, device=rep.device)
             log_prob = rep.new_zeros(b, n)
             for i in range(n):
-                dist = Categorical(self.decoder.step(shifted, i, caches))          # logits [B, 1, A]
-                a = dist.mode() if deterministic else dist.sample()                 # [B, 1]
+                dist = Categorical(self.decoder.step(shifted, i, caches))  # logits [B, 1, A]
+                a = dist.mode() if deterministic else dist.sample()  # [B, 1]
                 log_prob[:, i] = dist.log_prob(a)[:, 0]
                 actions[:, i] = a[:, 0]
                 shifted = nn.functional.one_hot(a + 1, spec.act_size + 1).float()
@@ -221,7 +255,7 @@ class MATPolicy(nn.Module):
         log_std = self.decoder.action_log_std()
         std = log_std.exp()
         for i in range(n):
-            mean = self.decoder.step(shifted, i, caches)                            # [B, 1, A]
+            mean = self.decoder.step(shifted, i, caches)  # [B, 1, A]
             shifted = mean if deterministic else mean + torch.randn_like(mean) * std
             shifted = shifted * self.act_mask[i]
             means[:, i : i + 1], actions[:, i : i + 1] = mean, shifted

@@ -73,8 +73,9 @@ class Policy(Protocol):
     def parameters(self, recurse: bool = True) -> Iterator[nn.Parameter]: ...
 
 
-POLICY_MEMBERS: tuple[str, ...] = tuple(sorted(
-    {*Policy.__annotations__, *(n for n, v in vars(Policy).items() if callable(v) and not n.startswith("_"))}))
+POLICY_MEMBERS: tuple[str, ...] = tuple(
+    sorted({*Policy.__annotations__, *(n for n, v in vars(Policy).items() if callable(v) and not n.startswith("_"))})
+)
 """The names a policy must have (``isinstance`` cannot check them: nn.Module keeps submodules out of ``__dict__``)."""
 
 
@@ -82,8 +83,10 @@ def check_policy(policy: object, algo: str) -> None:
     """TypeError naming the algorithm when its builder returned something that is not a Policy nn.Module."""
     missing = [m for m in POLICY_MEMBERS if not hasattr(policy, m)]
     if missing or not isinstance(policy, nn.Module):
-        raise TypeError(f"algorithm '{algo}': its builder returned a {type(policy).__name__}, expected an nn.Module "
-                        f"with every member of finetune.policy.Policy (missing: {', '.join(missing) or 'none'})")
+        raise TypeError(
+            f"algorithm '{algo}': its builder returned a {type(policy).__name__}, expected an nn.Module "
+            f"with every member of finetune.policy.Policy (missing: {', '.join(missing) or 'none'})"
+        )
 
 
 PolicyBuilder = Callable[[Any, TeamSpec, nn.Module], "Policy"]
@@ -116,21 +119,27 @@ class Algorithm:
     def __post_init__(self) -> None:
         wrong = {k for k in self.default_encoder.values() if k not in self.encoder_kinds}
         if wrong:
-            raise ValueError(f"algorithm '{self.name}': default encoder kinds {sorted(wrong)} are not in its "
-                             f"encoder_kinds {self.encoder_kinds}")
+            raise ValueError(
+                f"algorithm '{self.name}': default encoder kinds {sorted(wrong)} are not in its "
+                f"encoder_kinds {self.encoder_kinds}"
+            )
 
     def default_encoder_kind(self, spec: TeamSpec) -> str:
         """The fresh encoder kind for ``--encoder-kind auto``: chosen by the observation kind of ``spec``."""
         if spec.obs_kind not in self.default_encoder:
-            raise UserError(f"--algo {self.name}: {spec.env_id} has {spec.obs_kind} observations; {self.name} has "
-                            f"encoders for {' and '.join(self.default_encoder)} observations only")
+            raise UserError(
+                f"--algo {self.name}: {spec.env_id} has {spec.obs_kind} observations; {self.name} has "
+                f"encoders for {' and '.join(self.default_encoder)} observations only"
+            )
         return self.default_encoder[spec.obs_kind]
 
     def check_team(self, spec: TeamSpec) -> None:
         """UserError naming ``--algo`` when the environment of ``spec`` is one this algorithm cannot train on."""
         if spec.act_kind not in self.action_kinds:
-            raise UserError(f"--algo {self.name}: {spec.env_id} has {spec.act_kind} actions; {self.name} acts in "
-                            f"{' or '.join(self.action_kinds)} action spaces only")
+            raise UserError(
+                f"--algo {self.name}: {spec.env_id} has {spec.act_kind} actions; {self.name} acts in "
+                f"{' or '.join(self.action_kinds)} action spaces only"
+            )
         if self.needs_global_state and spec.global_state_size < 1:
             raise UserError(f"--algo {self.name}: needs a global state (centralised critic), {spec.env_id} has none")
 
@@ -142,9 +151,11 @@ class Algorithm:
 
         others = [a.name for a in ALGORITHMS.values() if kind in a.encoder_kinds]
         instead = f"use --algo {' or '.join(others)}, or " if others else "use "
-        raise UserError(f"{source}: encoder kind '{kind}' cannot be the encoder of --algo {self.name} (it takes "
-                        f"kind {' or '.join(self.encoder_kinds)}); {instead}an encoder pretrained with kind "
-                        f"{' or '.join(self.encoder_kinds)}")
+        raise UserError(
+            f"{source}: encoder kind '{kind}' cannot be the encoder of --algo {self.name} (it takes "
+            f"kind {' or '.join(self.encoder_kinds)}); {instead}an encoder pretrained with kind "
+            f"{' or '.join(self.encoder_kinds)}"
+        )
 
 
 def encoder_kind(cfg, spec: TeamSpec) -> str:
@@ -168,15 +179,20 @@ def build_encoder_for(cfg, spec: TeamSpec) -> nn.Module:
     if cfg.encoder is None:
         kind = encoder_kind(cfg, spec)
         algorithm.check_encoder_kind(kind, "--encoder-kind")
-        enc_cfg = EncoderConfig(kind=kind, embed_dim=cfg.embed_dim, hidden=cfg.hidden, layers=cfg.layers,
-                                blocks=cfg.blocks, heads=cfg.heads)
+        enc_cfg = EncoderConfig(
+            kind=kind,  # type: ignore[arg-type]  # one of the algorithm's encoder kinds, checked above embed_dim=cfg.embed_dim, hidden=cfg.hidden, layers=cfg.layers, blocks=cfg.blocks, heads=cfg.heads
+        )
         return build_encoder(enc_cfg, spec)
     source = f"--encoder {cfg.encoder}"
-    encoder = load_encoder(Path(cfg.encoder), spec=spec, source=source)   # this team's spec
+    encoder = load_encoder(Path(cfg.encoder), spec=spec, source=source)  # this team's spec
     algorithm.check_encoder_kind(encoder.cfg.kind, source)
-    check_finite_weights(encoder, resolve_checkpoint(Path(cfg.encoder)) / "encoder.safetensors", source,
-                         "the pretraining run diverged: pretrain again with a smaller --lr, or pass an earlier "
-                         "checkpoint directory of that run")
+    check_finite_weights(
+        encoder,
+        resolve_checkpoint(Path(cfg.encoder)) / "encoder.safetensors",
+        source,
+        "the pretraining run diverged: pretrain again with a smaller --lr, or pass an earlier "
+        "checkpoint directory of that run",
+    )
     return encoder
 
 
@@ -185,8 +201,9 @@ def check_finite_weights(module: nn.Module, file: Path, source: str, cause: str)
     bad = nonfinite_keys(module)
     if bad:
         more = f" and {len(bad) - 3} more" if len(bad) > 3 else ""
-        raise UserError(f"{source}: {file} holds non-finite weights (NaN or Inf in {', '.join(bad[:3])}{more}); "
-                        f"{cause}")
+        raise UserError(
+            f"{source}: {file} holds non-finite weights (NaN or Inf in {', '.join(bad[:3])}{more}); {cause}"
+        )
 
 
 def build_policy(cfg, spec: TeamSpec, encoder: nn.Module | None = None) -> Policy:
@@ -243,13 +260,14 @@ class TrainedPolicy:
     @torch.no_grad()
     def act_batch(self, obs: np.ndarray, global_state: np.ndarray) -> np.ndarray:
         """obs [K, N, ...], global_state [K, S] -> actions [K, N, A] (or [K, N])."""
-        actions, _, _ = self.policy.act(obs_tensor(obs), torch.as_tensor(np.asarray(global_state, np.float32)),
-                                        deterministic=self.deterministic)
+        actions, _, _ = self.policy.act(
+            obs_tensor(obs), torch.as_tensor(np.asarray(global_state, np.float32)), deterministic=self.deterministic
+        )
         out = actions.numpy()
         return out.astype(np.int64) if self.spec.act_kind == "discrete" else np.clip(out, -1, 1).astype(np.float32)
 
 
-def load_trained(run_dir: Path) -> tuple[object, nn.Module, Path]:
+def load_trained(run_dir: Path) -> tuple[Any, nn.Module, Path]:
     """(resolved FinetuneConfig, policy with trained weights, checkpoint dir) of a fine-tuning run."""
     from ma2cl.core.config import load_json
     from ma2cl.core.jsonio import read_json
@@ -269,8 +287,12 @@ def load_trained(run_dir: Path) -> tuple[object, nn.Module, Path]:
     encoder = load_encoder(ckpt)
     policy = build_policy(cfg, spec, encoder=encoder)
     load_module(ckpt, "policy", policy)
-    check_finite_weights(policy, ckpt / "policy.safetensors", str(run_dir),
-                         "the checkpoint was written by a diverged run; use an earlier checkpoint directory")
+    check_finite_weights(
+        policy,
+        ckpt / "policy.safetensors",
+        str(run_dir),
+        "the checkpoint was written by a diverged run; use an earlier checkpoint directory",
+    )
     return cfg, policy, ckpt
 
 

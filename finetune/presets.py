@@ -16,9 +16,24 @@ DEFAULT_PRESET = "default"
 
 # Built-in fallbacks for any field a preset does not name.
 BASE = {
-    "envs": 8, "rollout": 125, "lr": 5e-4, "critic_lr": 5e-4, "epochs": 5, "minibatches": 4, "clip": 0.2,
-    "value_clip": 0.2, "entropy": 0.01, "gamma": 0.99, "gae_lambda": 0.95, "max_grad_norm": 0.5,
-    "adam_eps": 1e-5, "gain": 0.01, "hidden": 64, "layers": 2, "aux_batch": 128, "aux_tau": 0.05,
+    "envs": 8,
+    "rollout": 125,
+    "lr": 5e-4,
+    "critic_lr": 5e-4,
+    "epochs": 5,
+    "minibatches": 4,
+    "clip": 0.2,
+    "value_clip": 0.2,
+    "entropy": 0.01,
+    "gamma": 0.99,
+    "gae_lambda": 0.95,
+    "max_grad_norm": 0.5,
+    "adam_eps": 1e-5,
+    "gain": 0.01,
+    "hidden": 64,
+    "layers": 2,
+    "aux_batch": 128,
+    "aux_tau": 0.05,
     # one PPO ratio per agent (MAPPO's reference: log-probabilities summed over action dimensions)
     "ratio": "joint",
     # ValueNorm statistics updated on every minibatch before its value loss (both references)
@@ -39,6 +54,7 @@ def initial_std(algo: str, init: str) -> float:
         return 0.5
     return 0.5 / (1.0 + math.exp(-1.0)) if algo == "mat" else 1.0
 
+
 # Per algorithm: preset -> values (each algorithm's registry entry carries its table, finetune/algorithms.py).
 # Batch = envs x rollout = 4000 in both benchmarks of the paper.
 # MAT under every preset: one ratio per action dimension, the surrogate summed over dimensions and the
@@ -46,21 +62,71 @@ def initial_std(algo: str, init: str) -> float:
 MAT_OWN = {"ratio": "per-dim"}
 MAT_PRESETS: dict[str, dict] = {
     DEFAULT_PRESET: dict(MAT_OWN),
-    "maqc": {**MAT_OWN, "envs": 20, "rollout": 200, "lr": 5e-4, "critic_lr": 5e-4, "epochs": 10, "minibatches": 1,
-             "clip": 0.05, "value_clip": 0.05, "entropy": 0.01, "adam_eps": 1e-6, "aux_batch": 512, "aux_tau": 0.01},
-    "mamujoco": {**MAT_OWN, "envs": 40, "rollout": 100, "lr": 5e-5, "critic_lr": 5e-5, "epochs": 10,
-                 "minibatches": 40, "clip": 0.05, "value_clip": 0.05, "entropy": 0.001, "adam_eps": 1e-5,
-                 "aux_batch": 128, "aux_tau": 0.05},
+    "maqc": {
+        **MAT_OWN,
+        "envs": 20,
+        "rollout": 200,
+        "lr": 5e-4,
+        "critic_lr": 5e-4,
+        "epochs": 10,
+        "minibatches": 1,
+        "clip": 0.05,
+        "value_clip": 0.05,
+        "entropy": 0.01,
+        "adam_eps": 1e-6,
+        "aux_batch": 512,
+        "aux_tau": 0.01,
+    },
+    "mamujoco": {
+        **MAT_OWN,
+        "envs": 40,
+        "rollout": 100,
+        "lr": 5e-5,
+        "critic_lr": 5e-5,
+        "epochs": 10,
+        "minibatches": 40,
+        "clip": 0.05,
+        "value_clip": 0.05,
+        "entropy": 0.001,
+        "adam_eps": 1e-5,
+        "aux_batch": 128,
+        "aux_tau": 0.05,
+    },
 }
 MAPPO_PRESETS: dict[str, dict] = {
-    "maqc": {"envs": 20, "rollout": 200, "lr": 5e-4, "critic_lr": 5e-3, "epochs": 5, "minibatches": 4,
-             "clip": 0.2, "value_clip": 0.2, "entropy": 0.01, "adam_eps": 1e-6, "layers": 2, "aux_batch": 512,
-             "aux_tau": 0.01},
+    "maqc": {
+        "envs": 20,
+        "rollout": 200,
+        "lr": 5e-4,
+        "critic_lr": 5e-3,
+        "epochs": 5,
+        "minibatches": 4,
+        "clip": 0.2,
+        "value_clip": 0.2,
+        "entropy": 0.01,
+        "adam_eps": 1e-6,
+        "layers": 2,
+        "aux_batch": 512,
+        "aux_tau": 0.01,
+    },
     # actor and critic lr 5e-4: the MAPPO reference's defaults (docs/finetune.md, Presets)
-    "mamujoco": {"envs": 40, "rollout": 100, "lr": 5e-4, "critic_lr": 5e-4, "epochs": 5, "minibatches": 40,
-                 "clip": 0.2, "value_clip": 0.2, "entropy": 0.001, "adam_eps": 1e-5, "layers": 2, "aux_batch": 128,
-                 "aux_tau": 0.05},
+    "mamujoco": {
+        "envs": 40,
+        "rollout": 100,
+        "lr": 5e-4,
+        "critic_lr": 5e-4,
+        "epochs": 5,
+        "minibatches": 40,
+        "clip": 0.2,
+        "value_clip": 0.2,
+        "entropy": 0.001,
+        "adam_eps": 1e-5,
+        "layers": 2,
+        "aux_batch": 128,
+        "aux_tau": 0.05,
+    },
 }
+
 
 def preset_values(preset: str, algo: str, presets: Mapping[str, Mapping]) -> dict:
     """All preset-controlled fields for ``preset`` from an algorithm's ``presets`` table (the base values where
@@ -68,8 +134,10 @@ def preset_values(preset: str, algo: str, presets: Mapping[str, Mapping]) -> dic
     if preset == DEFAULT_PRESET:
         return {**BASE, **presets.get(DEFAULT_PRESET, {})}
     if preset not in presets:
-        raise UserError(f"--preset {preset}: unknown for --algo {algo}; expected one of "
-                        f"{', '.join(dict.fromkeys((DEFAULT_PRESET, *presets)))}")
+        raise UserError(
+            f"--preset {preset}: unknown for --algo {algo}; expected one of "
+            f"{', '.join(dict.fromkeys((DEFAULT_PRESET, *presets)))}"
+        )
     return {**BASE, **presets[preset]}
 
 

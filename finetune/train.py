@@ -31,7 +31,7 @@ from ma2cl.core.env import TeamSpec
 from ma2cl.core.errors import UserError
 from ma2cl.core.seeds import EpisodeSeeds
 from ma2cl.finetune.algorithms import AlgoName, algorithm_help, get_algorithm
-from ma2cl.finetune.ppo import RATIO_MODES
+from ma2cl.finetune.ppo import RATIO_MODES, RatioMode
 from ma2cl.finetune.presets import DEFAULT_PRESET, INIT_CHOICES, auto_preset, initial_std, preset_values
 from ma2cl.pretrain.objectives import build_objective, get_objective, objective_names
 
@@ -45,8 +45,10 @@ else:
 
 
 def _aux_help() -> str:
-    return ("Auxiliary loss trained jointly with RL, a pretraining objective: "
-            f"{', '.join(objective_names(auxiliary=True))}; or none.")
+    return (
+        "Auxiliary loss trained jointly with RL, a pretraining objective: "
+        f"{', '.join(objective_names(auxiliary=True))}; or none."
+    )
 
 
 @dataclass
@@ -175,21 +177,41 @@ def given(value: T | None) -> T:
     return value
 
 
-PRESET_FIELDS = ("envs", "rollout", "lr", "critic_lr", "epochs", "minibatches", "clip", "value_clip", "entropy",
-                 "gamma", "gae_lambda", "max_grad_norm", "adam_eps", "gain", "hidden", "layers", "aux_batch",
-                 "aux_tau", "ratio", "value_norm_update", "init")
+PRESET_FIELDS = (
+    "envs",
+    "rollout",
+    "lr",
+    "critic_lr",
+    "epochs",
+    "minibatches",
+    "clip",
+    "value_clip",
+    "entropy",
+    "gamma",
+    "gae_lambda",
+    "max_grad_norm",
+    "adam_eps",
+    "gain",
+    "hidden",
+    "layers",
+    "aux_batch",
+    "aux_tau",
+    "ratio",
+    "value_norm_update",
+    "init",
+)
 
 
 def resolve(cfg: FinetuneConfig) -> FinetuneConfig:
     """Fill unset fields from the preset, validate, and return the resolved config."""
     algorithm = get_algorithm(cfg.algo)
-    preset = cfg.preset
-    if preset == "auto":        # the env's benchmark preset where the algorithm has one
+    preset: str = cfg.preset
+    if preset == "auto":  # the env's benchmark preset where the algorithm has one
         preset = auto_preset(cfg.env.env)
         preset = preset if preset in algorithm.presets else DEFAULT_PRESET
     values = preset_values(preset, algorithm.name, algorithm.presets)
-    cfg = dataclasses.replace(cfg, preset=preset,
-                              **{k: values[k] for k in PRESET_FIELDS if getattr(cfg, k) is None})
+    unset = {k: values[k] for k in PRESET_FIELDS if getattr(cfg, k) is None}
+    cfg = dataclasses.replace(cfg, preset=cast(Any, preset), **unset)  # a preset name of the algorithm
     if cfg.init_std is None:
         cfg = dataclasses.replace(cfg, init_std=initial_std(algorithm.name, given(cfg.init)))
     _check_numbers(cfg)
@@ -201,19 +223,25 @@ def resolve(cfg: FinetuneConfig) -> FinetuneConfig:
 
         cfg = dataclasses.replace(cfg, workers=default_workers(envs) if cfg.workers is None else envs)
     if rows < given(cfg.minibatches):
-        raise UserError(f"--minibatches {cfg.minibatches}: more than the {rows} rows of a "
-                        f"rollout (--envs x --rollout)")
-    for name, choices in (("ratio", RATIO_MODES), ("value_norm_update", ("minibatch", "rollout")),
-                          ("init", INIT_CHOICES)):
+        raise UserError(f"--minibatches {cfg.minibatches}: more than the {rows} rows of a rollout (--envs x --rollout)")
+    for name, choices in (
+        ("ratio", RATIO_MODES),
+        ("value_norm_update", ("minibatch", "rollout")),
+        ("init", INIT_CHOICES),
+    ):
         if getattr(cfg, name) not in choices:
             raise UserError(f"{_flag(name)} {getattr(cfg, name)}: expected one of {', '.join(choices)}")
     aux_names = objective_names(auxiliary=True)
     if cfg.aux != "none" and cfg.aux not in aux_names:
-        raise UserError(f"--aux {cfg.aux}: expected none or one of {', '.join(aux_names)} (the pretraining "
-                        f"objectives usable as auxiliary losses)")
+        raise UserError(
+            f"--aux {cfg.aux}: expected none or one of {', '.join(aux_names)} (the pretraining "
+            f"objectives usable as auxiliary losses)"
+        )
     if cfg.aux != "none" and cfg.encoder_mode == "frozen":
-        raise UserError(f"--aux {cfg.aux} trains the encoder, but --encoder-mode frozen keeps it fixed; "
-                        f"use --encoder-mode finetune or --aux none")
+        raise UserError(
+            f"--aux {cfg.aux} trains the encoder, but --encoder-mode frozen keeps it fixed; "
+            f"use --encoder-mode finetune or --aux none"
+        )
     if cfg.encoder is not None and not Path(cfg.encoder).exists():
         raise UserError(f"--encoder {cfg.encoder}: not found (expected a pretraining run directory)")
     return cfg
@@ -223,11 +251,33 @@ def _flag(name: str) -> str:
     return "--" + name.replace("_", "-")
 
 
-POSITIVE_COUNTS = ("steps", "envs", "rollout", "epochs", "minibatches", "hidden", "layers", "aux_batch",
-                   "eval_episodes", "threads")
-FINITE_NUMBERS = {"lr": 0.0, "critic_lr": 0.0, "clip": 0.0, "max_grad_norm": 0.0, "adam_eps": 0.0,
-                  "huber_delta": 0.0, "init_std": 0.0, "value_clip": None, "entropy": None, "gain": None,
-                  "aux_weight": None, "aux_tau": None, "encoder_lr_scale": None}
+POSITIVE_COUNTS = (
+    "steps",
+    "envs",
+    "rollout",
+    "epochs",
+    "minibatches",
+    "hidden",
+    "layers",
+    "aux_batch",
+    "eval_episodes",
+    "threads",
+)
+FINITE_NUMBERS = {
+    "lr": 0.0,
+    "critic_lr": 0.0,
+    "clip": 0.0,
+    "max_grad_norm": 0.0,
+    "adam_eps": 0.0,
+    "huber_delta": 0.0,
+    "init_std": 0.0,
+    "value_clip": None,
+    "entropy": None,
+    "gain": None,
+    "aux_weight": None,
+    "aux_tau": None,
+    "encoder_lr_scale": None,
+}
 """Float fields that must be finite, with the value they must exceed (None: any finite value)."""
 
 
@@ -304,8 +354,7 @@ class Learner:
         self.optimizers = {"actor": torch.optim.Adam(groups, eps=eps, fused=True)}
         critic = self.critic_params = self.policy.critic_parameters()
         if critic:
-            self.optimizers["critic"] = torch.optim.Adam([{"params": critic, "lr": cfg.critic_lr}], eps=eps,
-                                                         fused=True)
+            self.optimizers["critic"] = torch.optim.Adam([{"params": critic, "lr": cfg.critic_lr}], eps=eps, fused=True)
         self.actor_params = [p for g in groups for p in g["params"]]
         self.base_lrs = {name: [g["lr"] for g in opt.param_groups] for name, opt in self.optimizers.items()}
         self.dims = action_mask(spec)
@@ -356,8 +405,8 @@ class Learner:
             # large ones (image observations) are gathered per minibatch, never copied whole
             shuffled = {k: v[perm] for k, v in data.items() if v.numel() * v.element_size() <= GATHER_PER_EPOCH_BYTES}
             for m in range(minibatches):
-                idx = perm[m * mb:(m + 1) * mb]
-                batch = {k: shuffled[k][m * mb:(m + 1) * mb] if k in shuffled else v[idx] for k, v in data.items()}
+                idx = perm[m * mb : (m + 1) * mb]
+                batch = {k: shuffled[k][m * mb : (m + 1) * mb] if k in shuffled else v[idx] for k, v in data.items()}
                 metrics = self.minibatch_step(batch, buf, window_starts, f"epoch {epoch + 1}, minibatch {m + 1}")
                 for k, v in metrics.items():
                     sums[k] = sums.get(k, 0.0) + v
@@ -387,8 +436,9 @@ class Learner:
             metrics["critic_grad_norm"] = grad_norm_clip(self.critic_params, given(cfg.max_grad_norm))
         bad = [k for k in ("actor_grad_norm", "critic_grad_norm") if k in metrics and not math.isfinite(metrics[k])]
         if bad:
-            raise NonFiniteUpdate(f"the gradient norm is non-finite ({', '.join(bad)}) at {where}, "
-                                  f"loss {loss.item():.4g}")
+            raise NonFiniteUpdate(
+                f"the gradient norm is non-finite ({', '.join(bad)}) at {where}, loss {loss.item():.4g}"
+            )
         for opt in self.optimizers.values():
             opt.step()
         if self.objective is not None:
@@ -400,13 +450,14 @@ class Learner:
         windows of ``buf``) and its terms as metrics."""
         from ma2cl.finetune.ppo import entropy_mean, policy_loss, value_loss
 
-        cfg, ratio = self.cfg, given(self.cfg.ratio)
+        cfg = self.cfg
+        ratio: RatioMode = given(self.cfg.ratio)
         log_prob, ent, values = self.policy.evaluate_actions(batch["obs"], batch["global_state"], batch["actions"])
         act = batch["active"]
-        pl, info = policy_loss(log_prob, batch["log_prob"], batch["advantages"], act, given(cfg.clip), ratio,
-                               self.dims)
-        vl = value_loss(values, batch["values"], batch["returns"], act, given(cfg.value_clip), cfg.huber_delta,
-                        self.value_norm)
+        pl, info = policy_loss(log_prob, batch["log_prob"], batch["advantages"], act, given(cfg.clip), ratio, self.dims)
+        vl = value_loss(
+            values, batch["values"], batch["returns"], act, given(cfg.value_clip), cfg.huber_delta, self.value_norm
+        )
         entropy = entropy_mean(ent, act, ratio, self.dims)
         loss = pl - given(cfg.entropy) * entropy + vl
         metrics = {"policy_loss": pl.item(), "value_loss": vl.item(), "entropy": entropy.item(), **info}
@@ -439,6 +490,7 @@ def build_aux_objective(cfg: FinetuneConfig, encoder: torch.nn.Module, spec: Tea
 
 
 # ----------------------------------------------------------------------------- the job
+
 
 def _to_tensor(x: np.ndarray) -> torch.Tensor:
     return torch.from_numpy(np.ascontiguousarray(x))
@@ -495,14 +547,26 @@ class FinetuneJob:
         # the spec, from one environment built in this process (checks the env id and options)
         with make_env(cfg.env) as probe_env:
             self.spec: TeamSpec = probe_env.spec
-        self.learner = Learner(cfg, self.spec)      # checks the algorithm against the team and the --encoder
+        self.learner = Learner(cfg, self.spec)  # checks the algorithm against the team and the --encoder
         self.policy = self.learner.policy
         self._check_resume_steps()
         # only now, with every input checked, the run directory is created (or reopened)
-        self.run = RunDir(cfg.out, cfg, resume=cfg.resume, tensorboard=cfg.tensorboard,
-                          ignore_on_resume=("resume", "steps", "out", *unrecorded))
-        self.state = TrainState(update=0, env_steps=0, episodes=[0] * self.n_envs, episode_step=[0] * self.n_envs,
-                                aligned=True, last_eval=0, last_checkpoint=0)
+        self.run = RunDir(
+            cfg.out,
+            cfg,
+            resume=cfg.resume,
+            tensorboard=cfg.tensorboard,
+            ignore_on_resume=("resume", "steps", "out", *unrecorded),
+        )
+        self.state = TrainState(
+            update=0,
+            env_steps=0,
+            episodes=[0] * self.n_envs,
+            episode_step=[0] * self.n_envs,
+            aligned=True,
+            last_eval=0,
+            last_checkpoint=0,
+        )
         self._restore()
         self.last_eval_return = float("nan")
 
@@ -519,23 +583,28 @@ class FinetuneJob:
         saved = read_json(ckpt / "training_state" / "state.json")
         if int(saved.get("update", 0)) > self.n_updates:
             done = int(saved.get("env_steps", 0))
-            raise UserError(f"--steps {cfg.steps}: the run in --out {cfg.out} has already trained {done} steps; "
-                            f"pass --steps {done} or more to continue it")
+            raise UserError(
+                f"--steps {cfg.steps}: the run in --out {cfg.out} has already trained {done} steps; "
+                f"pass --steps {done} or more to continue it"
+            )
 
     def _restore(self) -> None:
         """On ``--resume``: weights, optimisers, random generators and counters of the last checkpoint."""
         from ma2cl.core.runs import Checkpoint, load_checkpoint
 
         cfg, run = self.cfg, self.run
-        if cfg.resume and run.last_checkpoint() is not None:
-            ckpt_dir = run.last_checkpoint()
-            saved = load_checkpoint(ckpt_dir, Checkpoint(0, self.learner.modules(), self.learner.optimizers, {}, {}),
-                                    self.np_rng)
+        ckpt_dir = run.last_checkpoint() if cfg.resume else None
+        if ckpt_dir is not None:
+            saved = load_checkpoint(
+                ckpt_dir, Checkpoint(0, self.learner.modules(), self.learner.optimizers, {}, {}), self.np_rng
+            )
             self.state.update({k: saved[k] for k in self.state if k in saved})  # type: ignore[typeddict-item]
             run.truncate_metrics(self.state["env_steps"])
             if not self.state["aligned"] and not self.done:
-                print(f"resume: {ckpt_dir.name} was written mid-episode; the environments start new episodes "
-                      f"(training state is restored exactly)")
+                print(
+                    f"resume: {ckpt_dir.name} was written mid-episode; the environments start new episodes "
+                    f"(training state is restored exactly)"
+                )
         elif cfg.resume:
             print(f"resume: {cfg.out} has no checkpoint yet; starting from the beginning")
 
@@ -552,13 +621,19 @@ class FinetuneJob:
 
         cfg, K = self.cfg, self.n_envs
         self.buf = RolloutBuffer(self.spec, self.rollout_steps, K)
-        self.vec = VecTeamEnv(cfg.env, K, seed=cfg.seed, workers=cfg.workers,
-                              seed_fn=EpisodeSeeds(cfg.seed, self.state["episodes"]))
+        self.vec = VecTeamEnv(
+            cfg.env, K, seed=cfg.seed, workers=cfg.workers, seed_fn=EpisodeSeeds(cfg.seed, self.state["episodes"])
+        )
         first = self.vec.reset()
         self.obs, self.global_state = _to_tensor(first.obs), _to_tensor(first.global_state.astype(np.float32))
         self.episode_step = np.zeros(K, np.int64)
-        self.bar = progress(self.n_updates * self.per_update, desc=f"finetune {cfg.algo}", unit="step",
-                            initial=self.state["env_steps"], enabled=cfg.progress)
+        self.bar = progress(
+            self.n_updates * self.per_update,
+            desc=f"finetune {cfg.algo}",
+            unit="step",
+            initial=self.state["env_steps"],
+            enabled=cfg.progress,
+        )
         self.t_start = time.perf_counter()
         self.steps_start = self.state["env_steps"]
 
@@ -591,8 +666,9 @@ class FinetuneJob:
             if b.done.any():
                 ix = np.flatnonzero(b.done)
                 with torch.inference_mode():
-                    fv = policy.values(_to_tensor(b.final_obs[ix]),
-                                       _to_tensor(b.final_global_state[ix].astype(np.float32)))
+                    fv = policy.values(
+                        _to_tensor(b.final_obs[ix]), _to_tensor(b.final_global_state[ix].astype(np.float32))
+                    )
                 buf.final_values[t, torch.from_numpy(ix)] = learner.raw_values(fv)
                 finished += [float(r) for r in b.episode_return[ix]]
                 self.episode_step[ix] = 0
@@ -615,9 +691,11 @@ class FinetuneJob:
             if x.is_floating_point() and not bool(torch.isfinite(x).all()):
                 bad = (~torch.isfinite(x)).reshape(x.shape[0], -1).any(1).nonzero().flatten().tolist()
                 what = name.replace("_", " ")
-                raise UserError(f"{self.cfg.env.env}: environment(s) {bad} returned a non-finite {what} at rollout "
-                                f"step {t} of update {self.state['update'] + 1}; check the environment options "
-                                f"(the simulation diverged, or an observation/reward is undefined)")
+                raise UserError(
+                    f"{self.cfg.env.env}: environment(s) {bad} returned a non-finite {what} at rollout "
+                    f"step {t} of update {self.state['update'] + 1}; check the environment options "
+                    f"(the simulation diverged, or an observation/reward is undefined)"
+                )
 
     def update(self, times: PhaseTimes) -> dict[str, float]:
         """PPO epochs over the buffer (learning rates decayed first with ``--lr-decay``); advance the counters.
@@ -645,11 +723,16 @@ class FinetuneJob:
         lrs = f"--lr {cfg.lr}" + (f" / --critic-lr {cfg.critic_lr}" if "critic" in self.learner.optimizers else "")
         aux = f", or --aux-weight {cfg.aux_weight}" if cfg.aux != "none" else ""
         last = self.run.last_checkpoint()
-        kept = (f"{last} is unchanged" if last is not None
-                else f"no checkpoint was written (remove --out {self.run.path} to start again with other options)")
-        return (f"finetune: update {u + 1} (env steps {u * self.per_update}-{(u + 1) * self.per_update}): {what}; "
-                f"likely a learning rate too high for this model: retry with a smaller {lrs}{aux} "
-                f"(or --max-grad-norm); {kept}")
+        kept = (
+            f"{last} is unchanged"
+            if last is not None
+            else f"no checkpoint was written (remove --out {self.run.path} to start again with other options)"
+        )
+        return (
+            f"finetune: update {u + 1} (env steps {u * self.per_update}-{(u + 1) * self.per_update}): {what}; "
+            f"likely a learning rate too high for this model: retry with a smaller {lrs}{aux} "
+            f"(or --max-grad-norm); {kept}"
+        )
 
     def log(self, metrics: dict[str, float], finished: list[float], times: PhaseTimes) -> None:
         """One metrics row per update (train/*, perf/*), then evaluation and checkpoint when they are due."""
@@ -657,16 +740,23 @@ class FinetuneJob:
         self.bar.update(self.per_update)
         sps = (state["env_steps"] - self.steps_start) / max(time.perf_counter() - self.t_start, 1e-9)
         row = {f"train/{k}": v for k, v in metrics.items()}
-        row.update({"perf/steps_per_s": sps, "perf/rollout_s": times.rollout_s, "perf/env_s": times.env_s,
-                    "perf/update_s": times.update_s})
+        row.update(
+            {
+                "perf/steps_per_s": sps,
+                "perf/rollout_s": times.rollout_s,
+                "perf/env_s": times.env_s,
+                "perf/update_s": times.update_s,
+            }
+        )
         if finished:
             row["train/episode_return"] = float(np.mean(finished))
         self.run.log(state["env_steps"], **row)
         last = self.done
         if (cfg.eval_every and state["env_steps"] - state["last_eval"] >= cfg.eval_every) or (last and cfg.final_eval):
             self.last_eval_return = self.evaluate()
-        self.bar.set_postfix_str(f"return {row.get('train/episode_return', float('nan')):.1f} "
-                                 f"eval {self.last_eval_return:.1f}")
+        self.bar.set_postfix_str(
+            f"return {row.get('train/episode_return', float('nan')):.1f} eval {self.last_eval_return:.1f}"
+        )
         if state["env_steps"] - state["last_checkpoint"] >= cfg.checkpoint_every or last:
             self.checkpoint()
 
@@ -677,10 +767,14 @@ class FinetuneJob:
         from ma2cl.finetune.policy import TrainedPolicy
 
         self.policy.eval()
-        res = run_episodes(TrainedPolicy(self.policy, deterministic=True), self.cfg.env,
-                           eval_seeds(self.cfg.seed, self.cfg.eval_episodes))
-        self.run.log(self.state["env_steps"], **{"eval/mean_return": res["mean_return"],
-                                                 "eval/std_return": res["std_return"]})
+        res = run_episodes(
+            TrainedPolicy(self.policy, deterministic=True),
+            self.cfg.env,
+            eval_seeds(self.cfg.seed, self.cfg.eval_episodes),
+        )
+        self.run.log(
+            self.state["env_steps"], **{"eval/mean_return": res["mean_return"], "eval/std_return": res["std_return"]}
+        )
         self.state["last_eval"] = self.state["env_steps"]
         return res["mean_return"]
 
@@ -691,12 +785,20 @@ class FinetuneJob:
 
         learner = self.learner
         bad = nonfinite_tensors(learner.modules())
-        if bad:     # never replace a good checkpoints/last with NaN weights
-            raise UserError(self._nonfinite_message(f"non-finite weights ({', '.join(bad[:3])}), not checkpointed",
-                                                    self.state["update"]))
+        if bad:  # never replace a good checkpoints/last with NaN weights
+            raise UserError(
+                self._nonfinite_message(
+                    f"non-finite weights ({', '.join(bad[:3])}), not checkpointed", self.state["update"]
+                )
+            )
         meta = {"policy": describe_policy(self.policy), "encoder": self.policy.encoder.describe()}
-        save_checkpoint(self.run.path, Checkpoint(self.state["env_steps"], learner.modules(), learner.optimizers, {},
-                                                  dict(self.state), module_meta=meta), self.np_rng)
+        save_checkpoint(
+            self.run.path,
+            Checkpoint(
+                self.state["env_steps"], learner.modules(), learner.optimizers, {}, dict(self.state), module_meta=meta
+            ),
+            self.np_rng,
+        )
         self.state["last_checkpoint"] = self.state["env_steps"]
 
     def finish(self) -> None:
@@ -707,8 +809,11 @@ class FinetuneJob:
             self.checkpoint()
         cfg, path = self.cfg, self.run.path
         ret = f", eval mean return {self.last_eval_return:.1f}" if math.isfinite(self.last_eval_return) else ""
-        print(f"finetune: {self.state['env_steps']} steps of {cfg.algo} on {cfg.env.env}{ret}; policy in "
-              f"{path / 'checkpoints' / 'last'}, metrics in {path / 'metrics.jsonl'}", flush=True)
+        print(
+            f"finetune: {self.state['env_steps']} steps of {cfg.algo} on {cfg.env.env}{ret}; policy in "
+            f"{path / 'checkpoints' / 'last'}, metrics in {path / 'metrics.jsonl'}",
+            flush=True,
+        )
 
     def close(self) -> None:
         """Stop the environment workers and close the run's metric files (also after an error)."""
@@ -726,8 +831,11 @@ def finetune(cfg: FinetuneConfig) -> Path:
     job = FinetuneJob(resolve(cfg), unrecorded)
     if job.done:
         job.close()
-        print(f"finetune: --out {job.run.path} already holds {job.state['env_steps']} steps (--steps {cfg.steps}); "
-              f"nothing to train; pass a larger --steps to continue", flush=True)
+        print(
+            f"finetune: --out {job.run.path} already holds {job.state['env_steps']} steps (--steps {cfg.steps}); "
+            f"nothing to train; pass a larger --steps to continue",
+            flush=True,
+        )
         return job.run.path
     try:
         job.start_envs()

@@ -66,6 +66,7 @@ class EncoderConfig:
 
 # ----------------------------------------------------------------------------- building blocks
 
+
 class MLPBase(nn.Module):
     """Shared MLP on each agent's state vector: x [..., D] -> [..., out]."""
 
@@ -73,8 +74,9 @@ class MLPBase(nn.Module):
         super().__init__()
         if layers < 1:
             raise UserError(f"--layers {layers}: expected at least 1")
-        self.net = mlp([in_size, *[hidden] * (layers - 1), out], nn.ReLU, input_norm=True, hidden_norm=True,
-                       activate_last=True)
+        self.net = mlp(
+            [in_size, *[hidden] * (layers - 1), out], nn.ReLU, input_norm=True, hidden_norm=True, activate_last=True
+        )
 
     def forward(self, x: Tensor) -> Tensor:
         return self.net(x)
@@ -87,21 +89,23 @@ class CNNBase(nn.Module):
         super().__init__()
         h, w, c = obs_shape
         self.convs = nn.Sequential(
-            nn.Conv2d(c, 32, 8, stride=4), nn.ReLU(),
-            nn.Conv2d(32, 64, 4, stride=2), nn.ReLU(),
-            nn.Conv2d(64, 64, 3, stride=1), nn.ReLU(),
+            nn.Conv2d(c, 32, 8, stride=4),
+            nn.ReLU(),
+            nn.Conv2d(32, 64, 4, stride=2),
+            nn.ReLU(),
+            nn.Conv2d(64, 64, 3, stride=1),
+            nn.ReLU(),
             nn.Flatten(),
         )
         oh, ow = _conv_out(h, 8, 4), _conv_out(w, 8, 4)
         oh, ow = _conv_out(oh, 4, 2), _conv_out(ow, 4, 2)
         oh, ow = _conv_out(oh, 3, 1), _conv_out(ow, 3, 1)
         if oh < 1 or ow < 1:
-            raise UserError(f"cnn encoder: image {h}x{w} is too small for conv 8/4, 4/2, 3/1 "
-                            f"(expected at least 36x36)")
+            raise UserError(f"cnn encoder: image {h}x{w} is too small for conv 8/4, 4/2, 3/1 (expected at least 36x36)")
         self.fc = nn.Sequential(nn.Linear(64 * oh * ow, out), nn.ReLU())
 
     def forward(self, x: Tensor) -> Tensor:
-        x = x.permute(0, 3, 1, 2).float()                      # [M, C, H, W] on the 0..255 scale
+        x = x.permute(0, 3, 1, 2).float()  # [M, C, H, W] on the 0..255 scale
         first = self.convs[0]
         # conv(x / 255) = conv_{W / 255}(x): scale the 32x4x8x8 kernel, not the whole batch of images
         h = F.conv2d(x, first.weight / 255.0, first.bias, stride=first.stride)
@@ -113,6 +117,7 @@ def _conv_out(size: int, kernel: int, stride: int) -> int:
 
 
 # ----------------------------------------------------------------------------- the encoder
+
 
 class Encoder(nn.Module):
     """Joint observation -> one embedding per agent: obs [B, N, *obs_shape] -> [B, N, E]."""
@@ -143,8 +148,9 @@ class Encoder(nn.Module):
     def forward(self, obs: Tensor) -> Tensor:
         """obs: [B, N, D] float or [B, N, H, W, C] uint8 (or float on the 0..255 scale) -> [B, N, E]."""
         if tuple(obs.shape[2:]) != self.obs_shape or obs.dim() != 2 + len(self.obs_shape):
-            raise ValueError(f"encoder expects obs [B, N, {', '.join(map(str, self.obs_shape))}], "
-                             f"got {list(obs.shape)}")
+            raise ValueError(
+                f"encoder expects obs [B, N, {', '.join(map(str, self.obs_shape))}], got {list(obs.shape)}"
+            )
         b, n = obs.shape[:2]
         flat = obs.reshape(b * n, *self.obs_shape)
         if not self._image_base:
@@ -156,8 +162,12 @@ class Encoder(nn.Module):
 
     def describe(self) -> dict:
         """JSON: the encoder config and the spec it was built for (what ``load_encoder`` needs)."""
-        return {"format": ENCODER_FORMAT, "config": dataclasses.asdict(self.cfg), "spec": self.spec.to_json(),
-                "embed_dim": self.embed_dim}
+        return {
+            "format": ENCODER_FORMAT,
+            "config": dataclasses.asdict(self.cfg),
+            "spec": self.spec.to_json(),
+            "embed_dim": self.embed_dim,
+        }
 
 
 def _check_config(cfg: EncoderConfig, spec: TeamSpec) -> None:
@@ -165,11 +175,14 @@ def _check_config(cfg: EncoderConfig, spec: TeamSpec) -> None:
     if cfg.embed_dim < 1:
         raise UserError(f"--embed-dim {cfg.embed_dim}: expected a positive size")
     if cfg.kind == "mlp" and image:
-        raise UserError(f"encoder kind 'mlp' needs state observations but {spec.env_id} has images "
-                        f"{spec.obs_shape}; use cnn or mat")
+        raise UserError(
+            f"encoder kind 'mlp' needs state observations but {spec.env_id} has images {spec.obs_shape}; use cnn or mat"
+        )
     if cfg.kind == "cnn" and not image:
-        raise UserError(f"encoder kind 'cnn' needs image observations but {spec.env_id} has state vectors "
-                        f"{spec.obs_shape}; use mlp or mat")
+        raise UserError(
+            f"encoder kind 'cnn' needs image observations but {spec.env_id} has state vectors "
+            f"{spec.obs_shape}; use mlp or mat"
+        )
     if cfg.kind == "mat":
         if cfg.base == "cnn" and not image:
             raise UserError(f"encoder base 'cnn' needs image observations ({spec.env_id} has state vectors)")
@@ -211,8 +224,10 @@ def check_encoder_fits(desc: dict, spec: TeamSpec, source: str) -> None:
         if isinstance(b, tuple):
             b = list(b)
         if a != b:
-            raise UserError(f"{source}: encoder was trained on {theirs.get('env_id')} with {f}={b!r}, "
-                            f"but {spec.env_id} has {f}={a!r}; use an encoder pretrained on matching observations")
+            raise UserError(
+                f"{source}: encoder was trained on {theirs.get('env_id')} with {f}={b!r}, "
+                f"but {spec.env_id} has {f}={a!r}; use an encoder pretrained on matching observations"
+            )
 
 
 def encoder_from_description(desc: dict, source: str = "encoder.json") -> Encoder:
@@ -220,8 +235,10 @@ def encoder_from_description(desc: dict, source: str = "encoder.json") -> Encode
     if not isinstance(desc, dict) or "config" not in desc or "spec" not in desc:
         raise UserError(f"{source}: not an encoder description (expected keys 'config' and 'spec')")
     if desc.get("format", ENCODER_FORMAT) != ENCODER_FORMAT:
-        raise UserError(f"{source}: encoder format {desc.get('format')} is not supported "
-                        f"(this version reads format {ENCODER_FORMAT})")
+        raise UserError(
+            f"{source}: encoder format {desc.get('format')} is not supported "
+            f"(this version reads format {ENCODER_FORMAT})"
+        )
     from ma2cl.core.config import from_dict
 
     cfg = from_dict(EncoderConfig, desc["config"], source)
@@ -244,8 +261,10 @@ def load_encoder(run_or_checkpoint: Path, spec: TeamSpec | None = None, source: 
     ckpt = resolve_checkpoint(Path(run_or_checkpoint))
     meta = ckpt / "encoder.json"
     if not meta.is_file():
-        raise UserError(f"{source + ': ' if source else ''}{ckpt}: no encoder.json (expected a checkpoint written "
-                        f"by 'ma2cl pretrain' or a policy with an encoder)")
+        raise UserError(
+            f"{source + ': ' if source else ''}{ckpt}: no encoder.json (expected a checkpoint written "
+            f"by 'ma2cl pretrain' or a policy with an encoder)"
+        )
     desc = read_json(meta)
     if spec is not None:
         check_encoder_fits(desc, spec, source or str(meta))
@@ -256,6 +275,7 @@ def load_encoder(run_or_checkpoint: Path, spec: TeamSpec | None = None, source: 
 
 
 # ----------------------------------------------------------------------------- helpers
+
 
 def sinusoidal_embedding(n: int, width: int) -> Tensor:
     """Fixed sinusoidal embedding of positions 0..n-1: [n, width] (sin on even, cos on odd entries)."""

@@ -40,15 +40,22 @@ def init_attention(attn: Attention, gain: float) -> Attention:
     e = attn.embed_dim
     with torch.no_grad():
         for i in range(3):
-            nn.init.orthogonal_(weight[i * e:(i + 1) * e], gain=gain)
+            nn.init.orthogonal_(weight[i * e : (i + 1) * e], gain=gain)
         nn.init.zeros_(bias)
     init_linear(attn.proj if attn.layout == "qkv" else attn.out_proj, gain)
     return attn
 
 
-def mlp(sizes: Sequence[int], activation: Callable[[], nn.Module] = nn.GELU, *, input_norm: bool = False,
-        hidden_norm: bool = False, activate_last: bool = False, gains: Sequence[float] | None = None,
-        bias: bool = True) -> nn.Sequential:
+def mlp(
+    sizes: Sequence[int],
+    activation: Callable[[], nn.Module] = nn.GELU,
+    *,
+    input_norm: bool = False,
+    hidden_norm: bool = False,
+    activate_last: bool = False,
+    gains: Sequence[float] | None = None,
+    bias: bool = True,
+) -> nn.Sequential:
     """Linear layers of widths ``sizes[0] -> sizes[1] -> ... -> sizes[-1]``: x [..., sizes[0]] -> [..., sizes[-1]].
 
     Module order (and so parameter names ``0.weight``, ...): a ``LayerNorm(sizes[0])`` first if

@@ -72,6 +72,7 @@ from ma2cl.pretrain.layers import AttentionBlock, mlp
 
 # ----------------------------------------------------------------------------- options
 
+
 @dataclass
 class ObjectiveOptions:
     """Options every objective has; each objective's own options dataclass subclasses this."""
@@ -146,6 +147,7 @@ class CURLOptions(ObjectiveOptions):
 
 
 # ----------------------------------------------------------------------------- shared parts
+
 
 def projector(e: int, hidden: int) -> nn.Sequential:
     """Projection MLP: [..., E] -> [..., E] (Linear, GELU, Linear)."""
@@ -252,11 +254,15 @@ class Objective(nn.Module):
         need = self.window_k + 1
         n, shape = self.spec.n_agents, tuple(self.spec.obs_shape)
         if obs.dim() != 3 + len(shape) or obs.shape[1] < need or obs.shape[2] != n or tuple(obs.shape[3:]) != shape:
-            raise ValueError(f"{self.name}: batch['obs'] must be [B, >={need}, {n}, {', '.join(map(str, shape))}], "
-                             f"got {list(obs.shape)}")
+            raise ValueError(
+                f"{self.name}: batch['obs'] must be [B, >={need}, {n}, {', '.join(map(str, shape))}], "
+                f"got {list(obs.shape)}"
+            )
         if actions.shape[:3] != obs.shape[:3]:
-            raise ValueError(f"{self.name}: batch['actions'] {list(actions.shape)} does not match obs "
-                             f"{list(obs.shape[:3])} in [B, k+1, N]")
+            raise ValueError(
+                f"{self.name}: batch['actions'] {list(actions.shape)} does not match obs "
+                f"{list(obs.shape[:3])} in [B, k+1, N]"
+            )
         return obs, _actions_as_float(actions, self.spec)
 
     @torch.no_grad()
@@ -291,6 +297,7 @@ def _target_projector(online: nn.Module, how: str) -> nn.Module:
 
 # ----------------------------------------------------------------------------- registry
 
+
 @dataclass(frozen=True)
 class ObjectiveEntry:
     """One registered objective: its class, its options dataclass and what it can be used for."""
@@ -306,8 +313,9 @@ _OBJECTIVES: dict[str, ObjectiveEntry] = {}
 ObjectiveClass = TypeVar("ObjectiveClass", bound=type[Objective])
 
 
-def register_objective(name: str, options: type[ObjectiveOptions], *, auxiliary: bool = False
-                       ) -> Callable[[ObjectiveClass], ObjectiveClass]:
+def register_objective(
+    name: str, options: type[ObjectiveOptions], *, auxiliary: bool = False
+) -> Callable[[ObjectiveClass], ObjectiveClass]:
     """Class decorator: make an :class:`Objective` subclass ``--objective NAME`` with its options dataclass.
 
     ``options`` (a dataclass subclassing :class:`ObjectiveOptions`) becomes the ``--loss.*`` flags of
@@ -348,12 +356,12 @@ def build_objective(name: str, options: ObjectiveOptions | None, encoder: Encode
     if options is None:
         options = entry.options()
     if not isinstance(options, entry.options):
-        raise UserError(f"--objective {name}: its options are {entry.options.__name__}, "
-                        f"got {type(options).__name__}")
+        raise UserError(f"--objective {name}: its options are {entry.options.__name__}, got {type(options).__name__}")
     return entry.objective(options, encoder, spec)
 
 
 # ----------------------------------------------------------------------------- MA2CL
+
 
 def _recon_block(width: int, options: MA2CLOptions) -> AttentionBlock:
     """One reconstruction block: pre-LN (ours) or the authors' post-LN MAT block with its gain-0.01 init."""
@@ -372,23 +380,25 @@ class MA2CL(Objective):
         super().__init__(options, encoder, spec)
         n, e = spec.n_agents, encoder.embed_dim
         if not 1 <= options.masked_agents <= n:
-            raise UserError(f"--loss.masked-agents {options.masked_agents}: expected 1..{n} "
-                            f"(the team has {n} agents)")
+            raise UserError(f"--loss.masked-agents {options.masked_agents}: expected 1..{n} (the team has {n} agents)")
         if options.k < 1:
             raise UserError(f"--loss.k {options.k}: expected >= 1 (mask with o_(t-k))")
         if options.recon_blocks < 1:
             raise UserError(f"--loss.recon-blocks {options.recon_blocks}: expected >= 1")
         self.window_k = options.k
-        self.masked_agents = options.masked_agents                    # the trainer draws them with the batch
+        self.masked_agents = options.masked_agents  # the trainer draws them with the batch
         self.act_width = spec.act_size if options.action_tokens else 0
         width = e + self.act_width
         if width % options.recon_heads:
-            raise UserError(f"--loss.recon-heads {options.recon_heads}: must divide the token width {width} "
-                            f"(embed {e}" + (f" + action {self.act_width})" if self.act_width else ")"))
+            raise UserError(
+                f"--loss.recon-heads {options.recon_heads}: must divide the token width {width} "
+                f"(embed {e}" + (f" + action {self.act_width})" if self.act_width else ")")
+            )
         self.projector = projector(e, options.projector_hidden)
         self.target_projector = _target_projector(self.projector, options.target_projector_init)
-        self.agent_embedding = AgentEmbedding(options.agent_embedding, n,
-                                              e if options.embedding_on == "latent" else width)
+        self.agent_embedding = AgentEmbedding(
+            options.agent_embedding, n, e if options.embedding_on == "latent" else width
+        )
         self.recon = nn.Sequential(*[_recon_block(width, options) for _ in range(options.recon_blocks)])
         self.similarity = Bilinear(e)
         self.add_ema_target(self.target_projector, self.projector)
@@ -398,8 +408,9 @@ class MA2CL(Objective):
         noise = torch.rand(batch, self.spec.n_agents, device=device)
         return noise.argsort(dim=1)[:, : self.options.masked_agents]
 
-    def masked_inputs(self, obs_t: Tensor, obs_prev: Tensor, act_t: Tensor, act_prev: Tensor,
-                      idx: Tensor) -> tuple[Tensor, Tensor]:
+    def masked_inputs(
+        self, obs_t: Tensor, obs_prev: Tensor, act_t: Tensor, act_prev: Tensor, idx: Tensor
+    ) -> tuple[Tensor, Tensor]:
         """obs_t/obs_prev [B, N, ...], act_t/act_prev [B, N, A], idx [B, N_m] masked agents -> masked (obs, act).
 
         Only the masked rows are built (replacement [B, N_m, ...]) and written into a copy of the
@@ -440,34 +451,34 @@ class MA2CL(Objective):
             idx = self.sample_mask(b, obs.device)
         o_in, a_in = self.masked_inputs(obs_t, obs_prev, act_t, act_prev, idx)
 
-        z_hat = self.projector(self.encoder(o_in))                        # [B, N, E]
+        z_hat = self.projector(self.encoder(o_in))  # [B, N, E]
         latent = self.options.embedding_on == "latent"
         z_in = self.agent_embedding(z_hat) if latent else z_hat
         tokens = torch.cat([z_in, a_in.to(z_hat.dtype)], dim=-1) if self.act_width else z_in
-        y_hat = self.recon(tokens if latent else self.agent_embedding(tokens))[..., : z_hat.shape[-1]]   # [B, N, E]
+        y_hat = self.recon(tokens if latent else self.agent_embedding(tokens))[..., : z_hat.shape[-1]]  # [B, N, E]
         with torch.no_grad():
-            y = self.target_projector(self.target_encoder(obs_t))         # [B, N, E]
+            y = self.target_projector(self.target_encoder(obs_t))  # [B, N, E]
 
         loss, acc = self.contrastive_loss(y_hat, y, idx)
-        return loss, {"loss": loss.detach(), "acc": acc, "online_std": feature_std(y_hat),
-                      "target_std": feature_std(y)}
+        return loss, {"loss": loss.detach(), "acc": acc, "online_std": feature_std(y_hat), "target_std": feature_std(y)}
 
     def contrastive_loss(self, y_hat: Tensor, y: Tensor, idx: Tensor) -> tuple[Tensor, Tensor]:
         """Bilinear InfoNCE of the masked predictions: y_hat, y [B, N, E], idx [B, N_m] -> (loss, accuracy)."""
         b, n, e = y.shape
-        q = y_hat.gather(1, idx[..., None].expand(-1, -1, e))             # [B, N_m, E] masked predictions only
+        q = y_hat.gather(1, idx[..., None].expand(-1, -1, e))  # [B, N_m, E] masked predictions only
         qw = self.similarity(q)
         if self.options.negatives == "team":
-            logits = torch.einsum("bme,bne->bmn", qw, y.to(qw.dtype)).reshape(-1, n)      # [B*N_m, N]
+            logits = torch.einsum("bme,bne->bmn", qw, y.to(qw.dtype)).reshape(-1, n)  # [B*N_m, N]
             labels = idx.reshape(-1)
         else:
-            logits = qw.reshape(-1, e) @ y.reshape(-1, e).to(qw.dtype).T                 # [B*N_m, B*N]
+            logits = qw.reshape(-1, e) @ y.reshape(-1, e).to(qw.dtype).T  # [B*N_m, B*N]
             labels = (torch.arange(b, device=y.device)[:, None] * n + idx).reshape(-1)
         loss, acc = contrast(logits.float(), labels)
         return loss, acc.detach()
 
 
 # ----------------------------------------------------------------------------- MAJOR
+
 
 @register_objective("major", MAJOROptions, auxiliary=True)
 class MAJOR(Objective):
@@ -486,8 +497,9 @@ class MAJOR(Objective):
         self.action_embed = nn.Linear(spec.act_size, e)
         self.agent_embedding = AgentEmbedding(options.agent_embedding, spec.n_agents, e)
         self.token_type = nn.Embedding(2, e)
-        self.transition = nn.Sequential(*[AttentionBlock(e, options.major_heads, pre_ln=True)
-                                          for _ in range(options.major_blocks)])
+        self.transition = nn.Sequential(
+            *[AttentionBlock(e, options.major_heads, pre_ln=True) for _ in range(options.major_blocks)]
+        )
         self.transition_ln = nn.LayerNorm(e)
         self.projector = projector(e, options.projector_hidden)
         self.predictor = projector(e, options.projector_hidden) if options.major_predictor == "mlp" else nn.Linear(e, e)
@@ -499,7 +511,7 @@ class MAJOR(Objective):
         b, n, e = z.shape
         zo = self.agent_embedding(z) + self.token_type.weight[0]
         za = self.agent_embedding(self.action_embed(action.to(z.dtype))) + self.token_type.weight[1]
-        tokens = torch.stack([zo, za], dim=2).reshape(b, 2 * n, e)        # [z_1, a_1, z_2, a_2, ...]
+        tokens = torch.stack([zo, za], dim=2).reshape(b, 2 * n, e)  # [z_1, a_1, z_2, a_2, ...]
         h = self.transition_ln(self.transition(tokens))
         return h[:, 0::2]
 
@@ -507,13 +519,13 @@ class MAJOR(Objective):
         """batch["obs"] [B, S+1, N, ...] (S = major_steps; steps t .. t+S), batch["actions"] [B, S+1, N, A]."""
         obs, actions = self.check_batch(batch)
         steps = self.options.major_steps
-        obs, actions = obs[:, -1 - steps:], actions[:, -1 - steps:]
+        obs, actions = obs[:, -1 - steps :], actions[:, -1 - steps :]
         z = self.encoder(obs[:, 0])
         total, accs = 0.0, []
         preds, targets = [], []
         for s in range(steps):
             z = self.step(z, actions[:, s])
-            p = F.normalize(self.predictor(self.projector(z)), dim=-1)    # [B, N, E]
+            p = F.normalize(self.predictor(self.projector(z)), dim=-1)  # [B, N, E]
             with torch.no_grad():
                 y = F.normalize(self.target_projector(self.target_encoder(obs[:, s + 1])), dim=-1)
             total = total + (2 - 2 * (p * y.to(p.dtype)).sum(-1)).mean()
@@ -522,11 +534,16 @@ class MAJOR(Objective):
             preds.append(p)
             targets.append(y)
         loss = cast(Tensor, total) / steps
-        return loss, {"loss": loss.detach(), "acc": torch.stack(accs).mean(),
-                      "online_std": feature_std(torch.cat(preds)), "target_std": feature_std(torch.cat(targets))}
+        return loss, {
+            "loss": loss.detach(),
+            "acc": torch.stack(accs).mean(),
+            "online_std": feature_std(torch.cat(preds)),
+            "target_std": feature_std(torch.cat(targets)),
+        }
 
 
 # ----------------------------------------------------------------------------- CURL
+
 
 def random_shift(images: Tensor, pad: int) -> Tensor:
     """Shift each image by up to ``pad`` pixels (replicate padding): [M, H, W, C] -> [M, H, W, C] same dtype."""
@@ -534,8 +551,8 @@ def random_shift(images: Tensor, pad: int) -> Tensor:
     dev = images.device
     dy = torch.randint(-pad, pad + 1, (m, 1), device=dev)
     dx = torch.randint(-pad, pad + 1, (m, 1), device=dev)
-    rows = (torch.arange(h, device=dev)[None] + dy).clamp_(0, h - 1)     # [M, H]
-    cols = (torch.arange(w, device=dev)[None] + dx).clamp_(0, w - 1)     # [M, W]
+    rows = (torch.arange(h, device=dev)[None] + dy).clamp_(0, h - 1)  # [M, H]
+    cols = (torch.arange(w, device=dev)[None] + dx).clamp_(0, w - 1)  # [M, W]
     return images[torch.arange(m, device=dev)[:, None, None], rows[:, :, None], cols[:, None, :]]
 
 
@@ -563,11 +580,11 @@ class CURL(Objective):
         obs, _ = self.check_batch(batch)
         o = obs[:, -1]
         b, n = o.shape[:2]
-        q = self.encoder(self.augment(o))                                 # [B, N, E]
+        q = self.encoder(self.augment(o))  # [B, N, E]
         with torch.no_grad():
             k = self.target_encoder(self.augment(o))
         e = q.shape[-1]
-        logits = self.similarity(q).reshape(-1, e) @ k.reshape(-1, e).to(q.dtype).T   # [B*N, B*N]
+        logits = self.similarity(q).reshape(-1, e) @ k.reshape(-1, e).to(q.dtype).T  # [B*N, B*N]
         loss, _ = contrast(logits.float(), torch.arange(b * n, device=o.device))
         team = torch.einsum("bme,bne->bmn", self.similarity(q.detach()), k.to(q.dtype))
         acc = (team.argmax(-1) == torch.arange(n, device=o.device)).float().mean()

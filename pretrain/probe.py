@@ -241,11 +241,8 @@ def _names(paths: tuple[Path, ...]) -> list[str]:
     return names
 
 
-def probe(cfg: ProbeConfig) -> dict:
-    """Run the probes of ``cfg``; write the report if ``--out``; return the report dict."""
-    from ma2cl.datasets.reader import open_dataset
-    from ma2cl.pretrain.encoders import check_encoder_fits, encoder_from_description, load_encoder
-
+def _check_config(cfg: ProbeConfig) -> torch.device:
+    """Validate the options; the device to run the encoders on."""
     if not cfg.encoders and not cfg.baseline:
         raise UserError("probe: give at least one encoder run directory or a --baseline (random, raw)")
     if "random" in cfg.baseline and not cfg.encoders:
@@ -254,11 +251,13 @@ def probe(cfg: ProbeConfig) -> dict:
         raise UserError(f"--alphas {cfg.alphas}: expected positive values")
     if cfg.device == "cuda" and not torch.cuda.is_available():
         raise UserError("--device cuda: no CUDA device is available")
-    device = torch.device(
-        "cuda" if cfg.device == "cuda" or (cfg.device == "auto" and torch.cuda.is_available()) else "cpu"
-    )
-    ds = open_dataset(cfg.data)
-    spec = ds.spec
+    use_cuda = cfg.device == "cuda" or (cfg.device == "auto" and torch.cuda.is_available())
+    return torch.device("cuda" if use_cuda else "cpu")
+
+
+def _featurizers(cfg: ProbeConfig, spec, device: torch.device) -> dict:
+    """name -> feature extractor: the encoders of the runs, then the baselines."""
+    from ma2cl.pretrain.encoders import check_encoder_fits, encoder_from_description, load_encoder
 
     featurizers: dict = {}
     for name, path in zip(_names(cfg.encoders), cfg.encoders):
@@ -271,7 +270,11 @@ def probe(cfg: ProbeConfig) -> dict:
         featurizers["random"] = encoder_from_description(first.describe()).to(device).eval()
     if "raw" in cfg.baseline:
         featurizers["raw"] = RawFeatures(spec)
+    return featurizers
 
+
+def _splits(cfg: ProbeConfig, ds) -> dict[str, np.ndarray]:
+    """Episodes of the train/val/test splits (disjoint, none empty), subsampled to --max-steps."""
     splits = {s: _subsample(ds, ds.split(s), cfg.max_steps) for s in ("train", "val", "test")}
     for a, b in (("train", "val"), ("train", "test"), ("val", "test")):
         shared = np.intersect1d(splits[a], splits[b])
@@ -282,50 +285,52 @@ def probe(cfg: ProbeConfig) -> dict:
             raise UserError(
                 f"{cfg.data}: the {s} split has no episodes (collect more episodes; the split is 70/10/20 by episode)"
             )
+    return splits
+
+
+def _encoder_result(res: dict, kept_names: list[str], kept_cats: list[str], n_features: int) -> dict:
+    """One encoder's report entry from its ridge results: per target, per category, mean."""
+    tgt = {
+        n: {"r2": float(r), "mse": float(m), "alpha": float(a)}
+        for n, r, m, a in zip(kept_names, res["r2"], res["mse"], res["alpha"])
+    }
+    cats = {}
+    for c in CATEGORIES:
+        vals = [tgt[n]["r2"] for n, cc in zip(kept_names, kept_cats) if cc == c and np.isfinite(tgt[n]["r2"])]
+        if vals:
+            cats[c] = float(np.mean(vals))
+    return {"features": n_features, "targets": tgt, "categories": cats, "mean": float(np.mean(list(cats.values())))}
+
+
+def probe(cfg: ProbeConfig) -> dict:
+    """Run the probes of ``cfg``; write the report if ``--out``; return the report dict."""
+    from ma2cl.datasets.reader import open_dataset
+
+    device = _check_config(cfg)
+    ds = open_dataset(cfg.data)
+    spec = ds.spec
+    featurizers = _featurizers(cfg, spec, device)
+    splits = _splits(cfg, ds)
     targets = target_set(spec)
     ys = {s: rows_of_targets(ds, eps, targets) for s, eps in splits.items()}
-    train_sd = ys["train"].std(0)
-    keep = train_sd >= cfg.min_std
-    skipped = [n for n, k in zip(targets.names, keep) if not k]
+    keep = ys["train"].std(0) >= cfg.min_std
     if not keep.any():
         raise UserError(f"{cfg.data}: every label target is (near) constant on the train split; nothing to probe")
     kept_names = [n for n, k in zip(targets.names, keep) if k]
     kept_cats = [c for c, k in zip(targets.categories, keep) if k]
     feats = {s: extract(featurizers, ds, eps, cfg.batch, device) for s, eps in splits.items()}
-
     report: dict = {
         "data": str(cfg.data),
         "env_id": spec.env_id,
         "encoders": {},
-        "skipped": skipped,
+        "skipped": [n for n, k in zip(targets.names, keep) if not k],
         "rows": {s: int(len(y)) for s, y in ys.items()},
         "episodes": {s: int(len(e)) for s, e in splits.items()},
     }
     for name in featurizers:
-        res = ridge_probe(
-            feats["train"][name],
-            ys["train"][:, keep],
-            feats["val"][name],
-            ys["val"][:, keep],
-            feats["test"][name],
-            ys["test"][:, keep],
-            cfg.alphas,
-        )
-        tgt = {
-            n: {"r2": float(r), "mse": float(m), "alpha": float(a)}
-            for n, r, m, a in zip(kept_names, res["r2"], res["mse"], res["alpha"])
-        }
-        cats = {}
-        for c in CATEGORIES:
-            vals = [tgt[n]["r2"] for n, cc in zip(kept_names, kept_cats) if cc == c and np.isfinite(tgt[n]["r2"])]
-            if vals:
-                cats[c] = float(np.mean(vals))
-        report["encoders"][name] = {
-            "features": int(feats["train"][name].shape[1]),
-            "targets": tgt,
-            "categories": cats,
-            "mean": float(np.mean(list(cats.values()))),
-        }
+        f, y = {s: feats[s][name] for s in feats}, {s: ys[s][:, keep] for s in ys}
+        res = ridge_probe(f["train"], y["train"], f["val"], y["val"], f["test"], y["test"], cfg.alphas)
+        report["encoders"][name] = _encoder_result(res, kept_names, kept_cats, int(f["train"].shape[1]))
     if cfg.out is not None:
         write_report(report, Path(cfg.out))
     print(json.dumps(report, indent=2) if cfg.json else markdown_table(report))

@@ -105,13 +105,17 @@ class PretrainConfig:
     def __post_init__(self) -> None:
         entry = get_objective(self.objective)
         if not isinstance(self.encoder, EncoderConfig):
-            raise UserError(f"PretrainConfig.encoder: expected an EncoderConfig (e.g. EncoderConfig(kind='mat')), "
-                            f"got {self.encoder!r}")
+            raise UserError(
+                f"PretrainConfig.encoder: expected an EncoderConfig (e.g. EncoderConfig(kind='mat')), "
+                f"got {self.encoder!r}"
+            )
         if self.loss is None:
             self.loss = entry.options()
         elif not isinstance(self.loss, entry.options):
-            raise UserError(f"PretrainConfig.loss: --objective {self.objective} takes {entry.options.__name__}, "
-                            f"got {type(self.loss).__name__}")
+            raise UserError(
+                f"PretrainConfig.loss: --objective {self.objective} takes {entry.options.__name__}, "
+                f"got {type(self.loss).__name__}"
+            )
 
     @classmethod
     def resolve_config(cls, data: dict, source: str) -> tuple[type[PretrainConfig], dict]:
@@ -131,8 +135,9 @@ class PretrainConfig:
         return config_class(name), data
 
     @classmethod
-    def resolve_cli(cls, args: list[str], default: PretrainConfig | None
-                    ) -> tuple[type[PretrainConfig], PretrainConfig | None]:
+    def resolve_cli(
+        cls, args: list[str], default: PretrainConfig | None
+    ) -> tuple[type[PretrainConfig], PretrainConfig | None]:
         """The command-line class for ``args``: its ``--loss.*`` flags are the options of the chosen
         ``--objective`` (else the one of ``--config``, else ma2cl). A ``--config`` of another objective
         keeps its other fields and the options both objectives share."""
@@ -141,17 +146,30 @@ class PretrainConfig:
         _check_loss_flags(args, name)
         if default is not None and default.objective != name:
             options = get_objective(name).options
-            shared = {f.name: getattr(default.loss, f.name) for f in dataclasses.fields(options)
-                      if hasattr(default.loss, f.name)}
-            rest = {f.name: getattr(default, f.name) for f in dataclasses.fields(default)
-                    if f.name not in ("objective", "loss")}
+            shared = {
+                f.name: getattr(default.loss, f.name)
+                for f in dataclasses.fields(options)
+                if hasattr(default.loss, f.name)
+            }
+            rest = {
+                f.name: getattr(default, f.name)
+                for f in dataclasses.fields(default)
+                if f.name not in ("objective", "loss")
+            }
             default = variant(**rest, objective=name, loss=options(**shared))
         return variant, default
 
 
 # flag/field of the flat layout (configs saved before the encoder options were nested) -> EncoderConfig field
-_FLAT_ENCODER_FIELDS = {"encoder": "kind", "encoder_base": "base", "embed_dim": "embed_dim", "hidden": "hidden",
-                        "layers": "layers", "blocks": "blocks", "heads": "heads"}
+_FLAT_ENCODER_FIELDS = {
+    "encoder": "kind",
+    "encoder_base": "base",
+    "embed_dim": "embed_dim",
+    "hidden": "hidden",
+    "layers": "layers",
+    "blocks": "blocks",
+    "heads": "heads",
+}
 _CONFIG_CLASSES: dict[tuple, type[PretrainConfig]] = {}
 
 
@@ -163,9 +181,14 @@ def config_class(objective: str) -> type[PretrainConfig]:
     if key not in _CONFIG_CLASSES:
         choices = Literal[objective_names()]  # type: ignore[valid-type]
         _CONFIG_CLASSES[key] = dataclasses.make_dataclass(
-            "PretrainConfig", [("objective", choices, field(default=objective)),
-                               ("loss", entry.options, field(default_factory=entry.options))],
-            bases=(PretrainConfig,), namespace={"__module__": __name__, "__doc__": PretrainConfig.__doc__})
+            "PretrainConfig",
+            [
+                ("objective", choices, field(default=objective)),
+                ("loss", entry.options, field(default_factory=entry.options)),
+            ],
+            bases=(PretrainConfig,),
+            namespace={"__module__": __name__, "__doc__": PretrainConfig.__doc__},
+        )
     return _CONFIG_CLASSES[key]
 
 
@@ -176,12 +199,13 @@ def _check_loss_flags(args: list[str], objective: str) -> None:
         if not arg.startswith("--loss."):
             continue
         flag = arg.split("=", 1)[0]
-        name = flag[len("--loss."):].replace("-", "_")
+        name = flag[len("--loss.") :].replace("-", "_")
         name = name[3:] if name.startswith("no_") and name not in own else name
         if name in own:
             continue
-        others = [n for n in objective_names()
-                  if name in {f.name for f in dataclasses.fields(get_objective(n).options)}]
+        others = [
+            n for n in objective_names() if name in {f.name for f in dataclasses.fields(get_objective(n).options)}
+        ]
         if others:
             raise UserError(f"{flag}: an option of --objective {' / '.join(others)}, not of --objective {objective}")
 
@@ -197,11 +221,23 @@ def _flag_value(args: list[str], flag: str) -> str | None:
     return value
 
 
-RESUME_IGNORED = ("resume", "steps", "out", "workers", "progress", "log_every", "val_every", "checkpoint_every",
-                  "keep_checkpoints", "tensorboard", "cache")
+RESUME_IGNORED = (
+    "resume",
+    "steps",
+    "out",
+    "workers",
+    "progress",
+    "log_every",
+    "val_every",
+    "checkpoint_every",
+    "keep_checkpoints",
+    "tensorboard",
+    "cache",
+)
 
 
 # ----------------------------------------------------------------------------- distributed
+
 
 @dataclass
 class Dist:
@@ -228,6 +264,7 @@ def init_distributed(device_kind: str) -> Dist:
 
 # ----------------------------------------------------------------------------- batches
 
+
 class StepBatches(torch.utils.data.Dataset):
     """Item s = this process's slice of the global batch of step s (a dict of tensors).
 
@@ -236,8 +273,9 @@ class StepBatches(torch.utils.data.Dataset):
     ``np.random.default_rng((seed, s))``; process r of P takes rows r*B/P .. (r+1)*B/P.
     """
 
-    def __init__(self, windows, batch: int, seed: int, rank: int = 0, world: int = 1, masked_agents: int = 0,
-                 n_agents: int = 0):
+    def __init__(
+        self, windows, batch: int, seed: int, rank: int = 0, world: int = 1, masked_agents: int = 0, n_agents: int = 0
+    ):
         self.windows, self.batch, self.seed = windows, batch, seed
         self.rank, self.world = rank, world
         self.masked_agents, self.n_agents = masked_agents, n_agents
@@ -278,11 +316,19 @@ def step_loader(batches: StepBatches, start: int, stop: int, workers: int, pin: 
     """Batches of steps start..stop-1 in order. The loader has its own generator: creating it does
     not draw from the global torch RNG (which the objectives' noise uses and checkpoints restore)."""
     gen = torch.Generator().manual_seed(batches.seed)
-    return torch.utils.data.DataLoader(batches, batch_size=None, sampler=_Steps(start, stop), num_workers=workers,
-                                       pin_memory=pin, prefetch_factor=4 if workers else None, generator=gen)
+    return torch.utils.data.DataLoader(
+        batches,
+        batch_size=None,
+        sampler=_Steps(start, stop),
+        num_workers=workers,
+        pin_memory=pin,
+        prefetch_factor=4 if workers else None,
+        generator=gen,
+    )
 
 
 # ----------------------------------------------------------------------------- schedule
+
 
 def lr_factor(step: int, warmup: int, total: int, final: float) -> float:
     """Linear warmup over ``warmup`` steps, then cosine from 1 to ``final`` at ``total``."""
@@ -304,8 +350,9 @@ def _check(cfg: PretrainConfig) -> None:
         raise UserError(f"--lr {cfg.lr}: expected a positive learning rate")
 
 
-def train_step(model, objective, opt, sched, params, batch: dict[str, torch.Tensor], grad_clip: float,
-               autocast) -> dict[str, torch.Tensor]:
+def train_step(
+    model, objective, opt, sched, params, batch: dict[str, torch.Tensor], grad_clip: float, autocast
+) -> dict[str, torch.Tensor]:
     """One update: loss, backward, clip, AdamW, schedule, EMA of the targets. Returns the metrics (tensors)."""
     with autocast:
         loss, metrics = model(batch)
@@ -329,6 +376,7 @@ def _to_device(batch: dict[str, torch.Tensor], device: torch.device) -> dict[str
 
 # ----------------------------------------------------------------------------- the job
 
+
 def pretrain(cfg: PretrainConfig) -> dict:
     """Run the pretraining job ``cfg``; return a summary (run dir, steps, last metrics)."""
     job = _set_up(cfg)
@@ -348,15 +396,15 @@ class _Job:
     device: torch.device
     autocast: Any
     objective: Objective
-    model: torch.nn.Module                  # the objective, wrapped by DDP and torch.compile where enabled
+    model: torch.nn.Module  # the objective, wrapped by DDP and torch.compile where enabled
     params: list[torch.nn.Parameter]
     opt: torch.optim.Optimizer
     sched: torch.optim.lr_scheduler.LambdaLR
-    ckpt: Any                               # ma2cl.core.runs.Checkpoint
-    run: Any                                # ma2cl.core.runs.RunDir on the main process, else None
+    ckpt: Any  # ma2cl.core.runs.Checkpoint
+    run: Any  # ma2cl.core.runs.RunDir on the main process, else None
     start: int
     train_windows: Any
-    val_windows: Any                        # None when the val split has no windows
+    val_windows: Any  # None when the val split has no windows
 
 
 def _set_up(cfg: PretrainConfig) -> _Job:
@@ -371,24 +419,40 @@ def _set_up(cfg: PretrainConfig) -> _Job:
     seed_everything(cfg.seed)
     encoder = build_encoder(cfg.encoder, ds.spec)
     objective = build_objective(cfg.objective, cfg.loss, encoder, ds.spec).to(device)
-    torch.manual_seed(process_stream_seed(cfg.seed, dist_info.rank))     # per-process noise/augmentation streams
+    torch.manual_seed(process_stream_seed(cfg.seed, dist_info.rank))  # per-process noise/augmentation streams
     train_windows, val_windows = _windows(ds, objective.window_k, cfg, dist_info)
 
     params = [p for p in objective.parameters() if p.requires_grad]
     opt = make_optimizer(params, cfg)
     sched = torch.optim.lr_scheduler.LambdaLR(
-        opt, lambda s: lr_factor(s, min(cfg.warmup, cfg.steps // 5), cfg.steps, cfg.final_lr_ratio))
+        opt, lambda s: lr_factor(s, min(cfg.warmup, cfg.steps // 5), cfg.steps, cfg.final_lr_ratio)
+    )
     run, ckpt, start = _open_run(cfg, dist_info, objective, opt, sched)
 
     model: torch.nn.Module = objective
     if dist_info.world > 1:
         model = torch.nn.parallel.DistributedDataParallel(
-            objective, device_ids=[device.index] if device.type == "cuda" else None)
+            objective, device_ids=[device.index] if device.type == "cuda" else None
+        )
     if use_compile:
         model = torch.compile(model)
     autocast = torch.autocast(device_type=device.type, dtype=torch.bfloat16, enabled=use_amp)
-    return _Job(cfg, dist_info, device, autocast, objective, model, params, opt, sched, ckpt, run, start,
-                train_windows, val_windows)
+    return _Job(
+        cfg,
+        dist_info,
+        device,
+        autocast,
+        objective,
+        model,
+        params,
+        opt,
+        sched,
+        ckpt,
+        run,
+        start,
+        train_windows,
+        val_windows,
+    )
 
 
 def _check_resume_steps(cfg: PretrainConfig) -> None:
@@ -403,8 +467,10 @@ def _check_resume_steps(cfg: PretrainConfig) -> None:
         return
     done = int(read_json(state).get("step", 0))
     if cfg.steps < done:
-        raise UserError(f"--resume --steps {cfg.steps}: the run in {cfg.out} has already done {done} steps; "
-                        f"give --steps {done} or more to continue it")
+        raise UserError(
+            f"--resume --steps {cfg.steps}: the run in {cfg.out} has already done {done} steps; "
+            f"give --steps {done} or more to continue it"
+        )
 
 
 def _placement(cfg: PretrainConfig) -> tuple[Dist, torch.device, bool, bool]:
@@ -428,7 +494,7 @@ def _windows(ds, k: int, cfg: PretrainConfig, dist_info: Dist) -> tuple[Any, Any
     train_windows = ds.windows(k=k, split="train", fields=("obs", "actions"), cache=cfg.cache)
     try:
         val_windows = ds.windows(k=k, split="val", fields=("obs", "actions"), cache=cfg.cache)
-    except UserError:                                                 # too few episodes for a val split
+    except UserError:  # too few episodes for a val split
         val_windows = None
         if dist_info.main:
             print(f"pretrain: {cfg.data}: the val split has no windows; validation is skipped", file=sys.stderr)
@@ -439,18 +505,26 @@ def _open_run(cfg: PretrainConfig, dist_info: Dist, objective: Objective, opt, s
     """The run directory (main process), the checkpoint layout, and the step to start from (after --resume)."""
     from ma2cl.core.runs import Checkpoint, RunDir, last_checkpoint, load_checkpoint
 
-    run = RunDir(cfg.out, cfg, resume=cfg.resume, tensorboard=cfg.tensorboard,
-                 ignore_on_resume=RESUME_IGNORED) if dist_info.main else None
+    run = (
+        RunDir(cfg.out, cfg, resume=cfg.resume, tensorboard=cfg.tensorboard, ignore_on_resume=RESUME_IGNORED)
+        if dist_info.main
+        else None
+    )
     if dist_info.world > 1:
         torch.distributed.barrier()
-    ckpt = Checkpoint(step=0, modules={"encoder": objective.encoder, "objective": objective.state_module()},
-                      optimizers={"adamw": opt}, schedulers={"lr": sched}, state={})
+    ckpt = Checkpoint(
+        step=0,
+        modules={"encoder": objective.encoder, "objective": objective.state_module()},
+        optimizers={"adamw": opt},
+        schedulers={"lr": sched},
+        state={},
+    )
     start = 0
     last = last_checkpoint(cfg.out) if cfg.resume else None
     if last is not None:
         state = load_checkpoint(last, ckpt)
         start = int(state["step"])
-        if dist_info.world > 1:                                       # every process restored rank 0's RNG
+        if dist_info.world > 1:  # every process restored rank 0's RNG
             torch.manual_seed(process_stream_seed(cfg.seed, dist_info.rank, start))
         if run is not None:
             run.truncate_metrics(start)
@@ -462,8 +536,15 @@ def _train(job: _Job) -> dict:
     from ma2cl.core.progress import progress
 
     cfg, k = job.cfg, job.objective.window_k
-    batches = StepBatches(job.train_windows, cfg.batch, cfg.seed, job.dist.rank, job.dist.world,
-                          job.objective.masked_agents, job.objective.spec.n_agents)
+    batches = StepBatches(
+        job.train_windows,
+        cfg.batch,
+        cfg.seed,
+        job.dist.rank,
+        job.dist.world,
+        job.objective.masked_agents,
+        job.objective.spec.n_agents,
+    )
     loader = step_loader(batches, job.start, cfg.steps, cfg.workers, pin=job.device.type == "cuda")
     interval = _Interval(job.device)
     last_log: dict = {}
@@ -472,8 +553,19 @@ def _train(job: _Job) -> dict:
         for step, batch in enumerate(loader, start=job.start):
             if "t" in batch and bool((batch["t"] < k).any()):
                 raise RuntimeError(f"a window of k={k} reaches before its episode's first step")
-            interval.add(train_step(job.model, job.objective, job.opt, job.sched, job.params,
-                                    _to_device(batch, job.device), cfg.grad_clip, job.autocast), step)
+            interval.add(
+                train_step(
+                    job.model,
+                    job.objective,
+                    job.opt,
+                    job.sched,
+                    job.params,
+                    _to_device(batch, job.device),
+                    cfg.grad_clip,
+                    job.autocast,
+                ),
+                step,
+            )
             bar.update(1)
             last_log = _after_step(job, step + 1, interval, last_log, bar)
     finally:
@@ -516,9 +608,10 @@ def _save(job: _Job, done: int) -> None:
     from ma2cl.core.runs import nonfinite_keys, save_checkpoint
 
     bad = [f"{name}.{k}" for name, module in job.ckpt.modules.items() for k in nonfinite_keys(module)]
-    if bad:                             # never replace a good checkpoints/last with NaN weights
-        raise UserError(_nonfinite_message(job, done - 1, f"non-finite weights ({', '.join(bad[:3])}), "
-                                                          f"not checkpointed"))
+    if bad:  # never replace a good checkpoints/last with NaN weights
+        raise UserError(
+            _nonfinite_message(job, done - 1, f"non-finite weights ({', '.join(bad[:3])}), not checkpointed")
+        )
     if job.dist.main:
         job.ckpt.step = done
         job.ckpt.module_meta = {"encoder": job.objective.encoder.describe()}
@@ -535,14 +628,21 @@ def _nonfinite_message(job: _Job, step: int, what: str) -> str:
     cfg = job.cfg
     bad_input = _nonfinite_input(job, step)
     if bad_input is not None:
-        cause = (f"its input batch is not finite ({bad_input}): dataset {cfg.data} holds non-finite values "
-                 f"(collect it again; new datasets refuse them)")
+        cause = (
+            f"its input batch is not finite ({bad_input}): dataset {cfg.data} holds non-finite values "
+            f"(collect it again; new datasets refuse them)"
+        )
     else:
-        cause = (f"its input batch is finite, so likely --lr {cfg.lr} is too high: retry with a smaller --lr "
-                 f"(or a longer --warmup, or --grad-clip)")
+        cause = (
+            f"its input batch is finite, so likely --lr {cfg.lr} is too high: retry with a smaller --lr "
+            f"(or a longer --warmup, or --grad-clip)"
+        )
     last = last_checkpoint(cfg.out)
-    kept = (f"{last} is unchanged" if last is not None
-            else f"no checkpoint was written (remove --out {cfg.out} to start again with other options)")
+    kept = (
+        f"{last} is unchanged"
+        if last is not None
+        else f"no checkpoint was written (remove --out {cfg.out} to start again with other options)"
+    )
     return f"pretrain: step {step + 1}: {what}; {cause}; {kept}"
 
 
@@ -573,10 +673,14 @@ def _summary(job: _Job, last_log: dict) -> dict:
     cfg = job.cfg
     summary = {"run": str(cfg.out), "step": max(job.start, cfg.steps), **last_log}
     if job.dist.rank == 0:
-        shown = " ".join(f"{k} {float(v):.4g}" for k, v in last_log.items()
-                         if k in ("loss", "acc", "val_loss", "val_acc"))
-        print(f"pretrain: {summary['step']} steps of {cfg.objective}/{cfg.encoder.kind} {shown}; "
-              f"encoder in {cfg.out / 'checkpoints' / 'last'}, metrics in {cfg.out / 'metrics.jsonl'}", flush=True)
+        shown = " ".join(
+            f"{k} {float(v):.4g}" for k, v in last_log.items() if k in ("loss", "acc", "val_loss", "val_acc")
+        )
+        print(
+            f"pretrain: {summary['step']} steps of {cfg.objective}/{cfg.encoder.kind} {shown}; "
+            f"encoder in {cfg.out / 'checkpoints' / 'last'}, metrics in {cfg.out / 'metrics.jsonl'}",
+            flush=True,
+        )
     return summary
 
 
@@ -585,7 +689,7 @@ class _Interval:
 
     def __init__(self, device: torch.device):
         self.device = device
-        self.first_bad = torch.full((), -1, dtype=torch.long, device=device)   # first step with a non-finite loss
+        self.first_bad = torch.full((), -1, dtype=torch.long, device=device)  # first step with a non-finite loss
         self.reset()
 
     def reset(self) -> None:
@@ -632,11 +736,16 @@ def _reduce_log(sums: dict[str, torch.Tensor], count: int, dist_info: Dist) -> d
 @torch.no_grad()
 def validate(objective: Objective, windows, cfg: PretrainConfig, device: torch.device, autocast) -> dict:
     """Mean loss (and accuracy, if the objective reports one) over ``val_batches`` fixed batches of the val split."""
-    batches = StepBatches(windows, cfg.batch, validation_seed(cfg.seed), masked_agents=objective.masked_agents,
-                          n_agents=objective.spec.n_agents)
+    batches = StepBatches(
+        windows,
+        cfg.batch,
+        validation_seed(cfg.seed),
+        masked_agents=objective.masked_agents,
+        n_agents=objective.spec.n_agents,
+    )
     loss, acc = [], []
     with torch.random.fork_rng(devices=[device] if device.type == "cuda" else []):
-        torch.manual_seed(validation_seed(cfg.seed))            # the same noise at every validation
+        torch.manual_seed(validation_seed(cfg.seed))  # the same noise at every validation
         for i in range(max(1, cfg.val_batches)):
             with autocast:
                 l_, m = objective.loss(_to_device(batches[i], device))

@@ -209,8 +209,8 @@ def test_worker_processes_eval_cli_plot_and_behaviour_policy(tmp_path, capsys):
     a = policy.act(step)
     assert a.shape == (team.spec.n_agents, team.spec.act_size) and a.dtype == np.float32
     np.testing.assert_array_equal(a, policy.act(step))  # deterministic
-    with pytest.raises(UserError, match="n_agents"):
-        load_policy(run, dataclasses.replace(team.spec, n_agents=3))
+    with pytest.raises(UserError, match="act_size"):  # a team the policy was not trained for
+        load_policy(run, dataclasses.replace(team.spec, act_size=team.spec.act_size + 1))
 
 
 def test_workers_resolve_to_at_most_one_per_environment():

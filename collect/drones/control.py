@@ -188,15 +188,11 @@ class CascadedPID:
             yaws,
         )
 
-    def rpm_flat(
-        self,
-        state: list[float],
-        stride: int,
-        rot: list,
-        target_pos: list[list[float]],
-        target_vel: list[list[float]] | None = None,
-        target_yaw: list[float] | None = None,
-    ) -> list[list[float]]:
+    # the controller on plain floats, laid out as its equations (kept compact: it is the hot path)
+    # fmt: off
+    def rpm_flat(self, state: list[float], stride: int, rot: list, target_pos: list[list[float]],
+                 target_vel: list[list[float]] | None = None,
+                 target_yaw: list[float] | None = None) -> list[list[float]]:
         """The controller on the simulator's flat state lists, without arrays: the published
         formulas written out (target axes z_t = u / |u|, y_t ~ z_t x x_c, x_t = y_t x z_t;
         rot_err = vee(Rt^T R - R^T Rt) from the six dot products it needs).
@@ -269,13 +265,8 @@ class CascadedPID:
             r1 = collective + m10 * q0 + m11 * q1 + m12 * q2
             r2 = collective + m20 * q0 + m21 * q1 + m22 * q2
             r3 = collective + m30 * q0 + m31 * q1 + m32 * q2
-            out.append(
-                [
-                    lo if r0 < lo else (hi if r0 > hi else r0),
-                    lo if r1 < lo else (hi if r1 > hi else r1),
-                    lo if r2 < lo else (hi if r2 > hi else r2),
-                    lo if r3 < lo else (hi if r3 > hi else r3),
-                ]
-            )
+            out.append([lo if r0 < lo else (hi if r0 > hi else r0), lo if r1 < lo else (hi if r1 > hi else r1),
+                        lo if r2 < lo else (hi if r2 > hi else r2), lo if r3 < lo else (hi if r3 > hi else r3)])
         self._lists = (integrals, att_integrals, state, stride)
         return out
+    # fmt: on

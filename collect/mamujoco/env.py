@@ -38,7 +38,7 @@ RENDER_WIDTH, RENDER_HEIGHT = 320, 240
 
 # the MuJoCo data arrays observations are built from, in the order of the flat source vector
 _DATA_FIELDS = ("qpos", "qvel", "cinert", "cvel", "qfrc_actuator", "cfrc_ext")
-_TRACE_SCALE = 2.0 ** -20  # source index i is traced as (i + 1) * 2**-20: exact, and far inside every clip range
+_TRACE_SCALE = 2.0**-20  # source index i is traced as (i + 1) * 2**-20: exact, and far inside every clip range
 _PROBE_BIG = 1e9
 _TRN_JOINT = 0  # mujoco.mjtTrn.mjTRN_JOINT: the actuator transmits to the joint actuator_trnid[:, 0]
 
@@ -120,8 +120,12 @@ def make_parallel_env(layout: Layout | str, agent_obsk: int = 1, render_mode: st
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         return mamujoco_v1.parallel_env(
-            layout.scenario, layout.name, agent_obsk=agent_obsk,
-            agent_factorization=_partition(layout), gym_env=_base_env(layout, render_mode))
+            layout.scenario,
+            layout.name,
+            agent_obsk=agent_obsk,
+            agent_factorization=_partition(layout),
+            gym_env=_base_env(layout, render_mode),
+        )
 
 
 class _Trace:
@@ -133,8 +137,7 @@ class _Trace:
             shape = getattr(data, name).shape
             if name in fields:
                 size = int(np.prod(shape))
-                values = ((np.arange(size) + offset + 1) * _TRACE_SCALE if fill is None
-                          else np.full(size, fill))
+                values = (np.arange(size) + offset + 1) * _TRACE_SCALE if fill is None else np.full(size, fill)
                 offset += size
             else:
                 values = np.full(int(np.prod(shape)), np.nan)
@@ -144,8 +147,9 @@ class _Trace:
 class MaMuJoCoEnv(TeamEnv):
     """One MaMuJoCo layout as a TeamEnv (see the module docstring for shapes)."""
 
-    def __init__(self, layout: Layout, agent_obsk: int = 1, agent_id: bool = True,
-                 episode_steps: int = DEFAULT_EPISODE_STEPS):
+    def __init__(
+        self, layout: Layout, agent_obsk: int = 1, agent_id: bool = True, episode_steps: int = DEFAULT_EPISODE_STEPS
+    ):
         self.layout = layout
         self.ma_env = make_parallel_env(layout, agent_obsk, render_mode="rgb_array")
         self._inner = self.ma_env.single_agent_env.unwrapped  # stepped directly: no wrapper overhead
@@ -163,17 +167,41 @@ class MaMuJoCoEnv(TeamEnv):
 
         state_size = int(self.ma_env.single_agent_env.observation_space.shape[0])
         self.spec = TeamSpec(
-            env_id=layout.env_id, n_agents=n, obs_kind="state", obs_shape=(d_obs,), obs_dtype="float32",
-            obs_valid_size=tuple(obs_sizes), act_kind="continuous", act_size=a_max,
-            act_valid_size=tuple(act_sizes), global_state_size=state_size,
-            labels={"joint_pos": (n, a_max), "joint_vel": (n, a_max), "root_pos": (3,), "root_vel": (3,),
-                    "teammates_joint_state": (n, n - 1, 2 * a_max)},
-            label_agent_axis={"joint_pos": 0, "joint_vel": 0, "root_pos": None, "root_vel": None,
-                              "teammates_joint_state": 0},
-            control_hz=1.0 / float(self._inner.dt), max_steps=int(episode_steps),
+            env_id=layout.env_id,
+            n_agents=n,
+            obs_kind="state",
+            obs_shape=(d_obs,),
+            obs_dtype="float32",
+            obs_valid_size=tuple(obs_sizes),
+            act_kind="continuous",
+            act_size=a_max,
+            act_valid_size=tuple(act_sizes),
+            global_state_size=state_size,
+            labels={
+                "joint_pos": (n, a_max),
+                "joint_vel": (n, a_max),
+                "root_pos": (3,),
+                "root_vel": (3,),
+                "teammates_joint_state": (n, n - 1, 2 * a_max),
+            },
+            label_agent_axis={
+                "joint_pos": 0,
+                "joint_vel": 0,
+                "root_pos": None,
+                "root_vel": None,
+                "teammates_joint_state": 0,
+            },
+            control_hz=1.0 / float(self._inner.dt),
+            max_steps=int(episode_steps),
             # "obs_norm" (an option since removed) stays False in the spec: datasets and encoders keep their specs
-            options={"env": layout.env_id, "agent_obsk": int(agent_obsk), "agent_id": bool(agent_id),
-                     "obs_norm": False, "episode_steps": int(episode_steps)})
+            options={
+                "env": layout.env_id,
+                "agent_obsk": int(agent_obsk),
+                "agent_id": bool(agent_id),
+                "obs_norm": False,
+                "episode_steps": int(episode_steps),
+            },
+        )
         self._t = 0
         self._self_check()
 
@@ -271,8 +299,9 @@ class MaMuJoCoEnv(TeamEnv):
         for i, agent in enumerate(self.agents):
             ref = self.ma_env._get_obs_agent(i)
             if not np.array_equal(fast[i, : ref.size], ref):
-                raise RuntimeError(f"{self.layout.env_id}: traced observation of {agent} differs from "
-                                   f"Gymnasium-Robotics' build_obs")
+                raise RuntimeError(
+                    f"{self.layout.env_id}: traced observation of {agent} differs from Gymnasium-Robotics' build_obs"
+                )
 
     # per-step work -------------------------------------------------------------------------------
     def _raw_obs(self) -> np.ndarray:
@@ -290,9 +319,13 @@ class MaMuJoCoEnv(TeamEnv):
         joint_state = source[self._joint_state_index].astype(np.float32)  # [N, 2J]: qpos | qvel
         root = source[self._root_index].astype(np.float32)
         j = self._act_valid.shape[1]
-        return {"joint_pos": joint_state[:, :j], "joint_vel": joint_state[:, j:],
-                "root_pos": root[:3], "root_vel": root[3:],
-                "teammates_joint_state": joint_state[self._teammates]}
+        return {
+            "joint_pos": joint_state[:, :j],
+            "joint_vel": joint_state[:, j:],
+            "root_pos": root[:3],
+            "root_vel": root[3:],
+            "teammates_joint_state": joint_state[self._teammates],
+        }
 
     def _control_from_checked(self, actions) -> np.ndarray:
         """[N, A] normalised actions -> [U] control vector; padded entries are never read.
@@ -318,8 +351,15 @@ class MaMuJoCoEnv(TeamEnv):
     def _reset(self, seed: int | None) -> TeamStep:
         state, info = self._inner.reset(seed=seed)
         self._t = 0
-        return TeamStep(obs=self._obs(), global_state=state.astype(np.float32), labels=self._labels(),
-                        reward=0.0, terminated=False, truncated=False, info=info)
+        return TeamStep(
+            obs=self._obs(),
+            global_state=state.astype(np.float32),
+            labels=self._labels(),
+            reward=0.0,
+            terminated=False,
+            truncated=False,
+            info=info,
+        )
 
     def _step(self, actions: np.ndarray) -> TeamStep:
         """actions: [N, A] in [-1, 1]; entries past ``spec.act_valid_size[i]`` are ignored."""
@@ -327,8 +367,15 @@ class MaMuJoCoEnv(TeamEnv):
         state, reward, terminated, _, info = self._inner.step(control)
         self._t += 1
         truncated = self._t >= self.spec.max_steps
-        return TeamStep(obs=self._obs(), global_state=state.astype(np.float32), labels=self._labels(),
-                        reward=float(reward), terminated=bool(terminated), truncated=truncated, info=info)
+        return TeamStep(
+            obs=self._obs(),
+            global_state=state.astype(np.float32),
+            labels=self._labels(),
+            reward=float(reward),
+            terminated=bool(terminated),
+            truncated=truncated,
+            info=info,
+        )
 
     def _render(self) -> np.ndarray:
         """RGB frame [240, 320, 3] uint8 of the current state (headless with MUJOCO_GL=egl)."""
@@ -346,8 +393,9 @@ class MaMuJoCoEnv(TeamEnv):
     def from_control(self, control: np.ndarray) -> np.ndarray:
         """[U] control vector -> [N, A] float32 normalised actions (padded entries 0)."""
         out = np.zeros(self._act_valid.shape, dtype=np.float64)
-        out[self._act_agent, self._act_slot] = (np.asarray(control, dtype=np.float64) - self._act_center) \
-            / self._act_half
+        out[self._act_agent, self._act_slot] = (
+            np.asarray(control, dtype=np.float64) - self._act_center
+        ) / self._act_half
         return out.astype(np.float32)
 
 
@@ -357,7 +405,12 @@ def make(cfg: MamujocoOptions) -> MaMuJoCoEnv:
     if cfg.agent_obsk < 0:
         raise UserError(f"--agent-obsk {cfg.agent_obsk}: expected an integer >= 0 (joint hops observed)")
     if cfg.episode_steps < 0:
-        raise UserError(f"--episode-steps {cfg.episode_steps}: expected >= 1, or 0 for the default "
-                        f"({DEFAULT_EPISODE_STEPS})")
-    return MaMuJoCoEnv(layout, agent_obsk=cfg.agent_obsk, agent_id=cfg.agent_id,
-                       episode_steps=cfg.episode_steps or DEFAULT_EPISODE_STEPS)
+        raise UserError(
+            f"--episode-steps {cfg.episode_steps}: expected >= 1, or 0 for the default ({DEFAULT_EPISODE_STEPS})"
+        )
+    return MaMuJoCoEnv(
+        layout,
+        agent_obsk=cfg.agent_obsk,
+        agent_id=cfg.agent_id,
+        episode_steps=cfg.episode_steps or DEFAULT_EPISODE_STEPS,
+    )

@@ -27,6 +27,8 @@ class MamujocoOptions(EnvOptions):
 
     def __post_init__(self) -> None:
         if self.obs_norm:
-            raise UserError("--obs-norm: removed (its running statistics were never saved with policies nor used "
-                            "in evaluation); drop the flag, or set obs_norm to false in the config")
+            raise UserError(
+                "--obs-norm: removed (its running statistics were never saved with policies nor used "
+                "in evaluation); drop the flag, or set obs_norm to false in the config"
+            )
         super().__post_init__()
