@@ -22,9 +22,20 @@ whose train standard deviation is below ``--min-std`` are skipped and listed as 
 Baselines: ``random`` = the same architecture as the (first) encoder at random init; ``raw`` = the
 agent's observation itself (images: 4x4 average-pooled, flattened).
 
+Two probes isolate teammate information (docs/probe.md, "Teammate information"):
+
+- ``teammates_beyond_own`` (a derived category, not part of ``mean``): per teammate target, the
+  R^2 of a ridge probe on [the agent's own raw observation (as the raw baseline featurizes it), the
+  features] minus the R^2 on the own raw observation alone (``teammates_own_only``), same split and
+  alpha selection: what the features add about the teammates beyond what the agent's own state implies;
+- ``held_out_agent`` (team encoders, kind ``mat``, only): agent j's ``own`` targets from the mean
+  feature row of the other agents, computed with agent j's observation zeroed (so attention cannot
+  carry it into their rows): what the team's features say about an agent they do not see.
+
 Report (``--out REPORT``): ``REPORT/probe.json`` =
-``{"encoders": {name: {"targets": {t: {"r2", "mse", "alpha"}}, "categories": {cat: r2}, "mean": r2}},
-"skipped": [...], ...}``, ``REPORT/probe.md`` (a Markdown table) and ``REPORT/probe.png``
+``{"encoders": {name: {"targets": {t: {"r2", "mse", "alpha", ["r2_beyond_own"], ["r2_held_out"]}},
+"categories": {cat: r2, "teammates_beyond_own": gain}, "mean": r2, ["held_out_agent": r2]}},
+"teammates_own_only": {t: r2}, "skipped": [...], ...}``, ``REPORT/probe.md`` (a Markdown table) and ``REPORT/probe.png``
 (bars per category and encoder). ``mean`` is the mean over categories of the per-category mean R^2.
 """
 
@@ -43,6 +54,12 @@ from ma2cl.core.errors import UserError
 from ma2cl.core.jsonio import write_json
 
 CATEGORIES = ("own", "teammates", "global")
+BEYOND_OWN = "teammates_beyond_own"
+"""Derived category: what the features add about teammate targets beyond the agent's own raw observation."""
+HELD_OUT = "held_out_agent"
+"""Team encoders only: agent j's own targets from the other agents' feature rows."""
+OWN_RAW_KEY = "raw/own"
+"""Featurizer key of the own raw observation (a '/' cannot be in an encoder's directory name)."""
 DEFAULT_ALPHAS = (1e-6, 1e-5, 1e-4, 1e-3, 1e-2, 1e-1, 1.0, 10.0, 100.0, 1000.0)
 
 
@@ -302,14 +319,73 @@ def _encoder_result(res: dict, kept_names: list[str], kept_cats: list[str], n_fe
     return {"features": n_features, "targets": tgt, "categories": cats, "mean": float(np.mean(list(cats.values())))}
 
 
-def probe(cfg: ProbeConfig) -> dict:
-    """Run the probes of ``cfg``; write the report if ``--out``; return the report dict."""
+def _ridge(x: dict, y: dict, alphas) -> dict[str, np.ndarray]:
+    """``ridge_probe`` on split dicts {train, val, test} of features and targets."""
+    return ridge_probe(x["train"], y["train"], x["val"], y["val"], x["test"], y["test"], alphas)
+
+
+def _add_beyond_own(entry: dict, own: dict, f: dict, y_tm: dict, tm_names: list[str], own_only, alphas) -> None:
+    """Per teammate target ``r2_beyond_own`` = R^2 on [own raw observation, features] minus R^2 on the own raw
+    observation alone (``own_only``, the same split and alpha selection); their mean under
+    ``categories[BEYOND_OWN]``."""
+    both = _ridge({s: np.concatenate([own[s], f[s]], axis=1) for s in f}, y_tm, alphas)
+    vals = []
+    for name, r_both, r_own in zip(tm_names, both["r2"], own_only["r2"]):
+        gain = float(r_both - r_own)
+        entry["targets"][name]["r2_beyond_own"] = gain
+        if np.isfinite(gain):
+            vals.append(gain)
+    if vals:
+        entry["categories"][BEYOND_OWN] = float(np.mean(vals))
+
+
+def is_team_encoder(featurizer) -> bool:
+    """Whether the featurizer is a team encoder (kind ``mat``: an agent's feature already mixes its teammates)."""
+    return getattr(getattr(featurizer, "cfg", None), "kind", None) == "mat"
+
+
+class HeldOutFeatures:
+    """A team encoder with one agent held out: row j = mean of the other agents' features when agent j's
+    observation is zeroed (so attention cannot carry it into their rows); [B, N, ...] -> [B, N, E]."""
+
+    def __init__(self, encoder):
+        self.encoder = encoder
+
+    def __call__(self, obs: torch.Tensor) -> torch.Tensor:
+        n = obs.shape[1]
+        rows = []
+        for j in range(n):
+            masked = obs.clone()
+            masked[:, j] = 0
+            z = self.encoder(masked).float()  # [B, N, E]
+            rows.append((z.sum(1) - z[:, j]) / (n - 1))
+        return torch.stack(rows, dim=1)
+
+
+def _add_held_out(entry: dict, held: dict, y_own: dict, own_names: list[str], alphas) -> None:
+    """Agent j's own targets from ``HeldOutFeatures`` (the other agents' rows, j's observation zeroed): per target
+    ``r2_held_out``, their mean under ``held_out_agent``."""
+    res = _ridge(held, y_own, alphas)
+    vals = []
+    for name, r in zip(own_names, res["r2"]):
+        entry["targets"][name]["r2_held_out"] = float(r)
+        if np.isfinite(r):
+            vals.append(float(r))
+    if vals:
+        entry[HELD_OUT] = float(np.mean(vals))
+
+
+def probe(cfg: ProbeConfig, extra: dict | None = None) -> dict:
+    """Run the probes of ``cfg``; write the report if ``--out``; return the report dict.
+
+    ``extra``: name -> featurizer (``obs [B, N, ...] -> [B, N, F]`` tensors) probed after the encoders and
+    baselines, e.g. hand-made features in tests."""
     from ma2cl.datasets.reader import open_dataset
 
     device = _check_config(cfg)
     ds = open_dataset(cfg.data)
     spec = ds.spec
-    featurizers = _featurizers(cfg, spec, device)
+    featurizers = {**_featurizers(cfg, spec, device), **(extra or {})}
     splits = _splits(cfg, ds)
     targets = target_set(spec)
     ys = {s: rows_of_targets(ds, eps, targets) for s, eps in splits.items()}
@@ -318,7 +394,15 @@ def probe(cfg: ProbeConfig) -> dict:
         raise UserError(f"{cfg.data}: every label target is (near) constant on the train split; nothing to probe")
     kept_names = [n for n, k in zip(targets.names, keep) if k]
     kept_cats = [c for c, k in zip(targets.categories, keep) if k]
-    feats = {s: extract(featurizers, ds, eps, cfg.batch, device) for s, eps in splits.items()}
+    team = [n for n, f in featurizers.items() if spec.n_agents > 1 and is_team_encoder(f)]
+    with_own = {**featurizers, OWN_RAW_KEY: RawFeatures(spec)}
+    with_own.update({f"{n}/{HELD_OUT}": HeldOutFeatures(featurizers[n]) for n in team})
+    feats = {s: extract(with_own, ds, eps, cfg.batch, device) for s, eps in splits.items()}
+    own = {s: feats[s].pop(OWN_RAW_KEY) for s in feats}
+    ys = {s: y[:, keep] for s, y in ys.items()}
+    tm = [i for i, c in enumerate(kept_cats) if c == "teammates"]
+    mine = [i for i, c in enumerate(kept_cats) if c == "own"]
+    own_only = _ridge(own, {s: y[:, tm] for s, y in ys.items()}, cfg.alphas) if tm else None
     report: dict = {
         "data": str(cfg.data),
         "env_id": spec.env_id,
@@ -327,25 +411,47 @@ def probe(cfg: ProbeConfig) -> dict:
         "rows": {s: int(len(y)) for s, y in ys.items()},
         "episodes": {s: int(len(e)) for s, e in splits.items()},
     }
+    if own_only is not None:
+        report["teammates_own_only"] = {kept_names[i]: float(r) for i, r in zip(tm, own_only["r2"])}
     for name in featurizers:
-        f, y = {s: feats[s][name] for s in feats}, {s: ys[s][:, keep] for s in ys}
-        res = ridge_probe(f["train"], y["train"], f["val"], y["val"], f["test"], y["test"], cfg.alphas)
-        report["encoders"][name] = _encoder_result(res, kept_names, kept_cats, int(f["train"].shape[1]))
+        f = {s: feats[s][name] for s in feats}
+        entry = _encoder_result(_ridge(f, ys, cfg.alphas), kept_names, kept_cats, int(f["train"].shape[1]))
+        if own_only is not None:
+            y_tm = {s: y[:, tm] for s, y in ys.items()}
+            _add_beyond_own(entry, own, f, y_tm, [kept_names[i] for i in tm], own_only, cfg.alphas)
+        if mine and name in team:
+            held = {s: feats[s][f"{name}/{HELD_OUT}"] for s in feats}
+            y_own = {s: y[:, mine] for s, y in ys.items()}
+            _add_held_out(entry, held, y_own, [kept_names[i] for i in mine], cfg.alphas)
+        report["encoders"][name] = entry
     if cfg.out is not None:
         write_report(report, Path(cfg.out))
     print(json.dumps(report, indent=2) if cfg.json else markdown_table(report))
     return report
 
 
+def _present(report: dict) -> list[str]:
+    """The categories (then ``teammates_beyond_own``) that at least one encoder reports."""
+    encs = report["encoders"].values()
+    return [c for c in (*CATEGORIES, BEYOND_OWN) if any(c in e["categories"] for e in encs)]
+
+
 def markdown_table(report: dict) -> str:
-    cats = [c for c in CATEGORIES if any(c in e["categories"] for e in report["encoders"].values())]
+    """The report as a Markdown table: one row per encoder, test R^2 per category, mean, held-out agent."""
+    cats = _present(report)
+    held = any(HELD_OUT in e for e in report["encoders"].values())
+    extra = [HELD_OUT] if held else []
     lines = [
-        "| encoder | " + " | ".join(f"{c} R^2" for c in cats) + " | mean |",
-        "| --- |" + " --- |" * (len(cats) + 1),
+        "| encoder | "
+        + " | ".join(f"{c} R^2 gain" if c == BEYOND_OWN else f"{c} R^2" for c in cats)
+        + " | mean |"
+        + "".join(f" {c} R^2 |" for c in extra),
+        "| --- |" + " --- |" * (len(cats) + 1 + len(extra)),
     ]
     for name, e in report["encoders"].items():
         cells = [f"{e['categories'][c]:.3f}" if c in e["categories"] else "-" for c in cats]
-        lines.append(f"| {name} | " + " | ".join(cells) + f" | {e['mean']:.3f} |")
+        tail = (f" {e[HELD_OUT]:.3f} |" if HELD_OUT in e else " - |") if held else ""
+        lines.append(f"| {name} | " + " | ".join(cells) + f" | {e['mean']:.3f} |" + tail)
     if report["skipped"]:
         lines.append("")
         lines.append(f"Skipped (near-constant on train): {', '.join(report['skipped'])}")
@@ -364,7 +470,7 @@ def write_report(report: dict, out: Path) -> None:
         f"Linear probes on {report['data']} ({report['env_id']}), test R^2\n\n" + markdown_table(report) + "\n"
     )
     names = list(report["encoders"])
-    cats = [c for c in CATEGORIES if any(c in e["categories"] for e in report["encoders"].values())] + ["mean"]
+    cats = _present(report) + ["mean"]
     fig, ax = plt.subplots(figsize=(1.5 + 1.2 * len(cats) * max(1, len(names)) / 3, 3.5))
     width = 0.8 / max(1, len(names))
     for i, name in enumerate(names):

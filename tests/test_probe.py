@@ -105,8 +105,11 @@ def test_probe_end_to_end_report(probe_data, tmp_path):
     # raw obs = [position + 0.5 e, velocity + 0.5 e'] M: R^2 of own targets = 1 / (1 + 0.25)
     for t in ("position/0", "velocity/2"):
         assert raw["targets"][t]["r2"] == pytest.approx(0.8, abs=0.05)
-    assert set(raw["categories"]) == {"own", "teammates", "global"}
-    assert raw["mean"] == pytest.approx(np.mean(list(raw["categories"].values())))
+    assert set(raw["categories"]) == {"own", "teammates", "global", "teammates_beyond_own"}
+    assert raw["mean"] == pytest.approx(np.mean([raw["categories"][c] for c in ("own", "teammates", "global")]))
+    # the raw observation adds nothing beyond itself; only the team (mat) encoders get a held-out-agent probe
+    assert abs(raw["categories"]["teammates_beyond_own"]) < 0.01
+    assert "held_out_agent" in report["encoders"]["enc"] and "held_out_agent" not in raw
     assert (out / "probe.md").read_text().count("|") > 10 and (out / "probe.png").stat().st_size > 1000
     ds = open_dataset(probe_data)
     assert sum(report["episodes"].values()) == ds.n_episodes
