@@ -33,14 +33,25 @@ def action_mask(spec: TeamSpec) -> Tensor:
     return m
 
 
+def action_noise(spec: TeamSpec, batch: int, device: torch.device | str = "cpu") -> Tensor:
+    """The randomness of one sampled joint action for ``batch`` teams, drawn from torch's global generator:
+    standard normal [B, N, A] (continuous; ``Gaussian.sample``) or uniform [B, N] (discrete;
+    ``Categorical.sample``). Drawn outside the policy, so that a seed-batched trainer can draw each seed's from
+    that seed's own stream."""
+    if spec.act_kind == "discrete":
+        return torch.rand(batch, spec.n_agents, device=device)
+    return torch.randn(batch, spec.n_agents, spec.act_size, device=device)
+
+
 class Gaussian:
     """mean: [B, N, A]; log_std: [A]; mask: [N, A] (1 = real entry)."""
 
     def __init__(self, mean: Tensor, log_std: Tensor, mask: Tensor):
         self.mean, self.log_std, self.mask = mean, log_std.expand_as(mean), mask
 
-    def sample(self) -> Tensor:
-        return (self.mean + torch.randn_like(self.mean) * self.log_std.exp()) * self.mask
+    def sample(self, noise: Tensor) -> Tensor:
+        """noise: standard normal, the shape of ``mean``."""
+        return (self.mean + noise * self.log_std.exp()) * self.mask
 
     def mode(self) -> Tensor:
         return self.mean * self.mask
@@ -63,8 +74,10 @@ class Categorical:
     def __init__(self, logits: Tensor):
         self.logits = logits - logits.logsumexp(-1, keepdim=True)
 
-    def sample(self) -> Tensor:
-        return torch.distributions.Categorical(logits=self.logits).sample()
+    def sample(self, noise: Tensor) -> Tensor:
+        """noise: uniform in [0, 1), the shape of the actions ([B, N]): inverse-CDF sampling."""
+        cdf = self.logits.exp().cumsum(-1)
+        return (cdf < noise.unsqueeze(-1)).sum(-1).clamp(max=self.logits.shape[-1] - 1)
 
     def mode(self) -> Tensor:
         return self.logits.argmax(-1)

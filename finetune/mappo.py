@@ -11,7 +11,7 @@ import torch
 from torch import Tensor, nn
 
 from ma2cl.core.env import TeamSpec
-from ma2cl.finetune.distributions import Categorical, Gaussian, InitName, action_mask
+from ma2cl.finetune.distributions import Categorical, Gaussian, InitName, action_mask, action_noise
 from ma2cl.pretrain.layers import init_linear, mlp
 
 
@@ -76,10 +76,16 @@ class MAPPOPolicy(nn.Module):
         """-> [B, N] (the centralised value, the same for every agent)."""
         return self.critic(global_state).expand(-1, self.spec.n_agents)
 
-    def act(self, obs: Tensor, global_state: Tensor, deterministic: bool = False) -> tuple[Tensor, Tensor, Tensor]:
-        """-> actions [B, N, A] (or [B, N] discrete), log_prob [B, N, A] per dimension (or [B, N]), values [B, N]."""
+    def act(
+        self, obs: Tensor, global_state: Tensor, deterministic: bool = False, noise: Tensor | None = None
+    ) -> tuple[Tensor, Tensor, Tensor]:
+        """-> actions [B, N, A] (or [B, N] discrete), log_prob [B, N, A] per dimension (or [B, N]), values [B, N].
+        ``noise``: the sampling noise (``distributions.action_noise``), drawn here when None."""
         dist = self.distribution(obs)
-        actions = dist.mode() if deterministic else dist.sample()
+        if deterministic:
+            actions = dist.mode()
+        else:
+            actions = dist.sample(action_noise(self.spec, obs.shape[0], obs.device) if noise is None else noise)
         return actions, dist.log_prob(actions), self.values(obs, global_state)
 
     def evaluate_actions(self, obs: Tensor, global_state: Tensor, actions: Tensor) -> tuple[Tensor, Tensor, Tensor]:

@@ -17,8 +17,11 @@ from torch import Tensor, nn
 
 from ma2cl.core.env import TeamSpec
 from ma2cl.core.errors import UserError
-from ma2cl.finetune.distributions import Categorical, Gaussian, InitName, action_mask
+from ma2cl.finetune.distributions import Categorical, Gaussian, InitName, action_mask, action_noise
 from ma2cl.pretrain.layers import Attention, init_attention, init_linear, mlp
+
+CACHE_KEYS = ("self_k", "self_v", "cross_k", "cross_v")
+"""The per-block decoding cache's growing keys and values (``DecodeBlock.step``)."""
 
 REFERENCE_STD_CAP = 0.5
 """``--init reference``: std = sigmoid(log_std) * this (MAT's reference), so the std never exceeds it."""
@@ -43,40 +46,26 @@ class DecodeBlock(nn.Module):
         return self.ln3(x + self.mlp(x))
 
     def start(self, rep: Tensor) -> dict[str, Tensor]:
-        """Decoding cache for rep [B, N, E]: the queries of rep (computed once) and empty key/value slots."""
-        b, n, e = rep.shape
-        h = self.self_attn.heads
-        empty = lambda: rep.new_zeros(b, h, n, e // h)  # noqa: E731
-        return {
-            "rep": rep,
-            "rep_q": self.cross_attn.query(rep),
-            "self_k": empty(),
-            "self_v": empty(),
-            "cross_k": empty(),
-            "cross_v": empty(),
-        }
+        """Decoding cache for rep [B, N, E]: the queries of rep (computed once) and the keys/values of the
+        positions decoded so far (none yet: [B, H, 0, E/H])."""
+        empty = self.self_attn.query(rep)[:, :, :0]
+        return {"rep": rep, "rep_q": self.cross_attn.query(rep), **dict.fromkeys(CACHE_KEYS, empty)}
 
     def step(self, x: Tensor, i: int, cache: dict[str, Tensor]) -> Tensor:
         """Position i only: x [B, 1, E] (the embedded action of agent i - 1) -> [B, 1, E].
 
         Equals ``forward(...)[:, i:i+1]`` given positions 0..i-1 went through ``step`` before:
-        their keys and values are in ``cache``, which this call extends by position i.
+        their keys and values are in ``cache``, which this call extends by position i (out of place, so
+        it also runs under ``torch.func.vmap``).
         """
         q, k, v = self.self_attn.query_keys_values(x)
-        cache["self_k"][:, :, i : i + 1], cache["self_v"][:, :, i : i + 1] = k, v
-        x = self.ln1(
-            x + self.self_attn.attend(q, cache["self_k"][:, :, : i + 1], cache["self_v"][:, :, : i + 1], causal=False)
-        )
+        cache["self_k"], cache["self_v"] = torch.cat([cache["self_k"], k], 2), torch.cat([cache["self_v"], v], 2)
+        x = self.ln1(x + self.self_attn.attend(q, cache["self_k"], cache["self_v"], causal=False))
         k, v = self.cross_attn.keys_values(x)
-        cache["cross_k"][:, :, i : i + 1], cache["cross_v"][:, :, i : i + 1] = k, v
+        cache["cross_k"], cache["cross_v"] = torch.cat([cache["cross_k"], k], 2), torch.cat([cache["cross_v"], v], 2)
         x = self.ln2(
             cache["rep"][:, i : i + 1]
-            + self.cross_attn.attend(
-                cache["rep_q"][:, :, i : i + 1],
-                cache["cross_k"][:, :, : i + 1],
-                cache["cross_v"][:, :, : i + 1],
-                causal=False,
-            )
+            + self.cross_attn.attend(cache["rep_q"][:, :, i : i + 1], cache["cross_k"], cache["cross_v"], causal=False)
         )
         return self.ln3(x + self.mlp(x))
 
@@ -205,15 +194,12 @@ class MATPolicy(nn.Module):
 
     def shift_actions(self, actions: Tensor) -> Tensor:
         """Joint action [B, N, A] (or [B, N] int) -> decoder input [B, N, A'] (start token first)."""
-        b, n = actions.shape[:2]
         if self.spec.act_kind == "discrete":
-            shifted = torch.zeros(b, n, self.spec.act_size + 1, device=actions.device)
-            shifted[:, 0, 0] = 1.0
-            shifted[:, 1:] = nn.functional.one_hot(actions[:, :-1].long() + 1, self.spec.act_size + 1).float()
-            return shifted
-        shifted = torch.zeros(b, n, self.spec.act_size, device=actions.device, dtype=actions.dtype)
-        shifted[:, 1:] = actions[:, :-1] * self.act_mask[:-1]
-        return shifted
+            start = torch.zeros_like(actions[:, :1]).long()  # one-hot slot 0 = the start token
+            return nn.functional.one_hot(torch.cat([start, actions[:, :-1].long() + 1], 1), self.spec.act_size + 1).to(
+                torch.get_default_dtype()
+            )
+        return torch.cat([torch.zeros_like(actions[:, :1]), actions[:, :-1] * self.act_mask[:-1]], 1)
 
     def values_from_rep(self, rep: Tensor) -> Tensor:
         return self.value_head(rep).squeeze(-1)
@@ -224,43 +210,45 @@ class MATPolicy(nn.Module):
         return self.values_from_rep(self.encoder(obs))
 
     @torch.no_grad()
-    def act(self, obs: Tensor, global_state: Tensor, deterministic: bool = False) -> tuple[Tensor, Tensor, Tensor]:
+    def act(
+        self, obs: Tensor, global_state: Tensor, deterministic: bool = False, noise: Tensor | None = None
+    ) -> tuple[Tensor, Tensor, Tensor]:
         """Autoregressive decoding -> actions, log_prob ([B, N, A] per dimension; discrete [B, N]), values [B, N].
 
         Agent i's action is drawn given agents 0..i-1's; each of the N steps runs the decoder on
         position i only, reusing the keys/values of the earlier positions and the encoder-side
         queries (``MATDecoder.step``), so a joint action costs about one teacher-forced pass.
+        ``noise``: the sampling noise (``distributions.action_noise``), drawn here when None.
         """
         rep = self.encoder(obs)
-        b, n = rep.shape[:2]
-        spec = self.spec
-        discrete = spec.act_kind == "discrete"
+        n, spec = rep.shape[1], self.spec
+        if noise is None and not deterministic:
+            noise = action_noise(spec, rep.shape[0], rep.device)
         caches = self.decoder.start(rep)
-        if discrete:
-            shifted = rep.new_zeros(b, 1, spec.act_size + 1)
-            shifted[:, 0, 0] = 1.0
-            actions = torch.zeros(b, n, dtype=torch.long, device=rep.device)
-            log_prob = rep.new_zeros(b, n)
+        if spec.act_kind == "discrete":
+            shifted = nn.functional.one_hot(torch.zeros_like(rep[:, :1, 0]).long(), spec.act_size + 1).to(rep.dtype)
+            picked, log_probs = [], []
             for i in range(n):
                 dist = Categorical(self.decoder.step(shifted, i, caches))  # logits [B, 1, A]
-                a = dist.mode() if deterministic else dist.sample()  # [B, 1]
-                log_prob[:, i] = dist.log_prob(a)[:, 0]
-                actions[:, i] = a[:, 0]
-                shifted = nn.functional.one_hot(a + 1, spec.act_size + 1).float()
-            return actions, log_prob, self.values_from_rep(rep)
+                a = dist.mode() if noise is None else dist.sample(noise[:, i : i + 1])  # [B, 1]
+                picked.append(a)
+                log_probs.append(dist.log_prob(a))
+                shifted = nn.functional.one_hot(a + 1, spec.act_size + 1).to(rep.dtype)
+            return torch.cat(picked, 1), torch.cat(log_probs, 1), self.values_from_rep(rep)
         # continuous: sample agent by agent, then the log-probabilities of the whole joint action at once
-        shifted = rep.new_zeros(b, 1, spec.act_size)
-        means = rep.new_zeros(b, n, spec.act_size)
-        actions = rep.new_zeros(b, n, spec.act_size)
+        shifted = torch.zeros_like(rep[:, :1, :1]).expand(-1, -1, spec.act_size)
         log_std = self.decoder.action_log_std()
         std = log_std.exp()
+        means, actions = [], []
         for i in range(n):
             mean = self.decoder.step(shifted, i, caches)  # [B, 1, A]
-            shifted = mean if deterministic else mean + torch.randn_like(mean) * std
+            shifted = mean if noise is None else mean + noise[:, i : i + 1] * std
             shifted = shifted * self.act_mask[i]
-            means[:, i : i + 1], actions[:, i : i + 1] = mean, shifted
-        log_prob = Gaussian(means, log_std, self.act_mask).log_prob(actions)
-        return actions, log_prob, self.values_from_rep(rep)
+            means.append(mean)
+            actions.append(shifted)
+        joint = torch.cat(actions, 1)
+        log_prob = Gaussian(torch.cat(means, 1), log_std, self.act_mask).log_prob(joint)
+        return joint, log_prob, self.values_from_rep(rep)
 
     def evaluate_actions(self, obs: Tensor, global_state: Tensor, actions: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         """Teacher-forced training pass -> log_prob, entropy ([B, N, A] per dimension; discrete [B, N]), values."""

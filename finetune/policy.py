@@ -47,8 +47,11 @@ class Policy(Protocol):
     encoder: nn.Module
     """The observation encoder (a pretrain ``Encoder``), checkpointed as module ``encoder``."""
 
-    def act(self, obs: Tensor, global_state: Tensor, deterministic: bool = False) -> tuple[Tensor, Tensor, Tensor]:
-        """Rollout: -> actions, log_prob, values (``deterministic``: the mean / most likely action)."""
+    def act(
+        self, obs: Tensor, global_state: Tensor, deterministic: bool = False, noise: Tensor | None = None
+    ) -> tuple[Tensor, Tensor, Tensor]:
+        """Rollout: -> actions, log_prob, values (``deterministic``: the mean / most likely action). ``noise``:
+        the sampling randomness (``distributions.action_noise(spec, B)``; drawn by the policy when None)."""
         ...
 
     def evaluate_actions(self, obs: Tensor, global_state: Tensor, actions: Tensor) -> tuple[Tensor, Tensor, Tensor]:
