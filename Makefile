@@ -35,11 +35,11 @@ setup:
 
 # the tests run in one process per core (pytest-xdist); `pytest tests/test_x.py` runs one file in-process
 test: setup lint
-	$(PY) -m pytest -n auto
+	$(PY) -m pytest -n auto --dist loadgroup
 
 # ruff (lint and format check) on everything; mypy on the library folders, which it reads as the
 # package `ma2cl` through a link (the repository root is the package).
-LIBRARY := core collect datasets pretrain finetune bench
+LIBRARY := core collect datasets pretrain finetune bench study
 lint: setup
 	$(PY) -m ruff check .
 	$(PY) -m ruff format --check .

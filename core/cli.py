@@ -46,6 +46,12 @@ JOBS: dict[str, tuple[str, str, str, str]] = {
     ),
     "eval": ("ma2cl.finetune.evaluate", "EvalConfig", "evaluate", "Evaluate a trained policy run."),
     "plot": ("ma2cl.finetune.plot", "PlotConfig", "plot", "Plot learning curves of runs as PNG."),
+    "study": (
+        "ma2cl.study.runner",
+        "StudyConfig",
+        "run_study",
+        "Run a study spec: a grid of collect, pretrain and fine-tune jobs, resumable, locally or on Ray.",
+    ),
     "demo": (
         "ma2cl.core.demo",
         "DemoConfig",

@@ -21,6 +21,34 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 DOCS = ROOT / "docs"
 
+STATISTICS = [
+    "## Statistics",
+    "",
+    'Results over seeds are reported as Agarwal et al. 2021 ("Deep Reinforcement Learning at the Edge of the '
+    'Statistical Precipice") recommend, with the estimators of their package rliable, computed by `core/stats.py` '
+    "(the same numbers as rliable 1.2.0 on the same input and seed; `tests/test_stats.py` checks each against "
+    "rliable):",
+    "",
+    "- **IQM**, the interquartile mean: the mean of the middle half of the runs' scores (`int(n / 4)` cut at each "
+    "end, so with 3 seeds nothing is cut and the IQM is the mean). The mean is given next to it.",
+    "- **95% interval**: the stratified percentile bootstrap, which resamples runs with replacement within each "
+    "task (for learning curves, at each evaluation), 50,000 resamples, seed 0.",
+    "- **Probability of improvement** P(X > Y): the chance that a run of X scores above a run of Y on the same "
+    "task (ties count half), averaged over tasks, with a bootstrap interval that resamples the runs of X and of Y "
+    "independently. The tables give P(final return > scratch's) for each variant.",
+    "- **Performance profiles** (`stats.performance_profile`, 2,000 resamples): the fraction of runs scoring above "
+    "each threshold, on scores normalised by reference returns (`stats.normalise`, e.g. a random policy's as 0 "
+    "and an expert's as 1). They say more than the tables once a study spans several tasks; none here does yet.",
+    "",
+    "Why not the Student-t interval used before: it describes the mean alone and assumes normally distributed "
+    "returns. The bootstrap assumes neither and gives intervals of one kind for the IQM, the median, "
+    "probabilities of improvement and profiles, over one task or several. It does not make 3 seeds enough: "
+    "3 runs have 10 distinct resamples and the interval cannot reach beyond the observed seeds, so it is "
+    "narrower than the t-interval and covers the true value less often than 95% of the time. Read it as the "
+    "spread of the seeds; more seeds narrow both.",
+    "",
+]
+
 
 def main() -> None:
     import importlib.util
@@ -46,6 +74,7 @@ def main() -> None:
         "Unless said otherwise the machine is the project's 2-core x86_64 CPU machine without a GPU, "
         "shared with other jobs while these ran (absolute rates drift; ratios are measured within one run).",
         "",
+        *STATISTICS,
     ]
 
     out += ["## `make demo`", ""]
@@ -102,7 +131,7 @@ def main() -> None:
                 out += [
                     "",
                     f"![{env_id} learning curves](img/{name})",
-                    f"*Mean evaluation return and 95% t-interval over seeds ({env_id}); `{cmd}`.*",
+                    f"*IQM evaluation return and stratified bootstrap 95% interval over seeds ({env_id}); `{cmd}`.*",
                 ]
         out.append("")
 

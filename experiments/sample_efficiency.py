@@ -3,9 +3,11 @@
 For each environment: collect a dataset, pretrain one MA2CL encoder per algorithm (``mlp`` for
 MAPPO, ``mat`` for MAT), then fine-tune each algorithm from scratch, from the pretrained encoder,
 and from scratch with the online MA2CL auxiliary loss, over several seeds. Writes per-run
-directories, ``curves_<env>.png`` (mean and 95% t-interval of the evaluation return) and
-``results.json`` / ``results.md`` (final returns, and the steps each variant needs to reach the
-from-scratch final return).
+directories, ``curves_<env>.png`` (IQM and stratified bootstrap 95% interval of the evaluation
+return over seeds) and ``results.json`` / ``results.md`` (final returns and areas under the curve as
+IQM [95% interval] and mean over seeds, the probability that a variant's run beats a from-scratch
+run, and the steps each variant's mean curve needs to reach the from-scratch final mean). The
+statistics are those of ``ma2cl.core.stats`` (rliable's estimators); with one seed no interval is given.
 
     python experiments/sample_efficiency.py --out runs/sample_efficiency --steps 200000 --seeds 0 1 2
 
@@ -16,15 +18,16 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import shlex
 import time
 from pathlib import Path
 
 import numpy as np
 
+from ma2cl.core import stats
 from ma2cl.core.config import parse
 from ma2cl.core.runs import read_metrics
+from ma2cl.core.stats_plots import plot_sample_efficiency
 
 ENVS = {
     # env id -> (collection args, fine-tune args). The paper's presets apply except where named: a
@@ -60,13 +63,35 @@ def eval_curve(run: Path) -> tuple[np.ndarray, np.ndarray]:
     return np.array([r["step"] for r in rows]), np.array([r["eval/mean_return"] for r in rows])
 
 
-def t_interval(values: np.ndarray) -> float:
-    """Half-width of the 95% Student-t interval of the mean (0 for one value)."""
-    n = len(values)
-    if n < 2:
-        return 0.0
-    t95 = {2: 12.706, 3: 4.303, 4: 3.182, 5: 2.776, 6: 2.571, 7: 2.447, 8: 2.365, 9: 2.306, 10: 2.262}
-    return t95.get(n, 1.96) * float(np.std(values, ddof=1)) / math.sqrt(n)
+STATS_SEED = 0
+"""Seed of every bootstrap interval of the study (reproducible tables and figures)."""
+
+
+def curve_summary(values: np.ndarray) -> dict:
+    """IQM over seeds at each evaluation of ``values: [seeds, evals]``, with its bootstrap 95% band
+    (``None`` for one seed)."""
+    if len(values) < 2:
+        return {"iqm": values[0].tolist(), "iqm_ci": None}
+    curve = stats.sample_efficiency({"curve": values[:, None, :]}, seed=STATS_SEED)["curve"]
+    return {"iqm": curve["iqm"], "iqm_ci": curve["iqm_ci"]}
+
+
+def seed_summary(values: list[float]) -> str:
+    """``IQM [low, high] (mean m)`` of one number per seed; ``value`` alone for one seed."""
+    if len(values) < 2:
+        return f"{values[0]:.1f}"
+    agg = stats.aggregate({"seeds": np.array(values)[:, None]}, seed=STATS_SEED)["seeds"]
+    low, high = agg["iqm_ci"]
+    return f"{agg['iqm']:.1f} [{low:.1f}, {high:.1f}] (mean {agg['mean']:.1f})"
+
+
+def improvement_summary(values: list[float], scratch: list[float]) -> str:
+    """``P [low, high]``: probability that a seed of this variant ends above a from-scratch seed."""
+    if len(values) < 2 or len(scratch) < 2:
+        return "-"
+    poi = stats.probability_of_improvement(np.array(values)[:, None], np.array(scratch)[:, None], seed=STATS_SEED)
+    low, high = poi["ci"]
+    return f"{poi['probability']:.2f} [{low:.2f}, {high:.2f}]"
 
 
 def steps_to_reach(steps: np.ndarray, mean: np.ndarray, target: float) -> float | None:
@@ -176,7 +201,7 @@ def main() -> None:
                 env_res[f"{algo}/{variant}"] = {
                     "steps": steps.tolist(),
                     "mean": values.mean(0).tolist(),
-                    "ci95": [t_interval(values[:, i]) for i in range(n)],
+                    **curve_summary(values),
                     "final": values[:, -1].tolist(),
                     "curve_mean": values.mean(1).tolist(),
                 }  # per seed: mean over evaluations
@@ -199,27 +224,22 @@ def main() -> None:
 
 
 def plot(env_id: str, env_res: dict, path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    """One panel per algorithm: each variant's IQM curve over seeds with its bootstrap 95% band."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
 
     algos = sorted({k.split("/")[0] for k in env_res})
-    fig, axes = plt.subplots(1, len(algos), figsize=(5 * len(algos), 3.6), squeeze=False)
-    for ax, algo in zip(axes[0], algos):
-        for key, r in env_res.items():
-            if not key.startswith(algo + "/"):
-                continue
-            s, m, c = np.array(r["steps"]), np.array(r["mean"]), np.array(r["ci95"])
-            ax.plot(s, m, label=key.split("/")[1])
-            ax.fill_between(s, m - c, m + c, alpha=0.2)
+    fig = Figure(figsize=(5 * len(algos), 3.6))
+    FigureCanvasAgg(fig)
+    for ax, algo in zip(fig.subplots(1, len(algos), squeeze=False)[0], algos):
+        runs = {k.split("/")[1]: r for k, r in env_res.items() if k.startswith(algo + "/")}
+        curves = {
+            name: stats.Curve(iqm=r["iqm"], iqm_ci=r["iqm_ci"] or [r["iqm"], r["iqm"]]) for name, r in runs.items()
+        }
+        plot_sample_efficiency(curves, next(iter(runs.values()))["steps"], ax=ax)
         ax.set_title(f"{env_id} - {algo.upper()}")
-        ax.set_xlabel("environment steps")
-        ax.set_ylabel("evaluation return")
-        ax.legend()
     fig.tight_layout()
     fig.savefig(path, dpi=110)
-    plt.close(fig)
 
 
 def markdown(results: dict) -> str:
@@ -234,15 +254,18 @@ def markdown(results: dict) -> str:
         lines += [
             f"**{env_id}**",
             "",
-            "| algorithm / variant | final return (mean +- 95% CI) | "
-            "mean over all evaluations (area under the curve, mean +- 95% CI) | steps to reach scratch final |",
-            "| --- | --- | --- | --- |",
+            "| algorithm / variant | final return: IQM [95% CI] (mean) | "
+            "mean over all evaluations (area under the curve): IQM [95% CI] (mean) | "
+            "P(final return > scratch's) [95% CI] | steps to reach scratch final |",
+            "| --- | --- | --- | --- | --- |",
         ]
         for key, r in env_res.items():
-            fin, auc = np.array(r["final"]), np.array(r["curve_mean"])
+            algo, variant = key.split("/")
+            scratch = env_res.get(f"{algo}/scratch")
+            poi = "-" if scratch is None or variant == "scratch" else improvement_summary(r["final"], scratch["final"])
             reach = r.get("steps_to_scratch_final")
             lines.append(
-                f"| {key} | {fin.mean():.1f} +- {t_interval(fin):.1f} | {auc.mean():.1f} +- {t_interval(auc):.1f} | "
+                f"| {key} | {seed_summary(r['final'])} | {seed_summary(r['curve_mean'])} | {poi} | "
                 f"{'not reached' if reach is None else int(reach)} |"
             )
         lines.append("")

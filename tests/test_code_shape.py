@@ -33,6 +33,7 @@ ALLOWED_IMPORTS = {
     "collect": {"core", "datasets", "collect"},
     "pretrain": {"core", "datasets", "pretrain"},
     "finetune": {"core", "collect", "datasets", "pretrain", "finetune"},
+    "study": {"core", "collect", "datasets", "pretrain", "finetune", "study"},
 }
 
 

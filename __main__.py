@@ -1,0 +1,3 @@
+from ma2cl.core.cli import main
+
+main()

@@ -1,0 +1,244 @@
+"""``ma2cl study SPEC --out DIR``: run a study's jobs stage by stage (collect, pretrain, finetune), resumably.
+
+Every job is the ordinary ``ma2cl`` command of its stage in a child process (``python -m ma2cl ...``) writing its
+log to ``DIR/logs/<job id>.log``. A job that finished is recorded in ``DIR/.study/done/`` and skipped on the next
+call; one that was interrupted (its output directory exists) is continued with ``--resume``, which every stage
+supports exactly. The jobs of a stage run in parallel on a local thread pool of ``--jobs`` slots (each slot
+waits on one child process), or with ``--ray ADDRESS`` as Ray tasks with the spec's CPU/GPU requests (``local``
+starts a Ray instance on this machine). A job whose dependency failed is not started; the call ends with the
+failed ids and exit code 2.
+
+    ma2cl study experiments/studies/cheetah6x1.toml --out runs/study --dry-run
+    ma2cl study experiments/studies/cheetah6x1.toml --out runs/study --jobs 2
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import time
+from concurrent.futures import FIRST_COMPLETED, Future, ThreadPoolExecutor, wait
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Annotated
+
+import tyro
+
+from ma2cl.core.errors import UserError
+from ma2cl.core.jsonio import read_json, write_json
+from ma2cl.study.spec import STAGES, Job, Study, load_study
+
+
+@dataclass
+class StudyConfig:
+    """Run (or list) the jobs of a study spec: collections, pretraining jobs and fine-tuning runs."""
+
+    spec: Annotated[Path, tyro.conf.Positional]
+    """The study spec file (TOML or JSON; see study/spec.py and experiments/studies/)."""
+    out: Path = Path("runs/study")
+    """Study directory: every job's output, logs and the record of finished jobs."""
+    dry_run: bool = False
+    """Print one line per job (start, resume or done) and start nothing."""
+    jobs: int | None = None
+    """Jobs run at once on this machine (unset = its CPUs // the spec's cpus per run)."""
+    ray: str | None = None
+    """Run the jobs as Ray tasks on the cluster at this address ('auto' = the running one, 'local' = start one
+    here). Needs the optional dependency ma2cl[ray]."""
+    stages: tuple[str, ...] = STAGES
+    """Stages to run (later stages need the outputs of earlier ones)."""
+
+
+def done_marker(out: Path, job: Job) -> Path:
+    return out / ".study" / "done" / (job.id.replace("/", "__") + ".json")
+
+
+def job_status(out: Path, job: Job) -> str:
+    """done (recorded as finished), resume (its output exists: interrupted) or start."""
+    if done_marker(out, job).is_file():
+        return "done"
+    if job.out.is_dir() and any(job.out.iterdir()):
+        return "resume"
+    return "start"
+
+
+def command_line(job: Job, resume: bool) -> list[str]:
+    """The child process's command line: this interpreter running the ``ma2cl`` package."""
+    return [sys.executable, "-m", "ma2cl", *job.argv(resume)]
+
+
+def child_env(job: Job) -> dict[str, str]:
+    """The child's environment: torch / OpenMP threads = the job's CPUs; no progress bars (logs are files)."""
+    threads = str(max(1, int(job.cpus)))
+    return {**os.environ, "OMP_NUM_THREADS": threads, "MKL_NUM_THREADS": threads, "PYTHONUNBUFFERED": "1"}
+
+
+def run_child(argv: list[str], log: str, env: dict[str, str]) -> tuple[int, float]:
+    """Run one job's process with its output into ``log``; -> (exit code, seconds)."""
+    Path(log).parent.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    with open(log, "a") as f:
+        f.write(f"$ {' '.join(argv[2:])}\n")
+        f.flush()
+        rc = subprocess.run(argv, stdout=f, stderr=subprocess.STDOUT, env=env, stdin=subprocess.DEVNULL).returncode
+    return rc, time.perf_counter() - t0
+
+
+class LocalBackend:
+    """A thread pool of ``slots`` threads, each waiting on one child process."""
+
+    def __init__(self, slots: int):
+        self.pool = ThreadPoolExecutor(max_workers=slots)
+        self.running: dict[Future, Job] = {}
+
+    def submit(self, job: Job, argv: list[str], log: str) -> None:
+        self.running[self.pool.submit(run_child, argv, log, child_env(job))] = job
+
+    def wait_one(self) -> tuple[Job, int, float]:
+        """Block until one submitted job ends; -> (job, exit code, seconds)."""
+        finished, _ = wait(self.running, return_when=FIRST_COMPLETED)
+        future = next(iter(finished))
+        return self.running.pop(future), *future.result()
+
+    def close(self) -> None:
+        self.pool.shutdown(wait=True, cancel_futures=True)
+
+
+class RayBackend:
+    """One Ray task per job, with the job's CPU and GPU request; the task runs the job's child process on its node
+    (the study directory must be a path every node sees)."""
+
+    def __init__(self, address: str):
+        try:
+            import ray
+        except ImportError:
+            raise UserError(
+                "--ray: Ray is not installed; install the optional dependency: pip install 'ma2cl[ray]'"
+            ) from None
+        self.ray = ray
+        if not ray.is_initialized():
+            if address == "local":
+                ray.init(num_cpus=os.cpu_count(), include_dashboard=False, log_to_driver=False)
+            else:
+                ray.init(address=address, include_dashboard=False, log_to_driver=False)
+        self.remote = ray.remote(run_child)
+        self.running: dict = {}
+
+    def submit(self, job: Job, argv: list[str], log: str) -> None:
+        ref = self.remote.options(num_cpus=job.cpus, num_gpus=job.gpus).remote(argv, log, child_env(job))
+        self.running[ref] = job
+
+    def wait_one(self) -> tuple[Job, int, float]:
+        ready, _ = self.ray.wait(list(self.running), num_returns=1)
+        return self.running.pop(ready[0]), *self.ray.get(ready[0])
+
+    def close(self) -> None:
+        for ref in self.running:
+            self.ray.cancel(ref, force=True)
+
+
+def dry_run(study: Study, out: Path) -> None:
+    """One line per job: its status and command."""
+    for job in study.jobs:
+        status = job_status(out, job)
+        print(f"{status:<6} {job.id}: ma2cl {' '.join(job.argv(status == 'resume'))}")
+    counts = {s: sum(job_status(out, j) == s for j in study.jobs) for s in ("start", "resume", "done")}
+    print(f"study {study.name}: {len(study.jobs)} jobs ({', '.join(f'{v} to {k}' for k, v in counts.items())})")
+
+
+def record(out: Path, study: Study) -> None:
+    """``DIR/study.json``: the spec file's text and every job's resolved command (what the study ran)."""
+    out.mkdir(parents=True, exist_ok=True)
+    saved = out / "study.json"
+    text = study.source.read_text()
+    if saved.is_file() and read_json(saved).get("name") not in (None, study.name):
+        raise UserError(f"--out {out}: holds study {read_json(saved)['name']!r}, not {study.name!r}; choose another")
+    jobs = [{"id": j.id, "argv": ["ma2cl", *j.argv()], "deps": list(j.deps)} for j in study.jobs]
+    write_json(saved, {"name": study.name, "spec_file": str(study.source), "spec": text, **study.meta, "jobs": jobs})
+
+
+class Progress:
+    """Records each job that ends (its done marker) and prints one line for it."""
+
+    def __init__(self, out: Path, total: int):
+        self.out, self.total, self.finished = out, total, 0
+        self.failed: list[str] = []
+
+    def report(self, job: Job, rc: int, seconds: float) -> None:
+        self.finished += 1
+        if rc == 0:
+            write_json(done_marker(self.out, job), {"id": job.id, "seconds": round(seconds, 1), "argv": job.argv()})
+        else:
+            self.failed.append(job.id)
+        state = "done" if rc == 0 else f"FAILED (exit {rc}; log {self.out / 'logs' / (job.id + '.log')})"
+        print(f"study: [{self.finished}/{self.total}] {job.id} {state} in {seconds:.0f} s", flush=True)
+
+
+def schedule(study: Study, out: Path, backend, stages: tuple[str, ...]) -> list[str]:
+    """Start every unfinished job of ``stages`` as soon as the jobs it refers to are done; -> ids of the jobs that
+    failed or could not start."""
+    todo = {j.id: j for j in study.jobs if j.stage in stages and job_status(out, j) != "done"}
+    progress = Progress(out, len(todo))
+    blocked: list[str] = []
+    try:
+        while todo or backend.running:
+            for job in list(todo.values()):
+                bad = [d for d in job.deps if d in progress.failed or d in blocked]
+                if bad:
+                    print(f"study: {job.id} not started: {', '.join(bad)} did not finish", flush=True)
+                    blocked.append(todo.pop(job.id).id)
+                elif all(_is_done(out, study, d) for d in job.deps):
+                    resume = job_status(out, job) == "resume"
+                    backend.submit(job, command_line(job, resume), str(out / "logs" / (job.id + ".log")))
+                    del todo[job.id]
+            if not backend.running:  # what is left waits on jobs outside --stages that have not run
+                for job in todo.values():
+                    print(f"study: {job.id} not started: needs {', '.join(job.deps)} (not in --stages)", flush=True)
+                blocked += list(todo)
+                break
+            progress.report(*backend.wait_one())
+    finally:
+        backend.close()
+    return progress.failed + blocked
+
+
+def run_study(cfg: StudyConfig) -> Path:
+    """Run every job of the spec that has not finished; returns the study directory."""
+    unknown = [s for s in cfg.stages if s not in STAGES]
+    if unknown:
+        raise UserError(f"--stages {' '.join(unknown)}: expected some of {', '.join(STAGES)}")
+    out = Path(cfg.out)
+    study = load_study(cfg.spec, out)
+    if cfg.dry_run:
+        dry_run(study, out)
+        return out
+    if cfg.jobs is not None and cfg.jobs < 1:
+        raise UserError(f"--jobs {cfg.jobs}: expected 1 or more")
+    record(out, study)
+    backend = RayBackend(cfg.ray) if cfg.ray else LocalBackend(cfg.jobs or default_slots(study))
+    t0 = time.perf_counter()
+    failed = schedule(study, out, backend, tuple(cfg.stages))
+    finished = sum(job_status(out, j) == "done" for j in study.jobs)
+    print(
+        f"study {study.name}: {finished}/{len(study.jobs)} jobs done in {time.perf_counter() - t0:.0f} s; "
+        f"outputs in {out}, logs in {out / 'logs'}",
+        flush=True,
+    )
+    if failed:
+        more = " ..." if len(failed) > 5 else ""
+        raise UserError(
+            f"study {study.name}: {len(failed)} job(s) did not finish: {', '.join(failed[:5])}{more}; "
+            f"fix and rerun the same command to continue"
+        )
+    return out
+
+
+def _is_done(out: Path, study: Study, job_id: str) -> bool:
+    job = next(j for j in study.jobs if j.id == job_id)
+    return job_status(out, job) == "done"
+
+
+def default_slots(study: Study) -> int:
+    """Jobs at once on this machine: its CPUs // the spec's CPUs per run (at least 1)."""
+    cpus = float(study.meta.get("cpus", 1.0)) or 1.0
+    return max(1, int((os.cpu_count() or 1) // cpus))

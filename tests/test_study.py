@@ -1,0 +1,212 @@
+"""``ma2cl study``: spec validation, the committed specs' dry runs, a tiny study run end to end (local pool and a
+local Ray instance give the same results), skipping finished jobs, resuming interrupted ones, failures."""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import pytest
+from safetensors.torch import load_file
+
+from ma2cl.core.cli import main
+from ma2cl.core.errors import UserError
+from ma2cl.study.runner import StudyConfig, done_marker, job_status, run_study
+from ma2cl.study.spec import load_study
+
+pytestmark = pytest.mark.xdist_group("study")  # one worker runs the tiny study once (make test: --dist loadgroup)
+
+ROOT = Path(__file__).resolve().parents[1]
+STUDIES = sorted((ROOT / "experiments" / "studies").glob("*.toml"))
+
+TINY_ENV = ["--obs", "kin", "--act", "pid", "--agents", "2", "--episode-steps", "8"]
+TINY_FT = [
+    *TINY_ENV,
+    *("--steps", "32", "--envs", "2", "--rollout", "8", "--epochs", "1", "--minibatches", "2"),
+    *("--eval-every", "0", "--eval-episodes", "1", "--workers", "0", "--no-tensorboard", "--no-progress"),
+    *("--hidden", "16", "--embed-dim", "16"),
+]
+
+
+def toml_list(args: list[str]) -> str:
+    return "[" + ", ".join(f'"{a}"' for a in args) + "]"
+
+
+def tiny_spec(tmp: Path, variants: str, collect_args: list[str] | None = None, seeds: str = "[0]") -> Path:
+    collect = collect_args or ["drones/flock", *TINY_ENV, "--policy", "random", "--episodes", "3", "--workers", "0"]
+    pre = ["{collect.random}", "--objective", "ma2cl", "--encoder", "mlp", "--steps", "3", "--batch", "8"]
+    spec = tmp / "tiny.toml"
+    spec.write_text(
+        f'[study]\nname = "tiny"\nseeds = {seeds}\n\n'
+        f"[collect.random]\nargs = {toml_list([*collect, '--no-progress'])}\n\n"
+        f"[pretrain.ma2cl-mappo]\nargs = {toml_list([*pre, '--embed-dim', '16', '--no-progress'])}\n\n"
+        f'[finetune]\nenvs = ["drones/flock"]\nalgos = ["mappo"]\nargs = {toml_list(TINY_FT)}\n\n'
+        f"[finetune.variants]\n{variants}\n"
+    )
+    return spec
+
+
+FROZEN = 'scratch = []\nfrozen = ["--encoder", "{pretrain.ma2cl-{algo}}", "--encoder-mode", "frozen"]'
+
+
+def write(tmp: Path, text: str) -> Path:
+    p = tmp / "s.toml"
+    p.write_text(text)
+    return p
+
+
+# ----------------------------------------------------------------------------- the spec
+
+
+def test_grid_expands_env_algo_variant_seed_with_references(tmp_path):
+    spec = write(
+        tmp_path,
+        '[study]\nseeds = [3, 4]\n[collect.d]\nargs = ["drones/flock"]\n'
+        '[pretrain.p]\nargs = ["{collect.d}", "--val-every", "{seed}"]\nper_seed = true\n'
+        '[finetune]\nenvs = ["drones/flock", "mamujoco/Ant-4x2"]\nalgos = ["mappo", "mat"]\n'
+        'algo_args = {mat = ["--clip", "0.2"]}\n'
+        "[finetune.variants]\nscratch = []\n"
+        'pre = {args = ["--encoder", "{pretrain.p}"], algos = ["mappo"], envs = ["drones/flock"]}\n',
+    )
+    study = load_study(spec, tmp_path / "out")
+    ids = [j.id for j in study.jobs]
+    assert ids[:3] == ["collect/d", "pretrain/p/seed-3", "pretrain/p/seed-4"]
+    ft = study.stage("finetune")
+    assert len(ft) == 2 * 2 * 2 + 2  # scratch on every env x algo x seed, pre on flock/mappo only
+    pre = [j for j in ft if "/pre/" in j.id]
+    assert [j.id for j in pre] == ["finetune/flock/mappo/pre/seed-3", "finetune/flock/mappo/pre/seed-4"]
+    for j in pre:  # each seed's run uses the pretraining job of its own seed
+        assert j.deps == (f"pretrain/p/seed-{j.seed}",)
+        assert str(tmp_path / "out" / "pretrain" / "p" / f"seed-{j.seed}") in j.args
+    mat = next(j for j in ft if "/mat/" in j.id)
+    assert mat.args[mat.args.index("--clip") + 1] == "0.2"
+    assert study.stage("pretrain")[0].args[-1] == "3"  # {seed} replaced
+    assert len(set(ids)) == len(ids) and len({j.out for j in study.jobs}) == len(ids)
+
+
+@pytest.mark.parametrize(
+    "text, message",
+    [
+        ("[study]\nseeds = []\n", "seeds: expected a non-empty list"),
+        ("[study]\nname = 'x'\nbudget = 3\n", "unknown key(s) budget"),
+        ('[collect.d]\nargs = "drones/flock"\n', "expected a list of strings"),
+        ('[collect.d]\nargs = ["drones/flock", "--out", "x"]\n', "--out: set by the study runner"),
+        (
+            '[collect.d]\nargs = ["x"]\nper_seed = true\n[pretrain.p]\nargs = ["--seed=1"]\nper_seed = true\n',
+            "--seed=1: set",
+        ),
+        ('[pretrain.p]\nargs = ["{collect.nope}"]\n', "{collect.nope}: no [collect.nope] in the spec"),
+        ('[finetune]\nenvs = ["drones/flock"]\n[finetune.variants]\na = ["{algoo}"]\n', "unknown variable {algoo}"),
+        ('[finetune]\nenvs = ["drones/flock"]\n', "expected a table of at least one variant"),
+        ("[finetune\n", "not a valid TOML file"),
+        ("[study]\nname = 'x'\n", "no jobs"),
+        ('[collect.a]\nargs = ["{train.b}"]\n[train.b]\nargs = ["{collect.a}"]\n', "circular references"),
+    ],
+)
+def test_bad_specs_name_the_file_and_key(tmp_path, text, message):
+    spec = write(tmp_path, text)
+    with pytest.raises(UserError) as e:
+        load_study(spec, tmp_path / "out")
+    assert message in str(e.value) and str(spec) in str(e.value)
+
+
+def test_per_seed_pretraining_needs_a_seeded_user(tmp_path):
+    spec = write(
+        tmp_path,
+        '[collect.d]\nargs = ["drones/flock"]\n[pretrain.p]\nargs = ["{collect.d}"]\nper_seed = true\n'
+        '[pretrain.q]\nargs = ["{pretrain.p}"]\n',
+    )
+    with pytest.raises(UserError, match="per seed"):
+        load_study(spec, tmp_path / "out")
+
+
+@pytest.mark.parametrize("spec", STUDIES, ids=[p.stem for p in STUDIES])
+def test_committed_studies_dry_run(spec, tmp_path, capsys):
+    """Every committed study parses, and --dry-run lists one line per job (all to start in a fresh directory)."""
+    assert STUDIES, "experiments/studies/ holds no study spec"
+    main_code = _cli(["study", str(spec), "--out", str(tmp_path / "s"), "--dry-run"])
+    lines = capsys.readouterr().out.splitlines()
+    study = load_study(spec, tmp_path / "s")
+    assert main_code == 0
+    assert len(lines) == len(study.jobs) + 1
+    assert all(line.startswith("start ") for line in lines[:-1])
+    assert lines[-1].startswith(f"study {study.name}: {len(study.jobs)} jobs")
+    assert not (tmp_path / "s").exists()  # a dry run writes nothing
+
+
+def _cli(argv: list[str]) -> int:
+    with pytest.raises(SystemExit) as e:
+        main(argv)
+    return int(e.value.code or 0)
+
+
+# ----------------------------------------------------------------------------- running
+
+
+@pytest.fixture(scope="module")
+def local_study(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("study")
+    spec = tiny_spec(tmp, FROZEN)
+    out = run_study(StudyConfig(spec=spec, out=tmp / "local", jobs=2))
+    return spec, out
+
+
+def test_tiny_study_runs_every_stage(local_study, capsys):
+    spec, out = local_study
+    study = load_study(spec, out)
+    assert [job_status(out, j) for j in study.jobs] == ["done"] * 4
+    frozen = out / "finetune" / "flock" / "mappo" / "frozen" / "seed-0"
+    assert (frozen / "checkpoints" / "last" / "policy.safetensors").is_file()
+    assert (
+        str(out / "pretrain" / "ma2cl-mappo") in (out / "logs" / "finetune/flock/mappo/frozen/seed-0.log").read_text()
+    )
+    # the frozen encoder is the pretrained one
+    pre = load_file(out / "pretrain" / "ma2cl-mappo" / "checkpoints" / "last" / "encoder.safetensors")
+    ft = load_file(frozen / "checkpoints" / "last" / "encoder.safetensors")
+    assert pre.keys() == ft.keys() and all((pre[k] == ft[k]).all() for k in pre)
+    # a second call starts nothing: every job is recorded as done
+    run_study(StudyConfig(spec=spec, out=out))
+    assert "0 job(s)" not in capsys.readouterr().out and all(job_status(out, j) == "done" for j in study.jobs)
+
+
+def test_interrupted_job_is_resumed(local_study, capsys):
+    spec, out = local_study
+    study = load_study(spec, out)
+    job = next(j for j in study.jobs if j.id.endswith("scratch/seed-0"))
+    before = (job.out / "metrics.jsonl").read_text()
+    done_marker(out, job).unlink()  # as if the study was stopped before the run was recorded
+    assert job_status(out, job) == "resume"
+    run_study(StudyConfig(spec=spec, out=out))
+    assert job_status(out, job) == "done"
+    log = (out / "logs" / (job.id + ".log")).read_text()
+    commands = [line for line in log.splitlines() if line.startswith("$ ma2cl finetune")]
+    assert len(commands) == 2 and commands[1].endswith("--resume") and not commands[0].endswith("--resume")
+    assert (job.out / "metrics.jsonl").read_text() == before  # nothing trained twice
+
+
+def test_failed_job_blocks_its_dependents(tmp_path, capsys):
+    spec = tiny_spec(tmp_path, FROZEN, collect_args=["drones/flock", "--agents", "0", "--workers", "0"])
+    with pytest.raises(UserError, match="did not finish: collect/random"):
+        run_study(StudyConfig(spec=spec, out=tmp_path / "out", stages=("collect", "pretrain")))
+    out = capsys.readouterr().out
+    assert "collect/random FAILED" in out and "pretrain/ma2cl-mappo not started" in out
+    assert "--agents" in (tmp_path / "out" / "logs" / "collect" / "random.log").read_text()
+
+
+def test_ray_backend_gives_the_local_results(local_study, tmp_path):
+    """The same study as Ray tasks on a local Ray instance: the same trained weights as the local pool's."""
+    ray = pytest.importorskip("ray")
+    spec, local = local_study
+    for part in ("collect", "pretrain", ".study"):  # the fine-tuning stage is compared; it starts from the same data
+        shutil.copytree(local / part, tmp_path / "ray" / part)
+    for marker in (tmp_path / "ray" / ".study" / "done").glob("finetune__*"):
+        marker.unlink()
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    try:
+        out = run_study(StudyConfig(spec=spec, out=tmp_path / "ray", ray="auto", stages=("finetune",)))
+    finally:
+        ray.shutdown()
+    for variant in ("scratch", "frozen"):
+        rel = Path("finetune/flock/mappo") / variant / "seed-0" / "checkpoints" / "last" / "policy.safetensors"
+        a, b = load_file(local / rel), load_file(out / rel)
+        assert a.keys() == b.keys() and all(bool((a[k] == b[k]).all()) for k in a)
