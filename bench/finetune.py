@@ -49,7 +49,10 @@ class FinetuneBenchConfig:
     preset: Literal["auto", "default", "maqc", "mamujoco"] = "auto"
     """PPO epochs / minibatches etc. of this preset (auto = from the env id)."""
     seed: int = 0
-    """Seed."""
+    """Seed (with --seeds S: seeds seed .. seed + S - 1)."""
+    seeds: int = 0
+    """S > 0: instead, aggregate steps/s of S seeds trained as one batched run (--seeds) against the same S seeds
+    run one after another as single runs, with the same workers and presets (``speedup`` = their ratio)."""
     json_out: Path | None = None
     """Also write the results as JSON here."""
 
@@ -83,8 +86,9 @@ def bench_shape(env: EnvOptions, algo: str, cfg: FinetuneBenchConfig) -> tuple[i
     return n_envs, rollout
 
 
-def train_sps(env: EnvOptions, algo: str, cfg: FinetuneBenchConfig) -> dict:
-    """A short fine-tuning run with E environments in W workers; steps/s and where the time went."""
+def train_sps(env: EnvOptions, algo: str, cfg: FinetuneBenchConfig, seeds: tuple[int, ...] = ()) -> dict:
+    """A short fine-tuning run with E environments in W workers; steps/s and where the time went. ``seeds``: the
+    seed-batched run of these seeds (steps/s of all of them together)."""
     from ma2cl.core.runs import read_metrics
     from ma2cl.finetune.train import FinetuneConfig, finetune
 
@@ -100,6 +104,7 @@ def train_sps(env: EnvOptions, algo: str, cfg: FinetuneBenchConfig) -> dict:
                 workers=cfg.workers,
                 steps=cfg.updates * n_envs * rollout,
                 seed=cfg.seed,
+                seeds=seeds,
                 out=Path(tmp) / "run",
                 eval_every=0,
                 final_eval=False,
@@ -108,8 +113,52 @@ def train_sps(env: EnvOptions, algo: str, cfg: FinetuneBenchConfig) -> dict:
                 progress=False,
             )
         )
-        rows = read_metrics(run)
-    return {"envs": n_envs, "batch": n_envs * rollout, **time_shares(rows, n_envs * rollout)}
+        rows = read_metrics(run / f"seed-{seeds[0]}" if seeds else run)
+    batch = n_envs * rollout * max(len(seeds), 1)  # every seed's steps in the times each seed's row logs
+    return {"envs": n_envs * max(len(seeds), 1), "batch": batch, **time_shares(rows, batch)}
+
+
+def seeds_row(env_id: str, env: EnvOptions, algo: str, cfg: FinetuneBenchConfig) -> dict:
+    """--seeds S: the batched run of S seeds and the same S seeds one after another, measured now."""
+    seeds = tuple(range(cfg.seed, cfg.seed + cfg.seeds))
+    batched = train_sps(env, algo, cfg, seeds)
+    separate_s = 0.0
+    for s in seeds:
+        one = train_sps(env, algo, FinetuneBenchConfig(**{**vars(cfg), "seed": s}))
+        separate_s += one["timed_s"]
+    separate_sps = batched["batch"] * (cfg.updates - 1) / separate_s
+    raw = raw_env_sps(env, batched["envs"], cfg.workers, cfg.raw_steps, cfg.seed)
+    return {
+        "env": env_id,
+        "algo": algo,
+        "seeds": cfg.seeds,
+        "workers": cfg.workers,
+        "batched_steps_per_s": batched["train_sps"],
+        "separate_steps_per_s": separate_sps,
+        "speedup": batched["train_sps"] / separate_sps,
+        "learner_share": 1.0 - batched["train_sps"] / raw,
+        "raw_sps": raw,
+    }
+
+
+def bench_seeds(cfg: FinetuneBenchConfig) -> list[dict]:
+    """``--seeds S``: one row per env x algorithm (printed; ``--json-out`` writes ``{"results": rows}``)."""
+    print(f"{'env':<28} {'algo':<6} {'seeds':>5} {'batched/s':>10} {'separate/s':>11} {'speedup':>8} {'learner':>8}")
+    results = []
+    for env_id in cfg.envs:
+        env = env_options(env_id)
+        for algo in cfg.algos:
+            row = seeds_row(env_id, env, algo, cfg)
+            results.append(row)
+            print(
+                f"{env_id:<28} {algo:<6} {cfg.seeds:>5} {row['batched_steps_per_s']:>10.0f} "
+                f"{row['separate_steps_per_s']:>11.0f} {row['speedup']:>7.2f}x {100 * row['learner_share']:>7.0f}%",
+                flush=True,
+            )
+    if cfg.json_out is not None:
+        cfg.json_out.parent.mkdir(parents=True, exist_ok=True)
+        cfg.json_out.write_text(json.dumps({"results": results}, indent=2) + "\n")
+    return results
 
 
 def time_shares(rows: list[dict], batch: int) -> dict:
@@ -147,6 +196,10 @@ def bench_finetune(cfg: FinetuneBenchConfig) -> list[dict]:
         if v is not None and v < 1:
             raise UserError(f"--{name.replace('_', '-')} {v}: expected a positive number")
     torch.set_num_threads(1)
+    if cfg.seeds < 0:
+        raise UserError(f"--seeds {cfg.seeds}: expected 0 (single runs) or more")
+    if cfg.seeds:
+        return bench_seeds(cfg)
     results = []
     print(
         f"{'env':<28} {'algo':<6} {'envs':>5} {'batch':>6} {'raw env/s':>10} {'train/s':>8} {'env wait':>9} "

@@ -36,15 +36,22 @@ import numpy as np
 import tyro
 
 from ma2cl.collect.drones.options import DronesOptions
-from ma2cl.collect.policies import BehaviourPolicy, make_policy
+from ma2cl.collect.policies import BehaviourPolicy, make_policy, policy_record
 from ma2cl.collect.registry import EnvOptions, make_env, options_from_json
 from ma2cl.core.config import to_dict
 from ma2cl.core.env import TeamEnv, TeamSpec
 from ma2cl.core.errors import UserError
 from ma2cl.core.progress import progress
 from ma2cl.core.seeds import collection_episode_seed
-from ma2cl.datasets.format import MANIFEST, Episode
-from ma2cl.datasets.writer import LOCK_FILE, DatasetLock, ShardWriter, shard_name, write_manifest
+from ma2cl.datasets.format import MANIFEST, SHARD_LIMITS, Episode
+from ma2cl.datasets.writer import (
+    LOCK_FILE,
+    DatasetLock,
+    ShardWriter,
+    record_mean_return,
+    shard_name,
+    write_manifest,
+)
 
 RESUME_IGNORED = ("episodes", "workers", "resume", "progress", "out")
 """Options that may change on --resume; everything else must match the dataset's collector config."""
@@ -61,7 +68,8 @@ class CollectConfig:
     env: Annotated[EnvOptions, tyro.conf.OmitArgPrefixes] = field(default_factory=DronesOptions)
     """Environment and its options (those of its family)."""
     policy: str = "random"
-    """Behaviour policy: random, zero, scripted (drones) or the directory of a trained fine-tune run."""
+    """Behaviour policy: random, zero, scripted (drones), the directory of a trained fine-tune run (its last
+    checkpoint) or one checkpoint of it (RUN/checkpoints/<step>; `ma2cl tiers RUN` lists them)."""
     episodes: int = 100
     """Number of episodes the dataset should hold (with --resume: the total to reach)."""
     workers: int = 1
@@ -233,7 +241,12 @@ def _existing(cfg: CollectConfig, spec: TeamSpec) -> tuple[set[int], int, int]:
             f"--resume: {cfg.out / MANIFEST} was collected with another environment (field(s) {diff} "
             f"differ); resume with the same environment options"
         )
-    saved = _family_options(manifest.get("meta", {}).get("collector", {}), "env", f"{cfg.out / MANIFEST}: collector")
+    if "collector" not in manifest.get("meta", {}):
+        raise UserError(
+            f"--resume: {cfg.out / MANIFEST} was not written by 'ma2cl collect' (behaviour policy "
+            f"{manifest.get('meta', {}).get('policy')}); collect into a new directory"
+        )
+    saved = _family_options(manifest["meta"]["collector"], "env", f"{cfg.out / MANIFEST}: collector")
     now = to_dict(cfg)
     diff = [k for k in now if k not in RESUME_IGNORED and k in saved and saved[k] != now[k]]
     if diff:
@@ -266,6 +279,7 @@ def collect(cfg: CollectConfig) -> dict:
         done, attempt, steps_held = _start_attempt(cfg, out, spec, policy)
         todo = [e for e in range(cfg.episodes) if e not in done]
         if not todo:
+            _record_mean_return(out)
             print(f"collect: {out} already holds all {cfg.episodes} episodes")
             return {"episodes": 0, "steps": 0, "seconds": 0.0, "steps_per_s": 0.0, "workers": []}
         tally = _Tally(progress(total=cfg.episodes, desc="collect", unit="ep", initial=len(done), enabled=cfg.progress))
@@ -280,6 +294,7 @@ def collect(cfg: CollectConfig) -> dict:
             raise UserError(_failure_message(out, e, len(done) + tally.episodes)) from None
         finally:
             tally.bar.close()
+        _record_mean_return(out)
     seconds = time.perf_counter() - tally.t0
     print(
         f"collect: {out}: {len(done) + tally.episodes} episodes, {steps_held + tally.steps} steps "
@@ -301,23 +316,39 @@ def _start_attempt(cfg: CollectConfig, out: Path, spec: TeamSpec, policy: Behavi
 
     started = datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds")
     attempt_meta = {"started": started, "workers": cfg.workers, "episodes": cfg.episodes}
+    record = policy_record(cfg.policy, policy)
     try:
         if not cfg.resume:
             write_manifest(
                 out,
                 spec,
-                {"policy": policy.describe(), "collector": to_dict(cfg), "attempts": [{"attempt": 0, **attempt_meta}]},
+                {"policy": record, "collector": to_dict(cfg), "attempts": [{"attempt": 0, **attempt_meta}]},
             )
             return set(), 0, 0
         done, attempt, steps_held = _existing(cfg, spec)
         manifest = read_json(out / MANIFEST)
         meta = manifest["meta"]
+        _check_same_policy(out, meta.get("policy"), record)
         meta.setdefault("attempts", []).append({"attempt": attempt, **attempt_meta})
         meta["collector"] = to_dict(cfg)
-        write_manifest(out, spec, meta, created=manifest.get("created"))
+        write_manifest(out, spec, meta, created=manifest.get("created"), shard_limits=manifest.get(SHARD_LIMITS))
         return done, attempt, steps_held
     except OSError as e:
         raise UserError(f"--out {out}: cannot write there ({_os_reason(e)}); nothing new was collected") from None
+
+
+def _check_same_policy(out: Path, saved: dict | None, now: dict) -> None:
+    """On --resume: UserError if the behaviour policy is not the one that collected ``out`` (e.g. ``--policy
+    RUN`` whose last checkpoint moved on since); fields only one of the two records are not compared."""
+    if not isinstance(saved, dict):
+        return
+    diff = sorted(k for k in saved.keys() & now.keys() if saved[k] != now[k])
+    if diff:
+        pin = f"; pass --policy {saved['checkpoint']} to continue with that checkpoint" if "checkpoint" in saved else ""
+        raise UserError(
+            f"--resume: {out / MANIFEST} was collected by another behaviour policy (field(s) {diff} differ: saved "
+            f"{[saved[k] for k in diff]}, now {[now[k] for k in diff]}){pin}"
+        )
 
 
 def _committed(out: Path) -> int | None:
@@ -331,6 +362,14 @@ def _committed(out: Path) -> int | None:
         return n
     except Exception:  # only for the message of a failure already being reported
         return None
+
+
+def _record_mean_return(out: Path) -> None:
+    """Store the dataset's mean episode return in its manifest (``meta.mean_return``)."""
+    try:
+        record_mean_return(out)
+    except OSError as e:
+        raise UserError(f"--out {out}: cannot write {MANIFEST} ({_os_reason(e)}); the episodes are kept") from None
 
 
 def _failure_message(out: Path, e: _ShardWriteFailed | _WorkerDied, reported: int) -> str:

@@ -5,10 +5,12 @@ Every policy is a ``BehaviourPolicy``, driven once per episode and once per step
     policy.reset(first_step, seed)     # seed: the episode's seed (so an episode does not depend
     actions = policy.act(step)         #   on which worker collects it); actions [N, A] or [N]
 
-``describe()`` is what a dataset records as its behaviour policy.
+``describe()`` is what a dataset records as its behaviour policy (:func:`policy_record` adds, for a
+trained run, the checkpoint it loaded and its step).
 
 ``--policy NAME`` is looked up in ``POLICIES`` (``register_policy`` adds to it); ``--policy DIR``
-is a trained run, loaded by the loader registered under the entry-point group
+is a trained run (its last checkpoint) or one checkpoint of it (``RUN/checkpoints/<step>``), loaded by
+the loader registered under the entry-point group
 ``ma2cl.behaviour_policies`` with the name ``run`` (fine-tuning's, declared in pyproject.toml), so
 collection imports no training code.
 """
@@ -137,3 +139,24 @@ def make_policy(name: str, spec: TeamSpec, noise: float = 0.3, deterministic: bo
             f"(written by 'ma2cl finetune')"
         )
     return run_loader()(path, spec, deterministic)
+
+
+def policy_record(name: str, policy: BehaviourPolicy) -> dict:
+    """What a dataset records as its behaviour policy (manifest ``meta.policy``): ``policy.describe()`` and, for
+    a trained run (``--policy DIR``) in the run layout of ``ma2cl.core.runs``, its run directory, the checkpoint
+    directory it loaded and that checkpoint's step (a directory in another layout, which a registered loader
+    may read, records only ``describe()``)."""
+    record = dict(policy.describe())
+    if name in POLICIES:
+        return record
+    from ma2cl.core.jsonio import read_json
+    from ma2cl.core.runs import CHECKPOINTS, resolve_checkpoint
+
+    try:
+        ckpt = resolve_checkpoint(Path(name)).resolve()
+        step = int(read_json(ckpt / "training_state" / "state.json")["step"])
+    except (UserError, KeyError, TypeError, ValueError):
+        return record
+    run_dir = ckpt.parent.parent if ckpt.parent.name == CHECKPOINTS else Path(name).resolve()
+    record.update({"run_dir": str(run_dir), "checkpoint": str(ckpt), "step": step})
+    return record

@@ -45,6 +45,12 @@ JOBS: dict[str, tuple[str, str, str, str]] = {
         "Train a registered RL algorithm (--algo) online, optionally from a pretrained encoder.",
     ),
     "eval": ("ma2cl.finetune.evaluate", "EvalConfig", "evaluate", "Evaluate a trained policy run."),
+    "tiers": (
+        "ma2cl.finetune.tiers",
+        "TiersConfig",
+        "tiers",
+        "List a run's checkpoints with their eval returns; pick the expert and medium data tiers.",
+    ),
     "plot": ("ma2cl.finetune.plot", "PlotConfig", "plot", "Plot learning curves of runs as PNG."),
     "study": (
         "ma2cl.study.runner",

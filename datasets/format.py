@@ -23,6 +23,10 @@ FORMAT_NAME = "ma2cl-trajectories"
 SCHEMA_VERSION = 1
 MANIFEST = "manifest.json"
 SHARD_GLOB = "shard-*.h5"
+SHARD_LIMITS = "shard_limits"
+"""Optional manifest field: shard file name -> how many of its committed episodes belong to the dataset
+(the first ones; later ones were retracted, e.g. the rollouts after the checkpoint a fine-tuning run resumed
+from). Readers use ``min(limit, committed)`` episodes of such a shard."""
 
 STEP_FIELDS = ("obs", "actions", "reward", "terminated", "truncated", "global_state")
 """Per-step fields besides ``labels/<name>``; each is stored as ``steps/<field>`` in a shard."""

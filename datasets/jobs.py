@@ -16,7 +16,8 @@ from ma2cl.datasets.format import SPLITS, split_of_seeds
 
 @dataclass
 class InfoConfig:
-    """Summarise a dataset directory: episodes, steps, agents, spec, sizes, return statistics."""
+    """Summarise a dataset directory: episodes, steps, agents, spec, sizes, return statistics, and the behaviour
+    policy that made it with its mean return (``behaviour``)."""
 
     path: tyro.conf.Positional[Path]
     """Dataset directory."""
@@ -55,6 +56,7 @@ def summarise(path: Path) -> dict:
         "shards": [{"file": p.name, "bytes": p.stat().st_size, "steps": n} for p, n in zip(ds.shards, ds.shard_steps)],
         "bytes": int(sum(p.stat().st_size for p in ds.shards)),
         "policy": ds.meta.get("policy"),
+        "behaviour": ds.behaviour(),
         "created": ds.manifest.get("created"),
         "spec": ds.spec.to_json(),
     }
@@ -77,8 +79,27 @@ def info(cfg: InfoConfig) -> dict:
             f"  return mean {r['mean']:.4g} std {r['std']:.4g} min {r['min']:.4g} max {r['max']:.4g}; "
             f"length mean {s['length']['mean']:.1f}"
         )
-    print(f"  {len(s['shards'])} shard(s), {s['bytes'] / 1e6:.2f} MB; policy {s['policy']}")
+    print(f"  {len(s['shards'])} shard(s), {s['bytes'] / 1e6:.2f} MB")
+    print(f"  behaviour: {describe_behaviour(s['behaviour'])}")
     return s
+
+
+def describe_behaviour(behaviour: dict) -> str:
+    """One line for ``ma2cl info``: 'run /runs/hc (checkpoint step 30000), mean return 812.3'."""
+    policy, mean = behaviour["policy"], behaviour["mean_return"]
+    if policy is None:
+        what = "policy unknown (not recorded)"
+    elif isinstance(policy, dict):
+        what = str(policy.get("name", "?"))
+        source = policy.get("run_dir") or policy.get("run")
+        details = [str(source)] if source else []
+        if policy.get("step") is not None:
+            details.append(f"checkpoint step {policy['step']}")
+        details += [f"{k} {v}" for k, v in policy.items() if k not in ("name", "run_dir", "run", "step", "checkpoint")]
+        what += f" ({', '.join(details)})" if details else ""
+    else:
+        what = str(policy)
+    return what + (f", mean return {mean:.4g}" if mean is not None else ", no episodes")
 
 
 @dataclass

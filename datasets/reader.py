@@ -26,6 +26,7 @@ from ma2cl.datasets.format import (
     MANIFEST,
     SCHEMA_VERSION,
     SHARD_GLOB,
+    SHARD_LIMITS,
     SPLITS,
     STEP_FIELDS,
     split_of_seeds,
@@ -127,6 +128,19 @@ def _read_manifest(path: Path) -> dict:
     return manifest
 
 
+def _shard_limits(manifest: dict, where: Path) -> dict[str, int]:
+    """The manifest's optional ``shard_limits`` (shard name -> episodes of it that count); {} when absent."""
+    limits = manifest.get(SHARD_LIMITS, {})
+    valid = isinstance(limits, dict) and all(
+        isinstance(k, str) and isinstance(v, int) and not isinstance(v, bool) and v >= 0 for k, v in limits.items()
+    )
+    if not valid:
+        raise UserError(
+            f"{where}: field '{SHARD_LIMITS}' is {limits!r}, expected shard file names mapped to episode counts >= 0"
+        )
+    return dict(limits)
+
+
 def _spec_from(data, where: str) -> TeamSpec:
     try:
         return TeamSpec.from_json(data)
@@ -147,6 +161,8 @@ class TrajectoryDataset:
         self.manifest = manifest
         self.meta: dict = manifest.get("meta", {})
         self.spec: TeamSpec = _spec_from(manifest.get("spec"), str(self.path / MANIFEST))
+        self.shard_limits: dict[str, int] = _shard_limits(manifest, self.path / MANIFEST)
+        """Shard name -> how many of its first committed episodes belong to the dataset (``SHARD_LIMITS``)."""
         self.shards: list[Path] = sorted(self.path.glob(SHARD_GLOB))
         rows = []
         self.shard_steps: list[int] = []
@@ -215,6 +231,10 @@ class TrajectoryDataset:
                 final = f["episodes/final_obs"]
             except KeyError as e:
                 raise UserError(f"{shard}: field {e} is missing; the shard is not a complete ma2cl shard") from None
+            limit = self.shard_limits.get(shard.name)
+            if limit is not None and limit < n_ep:  # the later episodes were retracted
+                n_ep = limit
+                n_steps = min(n_steps, int(cols["length"][:n_ep].sum())) if n_ep else 0
             for name, d in [*cols.items(), ("final_obs", final)]:
                 if d.shape[0] < n_ep:
                     raise UserError(
@@ -362,6 +382,13 @@ class TrajectoryDataset:
     ) -> WindowDataset:
         """Windows (t-k, ..., t) inside one episode of ``split``; see :class:`WindowDataset`."""
         return WindowDataset(self, k=k, episodes=self.split(split), fields=tuple(fields), cache=cache, split_name=split)
+
+    def behaviour(self) -> dict:
+        """What made the data: ``policy``, the manifest's ``meta.policy`` (None where the dataset does not record
+        it), and ``mean_return``, the mean return of the stored episodes (computed from the data, so it holds for
+        datasets written before the manifest recorded it and after a crash; None for an empty dataset)."""
+        mean = float(self.episode_return.mean()) if self.n_episodes else None
+        return {"policy": self.meta.get("policy"), "mean_return": mean}
 
     def __repr__(self) -> str:
         return (

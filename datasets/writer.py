@@ -38,6 +38,7 @@ from ma2cl.datasets.format import (
     FORMAT_NAME,
     MANIFEST,
     SCHEMA_VERSION,
+    SHARD_LIMITS,
     Episode,
     check_episode,
     label_dtype,
@@ -166,8 +167,15 @@ def _lock_holder(fd: int) -> str:
         return "another process (it has not written its name yet)"
 
 
-def write_manifest(path: Path, spec: TeamSpec, meta: dict | None = None, created: str | None = None) -> dict:
-    """Write ``DIR/manifest.json`` atomically (directory created if needed); return its content."""
+def write_manifest(
+    path: Path,
+    spec: TeamSpec,
+    meta: dict | None = None,
+    created: str | None = None,
+    shard_limits: dict[str, int] | None = None,
+) -> dict:
+    """Write ``DIR/manifest.json`` atomically (directory created if needed); return its content.
+    ``shard_limits``: the retracted tails of shards (``format.SHARD_LIMITS``), written only when not empty."""
     path = Path(path)
     path.mkdir(parents=True, exist_ok=True)
     meta = dict(meta or {})
@@ -181,8 +189,59 @@ def write_manifest(path: Path, spec: TeamSpec, meta: dict | None = None, created
         "spec": spec.to_json(),
         "meta": meta,
     }
+    if shard_limits:
+        manifest[SHARD_LIMITS] = {name: int(n) for name, n in sorted(shard_limits.items())}
     write_json(path / MANIFEST, manifest)
     return manifest
+
+
+def record_mean_return(path: Path) -> float | None:
+    """Store the mean episode return of the dataset in ``path`` (as its episodes stand now) in its manifest:
+    ``meta.mean_return`` and ``meta.mean_return_episodes`` (the episodes it is the mean of). Returns it (None
+    for a dataset without episodes). Called by the job writing the dataset, which holds its lock."""
+    from ma2cl.datasets.reader import open_dataset
+
+    ds = open_dataset(path)
+    try:
+        mean = ds.behaviour()["mean_return"]
+        meta = {**ds.meta, "mean_return": mean, "mean_return_episodes": ds.n_episodes}
+        write_manifest(path, ds.spec, meta, created=ds.manifest.get("created"), shard_limits=ds.shard_limits)
+    finally:
+        ds.close()
+    return mean
+
+
+def retract_episodes(path: Path, keep_below: int) -> int:
+    """Retract from the dataset in ``path`` every committed episode whose index is ``keep_below`` or more, by
+    lowering the manifest's ``shard_limits`` (shards are append-only, and a killed one cannot be reopened).
+    Each shard must hold its episodes in index order (as a single writer appends them), so that what is
+    retracted is the tail of each shard. Updates ``meta.mean_return``; returns the number of episodes kept.
+    The manifest is replaced atomically: a crash leaves either the old or the new set of episodes."""
+    from ma2cl.datasets.reader import open_dataset
+
+    ds = open_dataset(path)
+    try:
+        limits = dict(ds.shard_limits)
+        for s, shard in enumerate(ds.shards):
+            mine = ds.episode_shard == s
+            keep, drop = mine & (ds.episode_index < keep_below), mine & (ds.episode_index >= keep_below)
+            if not drop.any():
+                continue
+            if keep.any() and ds.episode_row[keep].max() > ds.episode_row[drop].min():
+                raise UserError(
+                    f"{shard}: episodes are not stored in index order, so those from index {keep_below} on "
+                    f"cannot be retracted"
+                )
+            limits[shard.name] = int(keep.sum())
+        returns = ds.episode_return[ds.episode_index < keep_below]
+        kept = len(returns)
+        if limits != ds.shard_limits:
+            mean = float(returns.mean()) if kept else None
+            meta = {**ds.meta, "mean_return": mean, "mean_return_episodes": kept}
+            write_manifest(path, ds.spec, meta, created=ds.manifest.get("created"), shard_limits=limits)
+    finally:
+        ds.close()
+    return kept
 
 
 class ShardWriter:

@@ -271,18 +271,21 @@ class TrainedPolicy:
 
 
 def load_trained(run_dir: Path) -> tuple[Any, nn.Module, Path]:
-    """(resolved FinetuneConfig, policy with trained weights, checkpoint dir) of a fine-tuning run."""
+    """(resolved FinetuneConfig, policy with trained weights, checkpoint dir) of a fine-tuning run: ``run_dir`` is
+    the run directory (its last checkpoint is loaded) or one checkpoint of it (``RUN/checkpoints/<step>``)."""
     from ma2cl.core.config import load_json
     from ma2cl.core.jsonio import read_json
-    from ma2cl.core.runs import load_module, resolve_checkpoint
+    from ma2cl.core.runs import CHECKPOINTS, load_module, resolve_checkpoint
     from ma2cl.finetune.train import FinetuneConfig
     from ma2cl.pretrain.encoders import load_encoder
 
-    run_dir = Path(run_dir)
+    run_dir, ckpt = Path(run_dir), None
+    if (run_dir / "training_state").is_dir() and run_dir.parent.name == CHECKPOINTS:  # one checkpoint of a run
+        run_dir, ckpt = run_dir.parent.parent, run_dir
     if not (run_dir / "config.json").is_file():
         raise UserError(f"{run_dir}: no config.json (expected a run directory written by 'ma2cl finetune')")
     cfg = load_json(FinetuneConfig, run_dir / "config.json")
-    ckpt = resolve_checkpoint(run_dir)
+    ckpt = resolve_checkpoint(run_dir) if ckpt is None else ckpt
     if not (ckpt / "policy.json").is_file():
         raise UserError(f"{ckpt}: no policy.json (expected a checkpoint written by 'ma2cl finetune')")
     meta = read_json(ckpt / "policy.json")

@@ -85,17 +85,11 @@ class ValueNorm(torch.nn.Module):
 
         The trainer feeds each minibatch's returns before its value loss (``--value-norm-update minibatch``,
         as the MAT and MAPPO references do), or the whole rollout's once (``rollout``)."""
-        x = x.detach().to(torch.float64)
-        if mask is None:
-            mask = torch.ones_like(x)
-        mask = mask.to(torch.float64)
-        count = mask.sum().clamp(min=1.0)
-        batch_mean = (x * mask).sum() / count
-        batch_sq = (x**2 * mask).sum() / count
-        b = self.beta
-        self.running_mean.mul_(b).add_(batch_mean * (1 - b))
-        self.running_mean_sq.mul_(b).add_(batch_sq * (1 - b))
-        self.debiasing_term.mul_(b).add_(1 - b)
+        stats = (self.running_mean, self.running_mean_sq, self.debiasing_term)
+        for buffer, value in zip(
+            stats, value_norm_step(stats, x, torch.ones_like(x) if mask is None else mask, self.beta)
+        ):
+            buffer.copy_(value)
 
     def normalize(self, x: Tensor) -> Tensor:
         mean, var = self.mean_var()
@@ -104,6 +98,17 @@ class ValueNorm(torch.nn.Module):
     def denormalize(self, x: Tensor) -> Tensor:
         mean, var = self.mean_var()
         return (x.to(torch.float64) * var.sqrt() + mean).to(x.dtype)
+
+
+def value_norm_step(stats: tuple[Tensor, Tensor, Tensor], x: Tensor, mask: Tensor, beta: float) -> tuple[Tensor, ...]:
+    """ValueNorm's statistics (running mean, running mean square, debiasing term; float64) after the batch ``x``
+    (entries where ``mask`` is 1): a pure function, so the seed-batched trainer applies it under vmap."""
+    x, mask = x.detach().to(torch.float64), mask.to(torch.float64)
+    count = mask.sum().clamp(min=1.0)
+    batch_mean = (x * mask).sum() / count
+    batch_sq = (x**2 * mask).sum() / count
+    mean, mean_sq, debias = stats
+    return mean * beta + batch_mean * (1 - beta), mean_sq * beta + batch_sq * (1 - beta), debias * beta + (1 - beta)
 
 
 def masked_mean(x: Tensor, mask: Tensor) -> Tensor:
@@ -124,7 +129,7 @@ def per_dimension(x: Tensor, active: Tensor) -> Tensor:
     return x if x.dim() > active.dim() else x.unsqueeze(-1)
 
 
-def policy_loss(
+def policy_loss_terms(
     log_prob: Tensor,
     old_log_prob: Tensor,
     advantages: Tensor,
@@ -132,7 +137,7 @@ def policy_loss(
     clip: float,
     ratio: RatioMode = "joint",
     dims: Tensor | None = None,
-) -> tuple[Tensor, dict[str, float]]:
+) -> tuple[Tensor, dict[str, Tensor]]:
     """Clipped surrogate -mean(min(r A, clip(r, 1-eps, 1+eps) A)) over active agents.
 
     log_prob, old_log_prob: [B, N, A] per action dimension (0 at padded entries), or [B, N] for discrete
@@ -157,9 +162,23 @@ def policy_loss(
         surrogate = (surrogate * real).sum(-1)  # [B, N]
     loss = -masked_mean(surrogate, active)
     with torch.no_grad():
-        clip_frac = masked_mean(((r - 1.0).abs() > clip).float(), weight).item()
-        approx_kl = masked_mean((torch.exp(joint_log_ratio) - 1.0) - joint_log_ratio, active).item()
+        clip_frac = masked_mean(((r - 1.0).abs() > clip).to(r.dtype), weight)
+        approx_kl = masked_mean((torch.exp(joint_log_ratio) - 1.0) - joint_log_ratio, active)
     return loss, {"clip_frac": clip_frac, "approx_kl": approx_kl}
+
+
+def policy_loss(
+    log_prob: Tensor,
+    old_log_prob: Tensor,
+    advantages: Tensor,
+    active: Tensor,
+    clip: float,
+    ratio: RatioMode = "joint",
+    dims: Tensor | None = None,
+) -> tuple[Tensor, dict[str, float]]:
+    """:func:`policy_loss_terms` with its statistics as floats."""
+    loss, info = policy_loss_terms(log_prob, old_log_prob, advantages, active, clip, ratio, dims)
+    return loss, {k: v.item() for k, v in info.items()}
 
 
 def entropy_mean(entropy: Tensor, active: Tensor, ratio: RatioMode = "joint", dims: Tensor | None = None) -> Tensor:

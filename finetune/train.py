@@ -33,6 +33,7 @@ from ma2cl.core.seeds import EpisodeSeeds
 from ma2cl.finetune.algorithms import AlgoName, algorithm_help, get_algorithm
 from ma2cl.finetune.ppo import RATIO_MODES, RatioMode
 from ma2cl.finetune.presets import DEFAULT_PRESET, INIT_CHOICES, auto_preset, initial_std, preset_values
+from ma2cl.finetune.replay import ReplayLog, check_log_dataset, open_replay_log
 from ma2cl.pretrain.objectives import build_objective, get_objective, objective_names
 
 if TYPE_CHECKING:
@@ -67,6 +68,9 @@ class FinetuneConfig:
     """Continue the run in --out from its last checkpoint."""
     seed: int = 0
     """Seed of the networks, sampling and environment episodes."""
+    seeds: tuple[int, ...] = ()
+    """Train these seeds as independent runs in one process, batched (finetune/batch.py): --out DIR holds
+    DIR/seed-<s>, each the run --seed s would make; empty = the one run of --seed."""
     preset: Literal["auto", "default", "maqc", "mamujoco"] = "auto"
     """Hyperparameters of the MA2CL paper's appendix: maqc (drones), mamujoco; auto = from the env id."""
 
@@ -163,6 +167,9 @@ class FinetuneConfig:
     """Torch CPU threads of the learner."""
     tensorboard: bool = True
     """Also write TensorBoard event files."""
+    log_dataset: Path | None = None
+    """Also write every rollout, as whole episodes with the actions executed, as a ma2cl dataset into this
+    directory (the replay data tier; finetune/replay.py); --resume continues it."""
     progress: bool = True
     """Show a progress bar (a log line every 10 s off a terminal)."""
 
@@ -231,6 +238,10 @@ def resolve(cfg: FinetuneConfig) -> FinetuneConfig:
     ):
         if getattr(cfg, name) not in choices:
             raise UserError(f"{_flag(name)} {getattr(cfg, name)}: expected one of {', '.join(choices)}")
+    if len(set(cfg.seeds)) != len(cfg.seeds) or any(s < 0 for s in cfg.seeds):
+        raise UserError(f"--seeds {' '.join(map(str, cfg.seeds))}: expected distinct seeds >= 0")
+    if cfg.seeds and getattr(cfg, "log_dataset", None) is not None:
+        raise UserError("--log-dataset with --seeds: log one seed's rollouts from a separate run (--seed S)")
     aux_names = objective_names(auxiliary=True)
     if cfg.aux != "none" and cfg.aux not in aux_names:
         raise UserError(
@@ -448,19 +459,9 @@ class Learner:
     def loss(self, batch: dict[str, torch.Tensor], buf, window_starts) -> tuple[torch.Tensor, dict[str, float]]:
         """The minibatch's PPO loss (policy - entropy bonus + value, plus ``--aux-weight`` x the auxiliary loss on
         windows of ``buf``) and its terms as metrics."""
-        from ma2cl.finetune.ppo import entropy_mean, policy_loss, value_loss
-
         cfg = self.cfg
-        ratio: RatioMode = given(self.cfg.ratio)
-        log_prob, ent, values = self.policy.evaluate_actions(batch["obs"], batch["global_state"], batch["actions"])
-        act = batch["active"]
-        pl, info = policy_loss(log_prob, batch["log_prob"], batch["advantages"], act, given(cfg.clip), ratio, self.dims)
-        vl = value_loss(
-            values, batch["values"], batch["returns"], act, given(cfg.value_clip), cfg.huber_delta, self.value_norm
-        )
-        entropy = entropy_mean(ent, act, ratio, self.dims)
-        loss = pl - given(cfg.entropy) * entropy + vl
-        metrics = {"policy_loss": pl.item(), "value_loss": vl.item(), "entropy": entropy.item(), **info}
+        loss, terms = ppo_loss_terms(self.policy.evaluate_actions, batch, cfg, self.dims, self.value_norm)
+        metrics = {k: v.item() for k, v in terms.items()}
         if self.objective is not None:
             window = buf.sample_windows(self.objective.window_k, given(cfg.aux_batch), starts=window_starts)
             if window is not None:
@@ -469,6 +470,24 @@ class Learner:
                 metrics["aux_loss"] = aux_loss.item()
                 metrics.update({f"aux_{k}": float(v) for k, v in aux_metrics.items()})
         return loss, metrics
+
+
+def ppo_loss_terms(
+    evaluate_actions, batch: dict[str, torch.Tensor], cfg: FinetuneConfig, dims: torch.Tensor, value_norm
+) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    """A minibatch's PPO loss (policy - entropy bonus + value) and its terms as 0-d tensors: no host sync, so the
+    seed-batched trainer runs it under ``torch.func.vmap`` (``finetune/batch.py``). ``evaluate_actions``: the
+    policy's method (or its functional call); ``value_norm``: anything with ``normalize`` (or None)."""
+    from ma2cl.finetune.ppo import entropy_mean, policy_loss_terms, value_loss
+
+    ratio: RatioMode = given(cfg.ratio)
+    log_prob, ent, values = evaluate_actions(batch["obs"], batch["global_state"], batch["actions"])
+    act = batch["active"]
+    pl, info = policy_loss_terms(log_prob, batch["log_prob"], batch["advantages"], act, given(cfg.clip), ratio, dims)
+    vl = value_loss(values, batch["values"], batch["returns"], act, given(cfg.value_clip), cfg.huber_delta, value_norm)
+    entropy = entropy_mean(ent, act, ratio, dims)
+    loss = pl - given(cfg.entropy) * entropy + vl
+    return loss, {"policy_loss": pl.detach(), "value_loss": vl.detach(), "entropy": entropy.detach(), **info}
 
 
 class NonFiniteUpdate(ValueError):
@@ -550,13 +569,15 @@ class FinetuneJob:
         self.learner = Learner(cfg, self.spec)  # checks the algorithm against the team and the --encoder
         self.policy = self.learner.policy
         self._check_resume_steps()
+        check_log_dataset(cfg.log_dataset, cfg.out, cfg.resume)
+        self.replay: ReplayLog | None = None
         # only now, with every input checked, the run directory is created (or reopened)
         self.run = RunDir(
             cfg.out,
             cfg,
             resume=cfg.resume,
             tensorboard=cfg.tensorboard,
-            ignore_on_resume=("resume", "steps", "out", *unrecorded),
+            ignore_on_resume=("resume", "steps", "out", "seeds", *unrecorded),
         )
         self.state = TrainState(
             update=0,
@@ -621,10 +642,17 @@ class FinetuneJob:
 
         cfg, K = self.cfg, self.n_envs
         self.buf = RolloutBuffer(self.spec, self.rollout_steps, K)
+        if cfg.log_dataset is not None:
+            finished = sum(self.state["episodes"])  # episodes of the checkpoint resumed from (0 on a new run)
+            self.replay = open_replay_log(
+                cfg.log_dataset, self.spec, self.run.path, cfg.algo, cfg.seed, self.state["env_steps"], finished
+            )
         self.vec = VecTeamEnv(
             cfg.env, K, seed=cfg.seed, workers=cfg.workers, seed_fn=EpisodeSeeds(cfg.seed, self.state["episodes"])
         )
         first = self.vec.reset()
+        if self.replay is not None:
+            self.replay.start(first, self.vec.seed_fn)
         self.obs, self.global_state = _to_tensor(first.obs), _to_tensor(first.global_state.astype(np.float32))
         self.episode_step = np.zeros(K, np.int64)
         self.bar = progress(
@@ -657,6 +685,8 @@ class FinetuneJob:
             t_env = time.perf_counter()
             b = vec.step(env_actions)
             times.env_s += time.perf_counter() - t_env
+            if self.replay is not None:
+                self.replay.record(env_actions, b)
             buf.actions[t], buf.log_prob[t], buf.values[t] = actions, log_prob, values
             buf.rewards[t] = _to_tensor(b.reward)
             self._check_env_data(t, reward=buf.rewards[t])
@@ -676,6 +706,8 @@ class FinetuneJob:
                     self.state["episodes"][i] += 1
             obs, gs = _to_tensor(b.obs), _to_tensor(b.global_state.astype(np.float32))
         self.obs, self.global_state = obs, gs
+        if self.replay is not None:
+            self.replay.end_rollout()
         self._check_env_data(T, observation=obs, global_state=gs)
         buf.obs[T], buf.global_state[T] = obs, gs
         with torch.inference_mode():
@@ -710,11 +742,15 @@ class FinetuneJob:
         except NonFiniteUpdate as e:
             raise UserError(self._nonfinite_message(str(e), self.state["update"] + 1)) from None
         times.update_s = time.perf_counter() - t0
+        self.advance()
+        return metrics
+
+    def advance(self) -> None:
+        """The counters after an update: updates, environment steps, the environments' episode positions."""
         self.state["update"] += 1
         self.state["env_steps"] += self.per_update
         self.state["episode_step"] = self.episode_step.tolist()
         self.state["aligned"] = bool((self.episode_step == 0).all())
-        return metrics
 
     def _nonfinite_message(self, what: str, update: int) -> str:
         """One line: which update (1-based) went non-finite, the likely cause (flags to change), the checkpoint
@@ -814,19 +850,31 @@ class FinetuneJob:
             f"{path / 'checkpoints' / 'last'}, metrics in {path / 'metrics.jsonl'}",
             flush=True,
         )
+        if self.replay is not None:
+            print(f"finetune: {self.replay.summary()}", flush=True)
 
     def close(self) -> None:
-        """Stop the environment workers and close the run's metric files (also after an error)."""
+        """Stop the environment workers, close the run's metric files and its --log-dataset (also after an
+        error)."""
         if self.vec is not None:
             self.vec.close()
-        self.run.close()
+        try:
+            if self.replay is not None:
+                self.replay.close()
+        finally:
+            self.run.close()
 
 
 def finetune(cfg: FinetuneConfig) -> Path:
     """Train (or resume) one fine-tuning run; returns the run directory.
 
     Every input is checked before the run directory is created; ``--resume`` of a run that already holds
-    ``--steps`` says so and trains nothing."""
+    ``--steps`` says so and trains nothing. With ``--seeds``: every seed's run in one batched process
+    (:func:`ma2cl.finetune.batch.finetune_seeds`)."""
+    if cfg.seeds:
+        from ma2cl.finetune.batch import finetune_seeds
+
+        return finetune_seeds(cfg)
     cfg, unrecorded = legacy_defaults(cfg)
     job = FinetuneJob(resolve(cfg), unrecorded)
     if job.done:
