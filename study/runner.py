@@ -47,6 +47,9 @@ class StudyConfig:
     here). Needs the optional dependency ma2cl[ray]."""
     stages: tuple[str, ...] = STAGES
     """Stages to run (later stages need the outputs of earlier ones)."""
+    batch_seeds: bool = True
+    """Run the seeds of one fine-tuning configuration as one batched process (ma2cl finetune --seeds; each seed's
+    run directory is the same as a separate run's); --no-batch-seeds = one process per seed."""
 
 
 def done_marker(out: Path, job: Job) -> Path:
@@ -62,12 +65,64 @@ def job_status(out: Path, job: Job) -> str:
     return "start"
 
 
-def command_line(job: Job, resume: bool) -> list[str]:
+@dataclass(frozen=True)
+class Task:
+    """What one child process runs: one job, or (``--batch-seeds``) the seeds of one fine-tuning configuration
+    as one ``ma2cl finetune ... --seeds`` process, whose ``seed-<s>`` run directories are the jobs' own."""
+
+    members: tuple[Job, ...]
+    resume: bool
+
+    @property
+    def id(self) -> str:
+        first = self.members[0]
+        if len(self.members) == 1:
+            return first.id
+        return f"{first.id.rsplit('/', 1)[0]}/seeds-{'-'.join(str(j.seed) for j in self.members)}"
+
+    @property
+    def cpus(self) -> float:
+        return self.members[0].cpus
+
+    @property
+    def gpus(self) -> float:
+        return self.members[0].gpus
+
+    def argv(self) -> list[str]:
+        """The ``ma2cl`` command line (without the program name)."""
+        if len(self.members) == 1:
+            return self.members[0].argv(self.resume)
+        first = self.members[0]
+        seeds = [str(j.seed) for j in self.members]
+        return [
+            first.stage,
+            *first.args,
+            "--seeds",
+            *seeds,
+            "--out",
+            str(first.out.parent),
+            *(["--resume"] * self.resume),
+        ]
+
+
+def group_tasks(jobs: list[Job], out: Path, batch_seeds: bool) -> list[Task]:
+    """The jobs as tasks: with ``batch_seeds``, fine-tuning runs that differ only in their seed (same arguments,
+    same parent directory, all new or all interrupted) share one process."""
+    groups: dict[tuple, list[Job]] = {}
+    for job in jobs:
+        resume = job_status(out, job) == "resume"
+        seeded = batch_seeds and job.stage == "finetune" and job.seed is not None and job.out.name == f"seed-{job.seed}"
+        key = (job.stage, job.args, job.out.parent, resume) if seeded else (job.id, resume)
+        groups.setdefault(key, []).append(job)
+    return [Task(tuple(members), key[-1]) for key, members in groups.items()]
+
+
+def command_line(task: Task) -> list[str]:
     """The child process's command line: this interpreter running the ``ma2cl`` package."""
-    return [sys.executable, "-m", "ma2cl", *job.argv(resume)]
+    return [sys.executable, "-m", "ma2cl", *task.argv()]
 
 
-def child_env(job: Job) -> dict[str, str]:
+def child_env(job: Job | Task) -> dict[str, str]:
     """The child's environment: torch / OpenMP threads = the job's CPUs; no progress bars (logs are files)."""
     threads = str(max(1, int(job.cpus)))
     return {**os.environ, "OMP_NUM_THREADS": threads, "MKL_NUM_THREADS": threads, "PYTHONUNBUFFERED": "1"}
@@ -89,13 +144,13 @@ class LocalBackend:
 
     def __init__(self, slots: int):
         self.pool = ThreadPoolExecutor(max_workers=slots)
-        self.running: dict[Future, Job] = {}
+        self.running: dict[Future, Task] = {}
 
-    def submit(self, job: Job, argv: list[str], log: str) -> None:
+    def submit(self, job: Task, argv: list[str], log: str) -> None:
         self.running[self.pool.submit(run_child, argv, log, child_env(job))] = job
 
-    def wait_one(self) -> tuple[Job, int, float]:
-        """Block until one submitted job ends; -> (job, exit code, seconds)."""
+    def wait_one(self) -> tuple[Task, int, float]:
+        """Block until one submitted task ends; -> (task, exit code, seconds)."""
         finished, _ = wait(self.running, return_when=FIRST_COMPLETED)
         future = next(iter(finished))
         return self.running.pop(future), *future.result()
@@ -124,11 +179,11 @@ class RayBackend:
         self.remote = ray.remote(run_child)
         self.running: dict = {}
 
-    def submit(self, job: Job, argv: list[str], log: str) -> None:
+    def submit(self, job: Task, argv: list[str], log: str) -> None:
         ref = self.remote.options(num_cpus=job.cpus, num_gpus=job.gpus).remote(argv, log, child_env(job))
         self.running[ref] = job
 
-    def wait_one(self) -> tuple[Job, int, float]:
+    def wait_one(self) -> tuple[Task, int, float]:
         ready, _ = self.ray.wait(list(self.running), num_returns=1)
         return self.running.pop(ready[0]), *self.ray.get(ready[0])
 
@@ -137,13 +192,18 @@ class RayBackend:
             self.ray.cancel(ref, force=True)
 
 
-def dry_run(study: Study, out: Path) -> None:
-    """One line per job: its status and command."""
-    for job in study.jobs:
-        status = job_status(out, job)
-        print(f"{status:<6} {job.id}: ma2cl {' '.join(job.argv(status == 'resume'))}")
+def dry_run(study: Study, out: Path, batch_seeds: bool = True) -> None:
+    """One line per process the study would start (a job, or a configuration's seeds): its status and command."""
+    pending = [j for j in study.jobs if job_status(out, j) != "done"]
+    for job in (j for j in study.jobs if job_status(out, j) == "done"):
+        print(f"{'done':<6} {job.id}")
+    for task in group_tasks(pending, out, batch_seeds):
+        print(f"{'resume' if task.resume else 'start':<6} {task.id}: ma2cl {' '.join(task.argv())}")
     counts = {s: sum(job_status(out, j) == s for j in study.jobs) for s in ("start", "resume", "done")}
-    print(f"study {study.name}: {len(study.jobs)} jobs ({', '.join(f'{v} to {k}' for k, v in counts.items())})")
+    print(
+        f"study {study.name}: {len(study.jobs)} jobs ({', '.join(f'{v} to {k}' for k, v in counts.items())}) in "
+        f"{len(group_tasks(pending, out, batch_seeds))} processes"
+    )
 
 
 def record(out: Path, study: Study) -> None:
@@ -158,39 +218,43 @@ def record(out: Path, study: Study) -> None:
 
 
 class Progress:
-    """Records each job that ends (its done marker) and prints one line for it."""
+    """Records each task that ends (the done markers of its jobs) and prints one line for it."""
 
     def __init__(self, out: Path, total: int):
         self.out, self.total, self.finished = out, total, 0
         self.failed: list[str] = []
 
-    def report(self, job: Job, rc: int, seconds: float) -> None:
-        self.finished += 1
-        if rc == 0:
-            write_json(done_marker(self.out, job), {"id": job.id, "seconds": round(seconds, 1), "argv": job.argv()})
-        else:
-            self.failed.append(job.id)
-        state = "done" if rc == 0 else f"FAILED (exit {rc}; log {self.out / 'logs' / (job.id + '.log')})"
-        print(f"study: [{self.finished}/{self.total}] {job.id} {state} in {seconds:.0f} s", flush=True)
+    def report(self, task: Task, rc: int, seconds: float) -> None:
+        self.finished += len(task.members)
+        for job in task.members:
+            if rc == 0:
+                write_json(
+                    done_marker(self.out, job), {"id": job.id, "seconds": round(seconds, 1), "argv": task.argv()}
+                )
+            else:
+                self.failed.append(job.id)
+        state = "done" if rc == 0 else f"FAILED (exit {rc}; log {self.out / 'logs' / (task.id + '.log')})"
+        print(f"study: [{self.finished}/{self.total}] {task.id} {state} in {seconds:.0f} s", flush=True)
 
 
-def schedule(study: Study, out: Path, backend, stages: tuple[str, ...]) -> list[str]:
-    """Start every unfinished job of ``stages`` as soon as the jobs it refers to are done; -> ids of the jobs that
-    failed or could not start."""
+def schedule(study: Study, out: Path, backend, stages: tuple[str, ...], batch_seeds: bool = True) -> list[str]:
+    """Start every unfinished job of ``stages`` as soon as the jobs it refers to are done (the ready ones grouped
+    into tasks: :func:`group_tasks`); -> ids of the jobs that failed or could not start."""
     todo = {j.id: j for j in study.jobs if j.stage in stages and job_status(out, j) != "done"}
     progress = Progress(out, len(todo))
     blocked: list[str] = []
     try:
         while todo or backend.running:
+            ready = []
             for job in list(todo.values()):
                 bad = [d for d in job.deps if d in progress.failed or d in blocked]
                 if bad:
                     print(f"study: {job.id} not started: {', '.join(bad)} did not finish", flush=True)
                     blocked.append(todo.pop(job.id).id)
                 elif all(_is_done(out, study, d) for d in job.deps):
-                    resume = job_status(out, job) == "resume"
-                    backend.submit(job, command_line(job, resume), str(out / "logs" / (job.id + ".log")))
-                    del todo[job.id]
+                    ready.append(todo.pop(job.id))
+            for task in group_tasks(ready, out, batch_seeds):
+                backend.submit(task, command_line(task), str(out / "logs" / (task.id + ".log")))
             if not backend.running:  # what is left waits on jobs outside --stages that have not run
                 for job in todo.values():
                     print(f"study: {job.id} not started: needs {', '.join(job.deps)} (not in --stages)", flush=True)
@@ -210,14 +274,14 @@ def run_study(cfg: StudyConfig) -> Path:
     out = Path(cfg.out)
     study = load_study(cfg.spec, out)
     if cfg.dry_run:
-        dry_run(study, out)
+        dry_run(study, out, cfg.batch_seeds)
         return out
     if cfg.jobs is not None and cfg.jobs < 1:
         raise UserError(f"--jobs {cfg.jobs}: expected 1 or more")
     record(out, study)
     backend = RayBackend(cfg.ray) if cfg.ray else LocalBackend(cfg.jobs or default_slots(study))
     t0 = time.perf_counter()
-    failed = schedule(study, out, backend, tuple(cfg.stages))
+    failed = schedule(study, out, backend, tuple(cfg.stages), cfg.batch_seeds)
     finished = sum(job_status(out, j) == "done" for j in study.jobs)
     print(
         f"study {study.name}: {finished}/{len(study.jobs)} jobs done in {time.perf_counter() - t0:.0f} s; "

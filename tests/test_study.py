@@ -10,8 +10,10 @@ import pytest
 from safetensors.torch import load_file
 
 from ma2cl.core.cli import main
+from ma2cl.core.config import load_json
 from ma2cl.core.errors import UserError
-from ma2cl.study.runner import StudyConfig, done_marker, job_status, run_study
+from ma2cl.finetune.train import FinetuneConfig
+from ma2cl.study.runner import StudyConfig, done_marker, group_tasks, job_status, run_study
 from ma2cl.study.spec import load_study
 
 pytestmark = pytest.mark.xdist_group("study")  # one worker runs the tiny study once (make test: --dist loadgroup)
@@ -127,10 +129,17 @@ def test_committed_studies_dry_run(spec, tmp_path, capsys):
     main_code = _cli(["study", str(spec), "--out", str(tmp_path / "s"), "--dry-run"])
     lines = capsys.readouterr().out.splitlines()
     study = load_study(spec, tmp_path / "s")
+    tasks = group_tasks(study.jobs, tmp_path / "s", batch_seeds=True)
     assert main_code == 0
-    assert len(lines) == len(study.jobs) + 1
+    assert len(lines) == len(tasks) + 1 and sum(len(t.members) for t in tasks) == len(study.jobs)
     assert all(line.startswith("start ") for line in lines[:-1])
     assert lines[-1].startswith(f"study {study.name}: {len(study.jobs)} jobs")
+    # every fine-tuning configuration's seeds are one --seeds process writing the seeds' own run directories
+    for task in tasks:
+        if task.members[0].id.startswith("finetune/"):  # the grid (a [train.NAME] job is one run)
+            assert [j.seed for j in task.members] == study.meta["seeds"]
+            argv = task.argv()
+            assert argv[argv.index("--out") + 1] == str(task.members[0].out.parent)
     assert not (tmp_path / "s").exists()  # a dry run writes nothing
 
 
@@ -146,7 +155,7 @@ def _cli(argv: list[str]) -> int:
 @pytest.fixture(scope="module")
 def local_study(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("study")
-    spec = tiny_spec(tmp, FROZEN)
+    spec = tiny_spec(tmp, FROZEN, seeds="[0, 1]")  # each variant's two seeds run as one --seeds process
     out = run_study(StudyConfig(spec=spec, out=tmp / "local", jobs=2))
     return spec, out
 
@@ -154,12 +163,14 @@ def local_study(tmp_path_factory):
 def test_tiny_study_runs_every_stage(local_study, capsys):
     spec, out = local_study
     study = load_study(spec, out)
-    assert [job_status(out, j) for j in study.jobs] == ["done"] * 4
+    assert [job_status(out, j) for j in study.jobs] == ["done"] * 6
+    for seed in (0, 1):
+        run = out / "finetune" / "flock" / "mappo" / "scratch" / f"seed-{seed}"
+        assert load_json(FinetuneConfig, run / "config.json").seed == seed
     frozen = out / "finetune" / "flock" / "mappo" / "frozen" / "seed-0"
     assert (frozen / "checkpoints" / "last" / "policy.safetensors").is_file()
-    assert (
-        str(out / "pretrain" / "ma2cl-mappo") in (out / "logs" / "finetune/flock/mappo/frozen/seed-0.log").read_text()
-    )
+    log = (out / "logs" / "finetune/flock/mappo/frozen/seeds-0-1.log").read_text()
+    assert str(out / "pretrain" / "ma2cl-mappo") in log and "--seeds 0 1" in log
     # the frozen encoder is the pretrained one
     pre = load_file(out / "pretrain" / "ma2cl-mappo" / "checkpoints" / "last" / "encoder.safetensors")
     ft = load_file(frozen / "checkpoints" / "last" / "encoder.safetensors")
@@ -180,7 +191,7 @@ def test_interrupted_job_is_resumed(local_study, capsys):
     assert job_status(out, job) == "done"
     log = (out / "logs" / (job.id + ".log")).read_text()
     commands = [line for line in log.splitlines() if line.startswith("$ ma2cl finetune")]
-    assert len(commands) == 2 and commands[1].endswith("--resume") and not commands[0].endswith("--resume")
+    assert len(commands) == 1 and commands[0].endswith("--resume")  # its first run was the seeds' batched process
     assert (job.out / "metrics.jsonl").read_text() == before  # nothing trained twice
 
 
@@ -207,6 +218,9 @@ def test_ray_backend_gives_the_local_results(local_study, tmp_path):
     finally:
         ray.shutdown()
     for variant in ("scratch", "frozen"):
-        rel = Path("finetune/flock/mappo") / variant / "seed-0" / "checkpoints" / "last" / "policy.safetensors"
-        a, b = load_file(local / rel), load_file(out / rel)
-        assert a.keys() == b.keys() and all(bool((a[k] == b[k]).all()) for k in a)
+        for seed in (0, 1):
+            rel = (
+                Path("finetune/flock/mappo") / variant / f"seed-{seed}" / "checkpoints" / "last" / "policy.safetensors"
+            )
+            a, b = load_file(local / rel), load_file(out / rel)
+            assert a.keys() == b.keys() and all(bool((a[k] == b[k]).all()) for k in a)
