@@ -304,8 +304,7 @@ class BatchedLearner:
         """The objective's EMA targets of every seed (element-wise: exact per seed)."""
         if self.objective is None:
             return
-        self.objective.ema_update()  # builds its tensor lists; then the same update on the stacked tensors
-        targets, online = self.objective._ema_tensors
+        targets, online = self.objective.ema_tensors()  # seed 0's; the same update on their stacked tensors
         torch._foreach_lerp_(
             [self.state.stacked(t) for t in targets],
             [self.state.stacked(t) for t in online],

@@ -151,6 +151,12 @@ class Attention(nn.Module):
         """Self-attention: x [B, L, E] -> [B, L, E]."""
         return self.attend(*self.query_keys_values(x), causal=causal)
 
+    def forward_rows(self, x_rows: Tensor, x: Tensor) -> Tensor:
+        """Self-attention outputs at some positions only (non-causal): queries from x_rows [B, M, E] (rows of x),
+        keys and values from all of x [B, L, E] -> [B, M, E]. The same function as ``forward`` at those rows,
+        without the query projections, attention rows and output projections of the others."""
+        return self.attend(self.query(x_rows), *self.keys_values(x), causal=False)
+
 
 class AttentionBlock(nn.Module):
     """Transformer block of self-attention and MLP on tokens [B, L, W] (non-causal).
@@ -183,3 +189,16 @@ class AttentionBlock(nn.Module):
             return h + self.mlp(self.ln2(h))
         x = self.ln1(x + self.attn(x))
         return self.ln2(x + self.mlp(x))
+
+    def forward_rows(self, x: Tensor, rows: Tensor) -> Tensor:
+        """The block's outputs at some positions only: x [B, L, W], rows [B, M] int64 -> [B, M, W], equal to
+        ``forward(x)`` gathered at ``rows``. Everything after attention is per position, so only the M rows
+        go through the query and output projections, the LayerNorms and the MLP (keys and values need all L)."""
+        index = rows[..., None].expand(-1, -1, x.shape[-1])
+        if self.pre_ln:
+            normed = self.ln1(x)
+            h = x.gather(1, index) + self.attn.forward_rows(normed.gather(1, index), normed)
+            return h + self.mlp(self.ln2(h))
+        x_rows = x.gather(1, index)
+        h = self.ln1(x_rows + self.attn.forward_rows(x_rows, x))
+        return self.ln2(h + self.mlp(h))

@@ -187,9 +187,11 @@ class AgentEmbedding(nn.Module):
 
 
 def feature_std(x: Tensor) -> Tensor:
-    """Mean over dimensions of the std (over all rows) of L2-normalised features x [..., E] (0-d tensor)."""
+    """Mean over dimensions of the std (over all rows, unbiased) of L2-normalised features x [..., E] (0-d tensor).
+    Written as mean, squared deviations, column sums: the same value as ``x.std(dim=0)``, in a third of its time
+    on a CPU (whose std kernel reduces across the strided row axis)."""
     x = F.normalize(x.detach().reshape(-1, x.shape[-1]).float(), dim=-1)
-    return x.std(dim=0).mean()
+    return (x - x.mean(dim=0)).square().sum(dim=0).div(max(x.shape[0] - 1, 1)).sqrt().mean()
 
 
 def contrast(logits: Tensor, labels: Tensor) -> tuple[Tensor, Tensor]:
@@ -234,10 +236,17 @@ class Objective(nn.Module):
         self.encoder = encoder
         self.target_encoder = copy.deepcopy(encoder).requires_grad_(False)
         self._ema_pairs: list[tuple[nn.Module, nn.Module]] = [(self.target_encoder, self.encoder)]
+        self._ema_tensors: tuple[list[Tensor], list[Tensor]] | None = None  # built at the first ema_update
 
     def add_ema_target(self, target: nn.Module, online: nn.Module) -> None:
         """Make ``target`` follow ``online`` in :meth:`ema_update` (both already child modules)."""
         self._ema_pairs.append((target, online))
+        self._ema_tensors = None
+
+    def _apply(self, fn, recurse=True):
+        """``.to()``, ``.cuda()``, ... may replace buffers: gather the EMA tensors again after them."""
+        self._ema_tensors = None
+        return super()._apply(fn, recurse)
 
     def forward(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict[str, Tensor]]:
         return self.loss(batch)
@@ -265,16 +274,22 @@ class Objective(nn.Module):
             )
         return obs, _actions_as_float(actions, self.spec)
 
+    def ema_tensors(self) -> tuple[list[Tensor], list[Tensor]]:
+        """The floating-point (target, online) tensors of every EMA pair, gathered once (walking the modules costs
+        more than the update itself)."""
+        if self._ema_tensors is None:
+            tgt, src = [], []
+            for target, online in self._ema_pairs:
+                tgt += list(target.parameters()) + list(target.buffers())
+                src += list(online.parameters()) + list(online.buffers())
+            pairs = [(t, s) for t, s in zip(tgt, src) if t.is_floating_point()]
+            self._ema_tensors = ([t for t, _ in pairs], [s for _, s in pairs])
+        return self._ema_tensors
+
     @torch.no_grad()
     def ema_update(self) -> None:
         """target <- (1 - tau) * target + tau * online, for every target/online pair (one foreach op)."""
-        tgt, src = [], []
-        for target, online in self._ema_pairs:
-            tgt += list(target.parameters()) + list(target.buffers())
-            src += list(online.parameters()) + list(online.buffers())
-        tgt_f = [t for t in tgt if t.is_floating_point()]
-        src_f = [s.detach() for s, t in zip(src, tgt) if t.is_floating_point()]
-        torch._foreach_lerp_(tgt_f, src_f, self.options.tau)
+        torch._foreach_lerp_(*self.ema_tensors(), self.options.tau)
 
     def state_module(self) -> nn.Module:
         """Every child module except the online encoder (for checkpoints as module ``objective``)."""
@@ -452,20 +467,35 @@ class MA2CL(Objective):
         o_in, a_in = self.masked_inputs(obs_t, obs_prev, act_t, act_prev, idx)
 
         z_hat = self.projector(self.encoder(o_in))  # [B, N, E]
-        latent = self.options.embedding_on == "latent"
-        z_in = self.agent_embedding(z_hat) if latent else z_hat
-        tokens = torch.cat([z_in, a_in.to(z_hat.dtype)], dim=-1) if self.act_width else z_in
-        y_hat = self.recon(tokens if latent else self.agent_embedding(tokens))[..., : z_hat.shape[-1]]  # [B, N, E]
+        q = self.reconstruct(z_hat, a_in, idx)  # [B, N_m, E]
         with torch.no_grad():
             y = self.target_projector(self.target_encoder(obs_t))  # [B, N, E]
 
-        loss, acc = self.contrastive_loss(y_hat, y, idx)
-        return loss, {"loss": loss.detach(), "acc": acc, "online_std": feature_std(y_hat), "target_std": feature_std(y)}
+        loss, acc = self.contrast_masked(q, y, idx)
+        return loss, {"loss": loss.detach(), "acc": acc, "online_std": feature_std(q), "target_std": feature_std(y)}
+
+    def reconstruct(self, z_hat: Tensor, a_in: Tensor, idx: Tensor) -> Tensor:
+        """The reconstruction model's predictions at the masked agents: z_hat [B, N, E], a_in [B, N, A], idx [B, N_m]
+        -> [B, N_m, E] (the action part dropped). Only the masked rows go through the last block
+        (``AttentionBlock.forward_rows``): the loss reads no other row of its output."""
+        latent = self.options.embedding_on == "latent"
+        z_in = self.agent_embedding(z_hat) if latent else z_hat
+        tokens = torch.cat([z_in, a_in.to(z_hat.dtype)], dim=-1) if self.act_width else z_in
+        x = tokens if latent else self.agent_embedding(tokens)
+        *blocks, last = self.recon
+        for block in blocks:
+            x = block(x)
+        return last.forward_rows(x, idx)[..., : z_hat.shape[-1]]
 
     def contrastive_loss(self, y_hat: Tensor, y: Tensor, idx: Tensor) -> tuple[Tensor, Tensor]:
         """Bilinear InfoNCE of the masked predictions: y_hat, y [B, N, E], idx [B, N_m] -> (loss, accuracy)."""
+        q = y_hat.gather(1, idx[..., None].expand(-1, -1, y.shape[-1]))  # [B, N_m, E] masked predictions only
+        return self.contrast_masked(q, y, idx)
+
+    def contrast_masked(self, q: Tensor, y: Tensor, idx: Tensor) -> tuple[Tensor, Tensor]:
+        """Bilinear InfoNCE: predictions q [B, N_m, E] of the masked agents idx [B, N_m], targets y [B, N, E]
+        -> (loss, accuracy)."""
         b, n, e = y.shape
-        q = y_hat.gather(1, idx[..., None].expand(-1, -1, e))  # [B, N_m, E] masked predictions only
         qw = self.similarity(q)
         if self.options.negatives == "team":
             logits = torch.einsum("bme,bne->bmn", qw, y.to(qw.dtype)).reshape(-1, n)  # [B*N_m, N]

@@ -11,8 +11,10 @@ makes resume exact. The job is a few named phases: ``_set_up`` (devices, data, o
 run directory, resume), ``_train`` (the loop of updates), ``_after_step`` (log, validate,
 checkpoint when due), ``_summary``.
 
-Per step: AdamW, linear warmup then cosine decay, gradient clipping, EMA of the targets; bf16
-autocast and ``torch.compile`` on a GPU (``--amp`` / ``--compile``: auto = on for CUDA, off on CPU).
+Per step: AdamW, linear warmup then cosine decay, gradient clipping, EMA of the targets.
+``--precision bf16``: the objective's forward under ``torch.autocast`` bf16 (CPU, or a CUDA device with bf16),
+weights, gradients and AdamW state stay fp32; default fp32. ``--compile``: ``torch.compile`` of the objective
+(auto = on for CUDA, off on CPU).
 Logged (RUN/metrics.jsonl and TensorBoard): loss, acc (masked-agent retrieval accuracy),
 online_std / target_std (collapse signal), grad_norm, lr, samples_per_s; val_loss / val_acc on
 the dataset's val split. Checkpoints: module ``encoder`` (+ ``encoder.json`` = Encoder.describe())
@@ -93,8 +95,9 @@ class PretrainConfig:
     """Continue the run in --out from its last checkpoint."""
     device: Literal["auto", "cpu", "cuda"] = "auto"
     """Where to train: auto = cuda when available."""
-    amp: Literal["auto", "on", "off"] = "auto"
-    """bf16 autocast: auto = on for CUDA."""
+    precision: Literal["fp32", "bf16"] = "fp32"
+    """Arithmetic of the objective's forward: fp32, or bf16 = torch.autocast bf16 (CPU, or CUDA with bf16);
+    weights, gradients and the optimiser stay fp32 either way."""
     compile: Literal["auto", "on", "off"] = "auto"
     """torch.compile the objective: auto = on for CUDA."""
     tensorboard: bool = True
@@ -122,8 +125,8 @@ class PretrainConfig:
         """The class to build saved config ``data`` with (``loss`` typed by its objective), and ``data`` in
         the current layout: configs saved with flat encoder fields (``encoder: "mlp"``, ``embed_dim``, ...)
         and one ``loss`` holding every objective's options get the encoder fields nested and keep the
-        objective's own options."""
-        data = dict(data)
+        objective's own options; configs with ``amp`` (saved before ``--precision``) get the precision they ran in."""
+        data = _precision_from_amp(dict(data))
         name = data.get("objective", DEFAULT_OBJECTIVE)
         if not isinstance(name, str) or name not in objective_names():
             raise UserError(f"{source}: field 'objective' is {name!r}; expected one of {', '.join(objective_names())}")
@@ -141,6 +144,8 @@ class PretrainConfig:
         """The command-line class for ``args``: its ``--loss.*`` flags are the options of the chosen
         ``--objective`` (else the one of ``--config``, else ma2cl). A ``--config`` of another objective
         keeps its other fields and the options both objectives share."""
+        if any(arg == "--amp" or arg.startswith("--amp=") for arg in args):
+            raise UserError("--amp: replaced by --precision {fp32,bf16} (--amp on = --precision bf16)")
         name = _flag_value(args, "--objective") or (default.objective if default is not None else DEFAULT_OBJECTIVE)
         variant = config_class(name)
         _check_loss_flags(args, name)
@@ -171,6 +176,18 @@ _FLAT_ENCODER_FIELDS = {
     "heads": "heads",
 }
 _CONFIG_CLASSES: dict[tuple, type[PretrainConfig]] = {}
+
+
+def _precision_from_amp(data: dict) -> dict:
+    """``data`` with the field ``amp`` of configs saved before ``precision`` existed turned into the precision that
+    run trained in: on = bf16, off = fp32, auto = bf16 on CUDA (its ``device``: cuda, or auto where CUDA is
+    available now, as it was resolved then), else fp32."""
+    if "amp" not in data:
+        return data
+    amp = data.pop("amp")
+    cuda = data.get("device") == "cuda" or (data.get("device", "auto") == "auto" and torch.cuda.is_available())
+    data.setdefault("precision", "bf16" if amp == "on" or (amp == "auto" and cuda) else "fp32")
+    return data
 
 
 def config_class(objective: str) -> type[PretrainConfig]:
@@ -358,7 +375,7 @@ def train_step(
         loss, metrics = model(batch)
     opt.zero_grad(set_to_none=True)
     loss.backward()
-    grad_norm = torch.nn.utils.clip_grad_norm_(params, grad_clip if grad_clip > 0 else math.inf, foreach=True)
+    grad_norm = clip_grad_norm(params, grad_clip if grad_clip > 0 else math.inf)
     opt.step()
     if sched is not None:
         sched.step()
@@ -366,8 +383,25 @@ def train_step(
     return dict(metrics, grad_norm=grad_norm)
 
 
+def clip_grad_norm(params: list[torch.nn.Parameter], max_norm: float) -> torch.Tensor:
+    """Scale the gradients of ``params`` to a total L2 norm of at most ``max_norm`` (inf = leave them); return the norm
+    before clipping. The arithmetic of ``torch.nn.utils.clip_grad_norm_`` (coefficient max_norm / (norm + 1e-6), at
+    most 1) for gradients on one device, in two foreach ops without its per-call grouping by device and dtype."""
+    grads = [p.grad for p in params if p.grad is not None]
+    if not grads:
+        return torch.zeros((), device=params[0].device if params else None)
+    norm = torch.linalg.vector_norm(torch.stack(torch._foreach_norm(grads)))
+    if math.isfinite(max_norm):
+        torch._foreach_mul_(grads, torch.clamp(max_norm / (norm + 1e-6), max=1.0))
+    return norm
+
+
 def make_optimizer(params, cfg: PretrainConfig) -> torch.optim.AdamW:
-    return torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay, eps=cfg.adam_eps, foreach=True)
+    """AdamW over ``params``: the fused kernel (one op for all tensors) on CPU and CUDA, else the foreach one."""
+    fused = all(p.device.type in ("cpu", "cuda") and p.dtype == torch.float32 for p in params)
+    return torch.optim.AdamW(
+        params, lr=cfg.lr, weight_decay=cfg.weight_decay, eps=cfg.adam_eps, fused=fused or None, foreach=not fused
+    )
 
 
 def _to_device(batch: dict[str, torch.Tensor], device: torch.device) -> dict[str, torch.Tensor]:
@@ -414,7 +448,7 @@ def _set_up(cfg: PretrainConfig) -> _Job:
 
     _check(cfg)
     _check_resume_steps(cfg)
-    dist_info, device, use_amp, use_compile = _placement(cfg)
+    dist_info, device, use_compile = _placement(cfg)
     ds = open_dataset(cfg.data)
     seed_everything(cfg.seed)
     encoder = build_encoder(cfg.encoder, ds.spec)
@@ -436,7 +470,7 @@ def _set_up(cfg: PretrainConfig) -> _Job:
         )
     if use_compile:
         model = torch.compile(model)
-    autocast = torch.autocast(device_type=device.type, dtype=torch.bfloat16, enabled=use_amp)
+    autocast = make_autocast(device, cfg.precision)
     return _Job(
         cfg,
         dist_info,
@@ -473,8 +507,8 @@ def _check_resume_steps(cfg: PretrainConfig) -> None:
         )
 
 
-def _placement(cfg: PretrainConfig) -> tuple[Dist, torch.device, bool, bool]:
-    """The process group (under torchrun), this process's device, and whether bf16 autocast / compile are on."""
+def _placement(cfg: PretrainConfig) -> tuple[Dist, torch.device, bool]:
+    """The process group (under torchrun), this process's device, and whether compile is on."""
     if cfg.device == "cuda" and not torch.cuda.is_available():
         raise UserError("--device cuda: no CUDA device is available (use --device cpu or auto)")
     kind = "cuda" if cfg.device == "cuda" or (cfg.device == "auto" and torch.cuda.is_available()) else "cpu"
@@ -482,11 +516,23 @@ def _placement(cfg: PretrainConfig) -> tuple[Dist, torch.device, bool, bool]:
     device = torch.device(kind, dist_info.local_rank) if kind == "cuda" else torch.device("cpu")
     if kind == "cuda":
         torch.cuda.set_device(device)
-    use_amp = cfg.amp == "on" or (cfg.amp == "auto" and kind == "cuda")
     use_compile = cfg.compile == "on" or (cfg.compile == "auto" and kind == "cuda")
     if cfg.batch % dist_info.world:
         raise UserError(f"--batch {cfg.batch}: must be divisible by the {dist_info.world} processes")
-    return dist_info, device, use_amp, use_compile
+    return dist_info, device, use_compile
+
+
+def make_autocast(device: torch.device, precision: str) -> torch.autocast:
+    """The autocast context of ``--precision``: bf16 on ``device`` (CPU, or CUDA with bf16 support), or a disabled
+    one for fp32. Autocast only changes the dtype ops compute in: parameters and gradients stay fp32."""
+    if precision not in ("fp32", "bf16"):
+        raise UserError(f"--precision {precision}: expected fp32 or bf16")
+    bf16 = precision == "bf16"
+    if bf16 and device.type == "cuda" and not torch.cuda.is_bf16_supported():
+        raise UserError(
+            f"--precision bf16: {torch.cuda.get_device_name(device)} has no bf16 support; use --precision fp32"
+        )
+    return torch.autocast(device_type=device.type, dtype=torch.bfloat16, enabled=bf16)
 
 
 def _windows(ds, k: int, cfg: PretrainConfig, dist_info: Dist) -> tuple[Any, Any]:

@@ -1,5 +1,5 @@
-"""The pretraining benchmark: its timer reports the best timed run in ms, and a run reports what
-docs/pretrain.md tabulates for every requested batch."""
+"""The pretraining benchmark: its timer reports the median timed run in ms, and a run reports what
+docs/pretrain.md tabulates for every requested case, batch, precision and thread count."""
 
 from __future__ import annotations
 
@@ -10,18 +10,18 @@ import time
 import pytest
 import torch
 
-from ma2cl.bench.pretrain import PretrainBenchConfig, _best_ms, bench_pretrain
+from ma2cl.bench.pretrain import PretrainBenchConfig, _median_ms, bench_pretrain
 from ma2cl.core.errors import UserError
 
 torch.set_num_threads(1)
 
 
-def test_best_ms_is_the_fastest_timed_run_in_ms_per_function():
-    durations = {"a": iter([0.05, 0.02, 0.004, 0.02]), "b": iter([0.0, 0.03, 0.03, 0.03])}  # first call = warmup
+def test_median_ms_is_the_middle_timed_run_in_ms_per_function():
+    durations = {"a": iter([0.08, 0.002, 0.02, 0.06]), "b": iter([0.0, 0.03, 0.03, 0.03])}  # first call = warmup
     fns = {name: (lambda it=it: time.sleep(next(it))) for name, it in durations.items()}
-    ms = _best_ms(fns, iters=3, warmup=1, device=torch.device("cpu"))
+    ms = _median_ms(fns, iters=3, warmup=1, device=torch.device("cpu"))
     assert set(ms) == {"a", "b"}
-    assert 4.0 <= ms["a"] < 20.0  # the 4 ms run, not the warmup or the mean
+    assert 20.0 <= ms["a"] < 27.0  # the 20 ms run: not the minimum (2), the mean (27.3) or the warmup (80)
     assert ms["b"] >= 30.0  # milliseconds, not seconds
 
 
@@ -33,6 +33,7 @@ def test_bench_reports_each_batch_and_the_objective_costs_more_than_its_encoder(
     assert [r["batch"] for r in res["results"]] == [8, 16]
     for r in res["results"]:
         assert r["case"] == "mlp" and r["n_agents"] == 6 and r["obs_shape"] == [9]
+        assert (r["precision"], r["threads"], r["compiled"]) == ("fp32", 1, False)
         assert all(math.isfinite(r[k]) and r[k] > 0 for k in ("update_ms", "objective_ms", "encoder_ms"))
         # MA2CL's forward + backward contains the encoder's own work plus projectors and reconstruction
         # (about 8x the encoder's time at this size), so a timer attributing the wrong function fails here
@@ -42,3 +43,19 @@ def test_bench_reports_each_batch_and_the_objective_costs_more_than_its_encoder(
 def test_bench_objective_choice_comes_from_the_registry():
     with pytest.raises(UserError, match="ma2cl, major, curl"):
         bench_pretrain(PretrainBenchConfig(objective="simclr", case="mlp", iters=1, warmup=0, device="cpu"))
+
+
+def test_authors_case_reports_each_precision_and_thread_count():
+    res = bench_pretrain(
+        PretrainBenchConfig(
+            case="authors", authors_batches=(8,), precisions=("fp32", "bf16"), threads=(1, 2), iters=1, warmup=0,
+            device="cpu",
+        )
+    )  # fmt: skip
+    rows = res["results"]
+    assert [(r["threads"], r["precision"]) for r in rows] == [(1, "fp32"), (1, "bf16"), (2, "fp32"), (2, "bf16")]
+    assert all(r["case"] == "authors" and r["n_agents"] == 6 and r["batch"] == 8 for r in rows)
+    assert all(math.isfinite(r["samples_per_s"]) and r["samples_per_s"] > 0 for r in rows)
+    assert torch.get_num_threads() == 1  # the thread count is restored
+    with pytest.raises(UserError, match="--threads 0"):
+        bench_pretrain(PretrainBenchConfig(case="authors", threads=(0,), iters=1, warmup=0, device="cpu"))
