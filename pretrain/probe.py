@@ -42,6 +42,7 @@ Report (``--out REPORT``): ``REPORT/probe.json`` =
 from __future__ import annotations
 
 import json
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
@@ -427,6 +428,9 @@ def probe(cfg: ProbeConfig, extra: dict | None = None) -> dict:
     if cfg.out is not None:
         write_report(report, Path(cfg.out))
     print(json.dumps(report, indent=2) if cfg.json else markdown_table(report))
+    if cfg.out is not None:  # on stderr with --json, so that stdout stays one JSON document
+        where = f"probe: report in {Path(cfg.out) / 'probe.json'} (and probe.md, figure) in {cfg.out}"
+        print(where, file=sys.stderr if cfg.json else sys.stdout, flush=True)
     return report
 
 

@@ -66,7 +66,7 @@ def probe_data(tmp_path_factory):
     return path
 
 
-def test_probe_end_to_end_report(probe_data, tmp_path):
+def test_probe_end_to_end_report(probe_data, tmp_path, capsys):
     run = tmp_path / "enc"
     pretrain(
         PretrainConfig(
@@ -81,6 +81,7 @@ def test_probe_end_to_end_report(probe_data, tmp_path):
         )
     )
     out = tmp_path / "report"
+    capsys.readouterr()  # the pretraining job's own lines
     with pytest.raises(SystemExit) as e:
         main(
             [
@@ -99,6 +100,9 @@ def test_probe_end_to_end_report(probe_data, tmp_path):
         )
     assert e.value.code == 0
     report = json.loads((out / "probe.json").read_text())
+    printed = capsys.readouterr()
+    assert json.loads(printed.out) == report  # --json: stdout is the report alone
+    assert f"report in {out / 'probe.json'}" in printed.err  # where the output went
     assert set(report["encoders"]) == {"enc", "random", "raw"}
     assert report["skipped"] == ["constant/0"]
     raw = report["encoders"]["raw"]
