@@ -47,6 +47,11 @@ class StudyConfig:
     here). Needs the optional dependency ma2cl[ray]."""
     stages: tuple[str, ...] = STAGES
     """Stages to run (later stages need the outputs of earlier ones)."""
+    report: bool = True
+    """After running, aggregate the finished fine-tuning runs into DIR/report.md, report.json and figures
+    (study/report.py: IQM with bootstrap intervals, probability of improvement over scratch, IQM curves)."""
+    report_only: bool = False
+    """Only (re)write the report from the runs already in --out; start nothing."""
     batch_seeds: bool = True
     """Run the seeds of one fine-tuning configuration as one batched process (ma2cl finetune --seeds; each seed's
     run directory is the same as a separate run's); --no-batch-seeds = one process per seed."""
@@ -276,6 +281,11 @@ def run_study(cfg: StudyConfig) -> Path:
     if cfg.dry_run:
         dry_run(study, out, cfg.batch_seeds)
         return out
+    if cfg.report_only:
+        from ma2cl.study.report import write_report
+
+        write_report(study, out)
+        return out
     if cfg.jobs is not None and cfg.jobs < 1:
         raise UserError(f"--jobs {cfg.jobs}: expected 1 or more")
     record(out, study)
@@ -288,6 +298,10 @@ def run_study(cfg: StudyConfig) -> Path:
         f"outputs in {out}, logs in {out / 'logs'}",
         flush=True,
     )
+    if cfg.report and any(j.stage == "finetune" and job_status(out, j) == "done" for j in study.jobs):
+        from ma2cl.study.report import write_report
+
+        write_report(study, out)
     if failed:
         more = " ..." if len(failed) > 5 else ""
         raise UserError(

@@ -3,6 +3,7 @@ local Ray instance give the same results), skipping finished jobs, resuming inte
 
 from __future__ import annotations
 
+import json
 import shutil
 from pathlib import Path
 
@@ -12,6 +13,7 @@ from safetensors.torch import load_file
 from ma2cl.core.cli import main
 from ma2cl.core.config import load_json
 from ma2cl.core.errors import UserError
+from ma2cl.core.runs import read_metrics
 from ma2cl.finetune.train import FinetuneConfig
 from ma2cl.study.runner import StudyConfig, done_marker, group_tasks, job_status, run_study
 from ma2cl.study.spec import load_study
@@ -171,6 +173,20 @@ def test_tiny_study_runs_every_stage(local_study, capsys):
     assert (frozen / "checkpoints" / "last" / "policy.safetensors").is_file()
     log = (out / "logs" / "finetune/flock/mappo/frozen/seeds-0-1.log").read_text()
     assert str(out / "pretrain" / "ma2cl-mappo") in log and "--seeds 0 1" in log
+    # the report: each variant's final returns over its 2 seeds, and the comparison with scratch
+    report = json.loads((out / "report.json").read_text())["cells"]["flock/mappo"]
+    assert report["runs"] == {"scratch": 2, "frozen": 2}
+    for variant in ("scratch", "frozen"):
+        finals = [
+            [r for r in read_metrics(out / "finetune/flock/mappo" / variant / f"seed-{s}") if "eval/mean_return" in r][
+                -1
+            ]["eval/mean_return"]
+            for s in (0, 1)
+        ]
+        agg = report["final"][variant]
+        assert agg["mean"] == pytest.approx(sum(finals) / 2) and min(finals) <= agg["iqm"] <= max(finals)
+    assert 0.0 <= report["improvement_over_scratch"]["frozen"]["probability"] <= 1.0
+    assert "| frozen | 2 |" in (out / "report.md").read_text()
     # the frozen encoder is the pretrained one
     pre = load_file(out / "pretrain" / "ma2cl-mappo" / "checkpoints" / "last" / "encoder.safetensors")
     ft = load_file(frozen / "checkpoints" / "last" / "encoder.safetensors")

@@ -1,0 +1,116 @@
+"""A study's results: per environment x algorithm, every variant's final evaluation return over its seeds (IQM with a
+stratified bootstrap 95% interval, ``core/stats.py``), the probability that it improves on ``scratch``, and IQM
+sample-efficiency curves; written as ``DIR/report.json``, ``DIR/report.md`` and figures ``DIR/report/*.png``.
+
+    ma2cl study experiments/studies/pilot-flock.toml --out runs/studies/pilot-flock --report-only
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from ma2cl.core.jsonio import write_json
+from ma2cl.core.runs import read_metrics
+from ma2cl.study.spec import Job, Study
+
+BASELINE = "scratch"
+"""The variant the others are compared with."""
+
+
+def eval_curve(run: Path) -> tuple[np.ndarray, np.ndarray]:
+    """A run's deterministic evaluations: (steps, mean returns)."""
+    rows = [r for r in read_metrics(run) if "eval/mean_return" in r]
+    return np.array([r["step"] for r in rows]), np.array([r["eval/mean_return"] for r in rows], dtype=np.float64)
+
+
+def _cells(study: Study, out: Path) -> dict[tuple[str, str], dict[str, list[Job]]]:
+    """(env, algo) -> variant -> its finished fine-tuning runs (the grid's, ``finetune/<env>/<algo>/<variant>``)."""
+    cells: dict[tuple[str, str], dict[str, list[Job]]] = {}
+    for job in study.jobs:
+        parts = job.id.split("/")
+        if parts[0] != "finetune" or len(parts) != 5 or not (job.out / "metrics.jsonl").is_file():
+            continue
+        cells.setdefault((parts[1], parts[2]), {}).setdefault(parts[3], []).append(job)
+    return cells
+
+
+def _variant_curves(jobs: list[Job]) -> tuple[np.ndarray, np.ndarray] | None:
+    """[runs, points] evaluation returns at the evaluation steps every run has, and those steps (None: no overlap
+    or fewer than 2 runs)."""
+    curves = [eval_curve(j.out) for j in jobs]
+    curves = [c for c in curves if len(c[0])]
+    if len(curves) < 2:
+        return None
+    common = sorted(set.intersection(*(set(s.tolist()) for s, _ in curves)))
+    if not common:
+        return None
+    values = np.stack([r[np.searchsorted(s, common)] for s, r in curves])
+    return values, np.array(common)
+
+
+def cell_report(variants: dict[str, list[Job]], seed: int = 0) -> dict:
+    """One environment x algorithm: aggregates of the final returns, P(> scratch), the curves."""
+    from ma2cl.core.stats import aggregate, probability_of_improvement, sample_efficiency
+
+    curves = {v: c for v, jobs in variants.items() if (c := _variant_curves(jobs)) is not None}
+    finals = {v: c[0][:, -1:] for v, c in curves.items()}  # [runs, 1 task]
+    report: dict = {
+        "runs": {v: len(c[0]) for v, c in curves.items()},
+        "final_step": {v: int(c[1][-1]) for v, c in curves.items()},
+        "final": aggregate(finals, seed=seed) if finals else {},
+    }
+    if BASELINE in finals:
+        report["improvement_over_scratch"] = {
+            v: probability_of_improvement(x, finals[BASELINE], seed=seed) for v, x in finals.items() if v != BASELINE
+        }
+    steps = {v: c[1] for v, c in curves.items()}
+    shared = sorted(set.intersection(*(set(s.tolist()) for s in steps.values()))) if steps else []
+    if shared:
+        at = {v: c[0][:, np.searchsorted(c[1], shared)][:, None, :] for v, c in curves.items()}  # [runs, 1, points]
+        report["curves"] = {"steps": shared, "iqm": sample_efficiency(at, seed=seed)}
+    return report
+
+
+def markdown(study: Study, cells: dict[str, dict]) -> str:
+    lines = [f"# Study {study.name}", "", study.meta.get("description", ""), ""]
+    for key, rep in cells.items():
+        lines += [
+            f"## {key}",
+            "",
+            "| variant | runs | final step | IQM final return [95% CI] | mean | P(> scratch) [95% CI] |",
+        ]
+        lines += ["| --- | ---: | ---: | --- | ---: | --- |"]
+        for v, agg in rep["final"].items():
+            poi = rep.get("improvement_over_scratch", {}).get(v)
+            p = f"{poi['probability']:.2f} [{poi['ci'][0]:.2f}, {poi['ci'][1]:.2f}]" if poi else "-"
+            lo, hi = agg["iqm_ci"]
+            lines.append(
+                f"| {v} | {rep['runs'][v]} | {rep['final_step'][v]:,} | {agg['iqm']:.1f} [{lo:.1f}, {hi:.1f}] | "
+                f"{agg['mean']:.1f} | {p} |"
+            )
+        lines.append("")
+    return "\n".join(lines) + "\n"
+
+
+def write_report(study: Study, out: Path) -> dict:
+    """Aggregate the finished fine-tuning runs of ``study`` under ``out``; -> the report (also written)."""
+    from ma2cl.core.stats_plots import plot_probability_of_improvement, plot_sample_efficiency
+
+    cells = {f"{env}/{algo}": cell_report(v) for (env, algo), v in sorted(_cells(study, out).items())}
+    figures = out / "report"
+    figures.mkdir(parents=True, exist_ok=True)
+    for key, rep in cells.items():
+        slug = key.replace("/", "-")
+        if "curves" in rep:
+            fig = plot_sample_efficiency(rep["curves"]["iqm"], rep["curves"]["steps"])
+            fig.savefig(figures / f"curves-{slug}.png", dpi=120)
+        if rep.get("improvement_over_scratch"):
+            pairs = {f"{v} > scratch": p for v, p in rep["improvement_over_scratch"].items()}
+            plot_probability_of_improvement(pairs).savefig(figures / f"improvement-{slug}.png", dpi=120)
+    report = {"study": study.name, "cells": cells}
+    write_json(out / "report.json", report)
+    (out / "report.md").write_text(markdown(study, cells))
+    print(f"study {study.name}: report in {out / 'report.md'} (json, figures in {figures})", flush=True)
+    return report
