@@ -34,6 +34,7 @@ from ma2cl.collect.vec import VecTeamEnv
 from ma2cl.core.errors import UserError
 from ma2cl.core.seeds import EpisodeSeeds
 from ma2cl.finetune.train import (
+    GATHER_PER_EPOCH_BYTES,
     FinetuneConfig,
     FinetuneJob,
     NonFiniteUpdate,
@@ -337,7 +338,11 @@ class BatchedLearner:
                 with streams.use(s):
                     perms.append(torch.randperm(rows))
             perm = torch.stack(perms)  # [S, rows]
-            shuffled = {k: v[seed_ix, perm] for k, v in data.items() if v[0].numel() * v.element_size() <= 64 * 2**20}
+            shuffled = {
+                k: v[seed_ix, perm]
+                for k, v in data.items()
+                if v[0].numel() * v.element_size() <= GATHER_PER_EPOCH_BYTES
+            }
             for m in range(minibatches):
                 idx = perm[:, m * mb : (m + 1) * mb]
                 batch = {
@@ -485,7 +490,7 @@ class SeedBatch:
             times.env_s += time.perf_counter() - t_env
             for s, job in enumerate(self.jobs):
                 sl = slice(s * K, (s + 1) * K)
-                finished[s] += self._record(job, t, b, sl, actions[s], log_prob[s], values[s])
+                finished[s] += job.record_step(t, b, actions[s], log_prob[s], values[s], envs=sl)
             self.obs = torch.from_numpy(np.ascontiguousarray(b.obs))
             self.global_state = torch.from_numpy(b.global_state.astype(np.float32))
         with torch.no_grad():
@@ -500,33 +505,6 @@ class SeedBatch:
             job.buf.compute_returns(raw, given(job.cfg.gamma), given(job.cfg.gae_lambda))
         times.rollout_s = time.perf_counter() - t0
         return finished
-
-    @staticmethod
-    def _record(
-        job: FinetuneJob, t: int, b, sl: slice, actions: Tensor, log_prob: Tensor, values: Tensor
-    ) -> list[float]:
-        """Seed ``job``'s part ``sl`` of the environments' step into its buffer (``FinetuneJob.rollout``)."""
-        buf = job.buf
-        buf.actions[t], buf.log_prob[t], buf.values[t] = actions, log_prob, values
-        buf.rewards[t] = torch.from_numpy(np.ascontiguousarray(b.reward[sl]))
-        job._check_env_data(t, reward=buf.rewards[t])
-        buf.terminated[t] = torch.from_numpy(np.ascontiguousarray(b.terminated[sl]))
-        buf.truncated[t] = torch.from_numpy(np.ascontiguousarray(b.truncated[sl]))
-        job.episode_step += 1
-        buf.final_values[t] = 0.0
-        done = b.done[sl]
-        if not done.any():
-            return []
-        ix = np.flatnonzero(done)
-        final_obs = torch.from_numpy(np.ascontiguousarray(b.final_obs[sl][ix]))
-        final_gs = torch.from_numpy(b.final_global_state[sl][ix].astype(np.float32))
-        with torch.inference_mode():
-            fv = job.policy.values(final_obs, final_gs)
-        buf.final_values[t, torch.from_numpy(ix)] = job.learner.raw_values(fv)
-        job.episode_step[ix] = 0
-        for i in ix:
-            job.state["episodes"][i] += 1
-        return [float(r) for r in b.episode_return[sl][ix]]
 
     def update(self, times: PhaseTimes) -> list[dict[str, float]]:
         """The batched PPO update (learning rates decayed first with ``--lr-decay``); every seed's counters."""

@@ -687,23 +687,7 @@ class FinetuneJob:
             times.env_s += time.perf_counter() - t_env
             if self.replay is not None:
                 self.replay.record(env_actions, b)
-            buf.actions[t], buf.log_prob[t], buf.values[t] = actions, log_prob, values
-            buf.rewards[t] = _to_tensor(b.reward)
-            self._check_env_data(t, reward=buf.rewards[t])
-            buf.terminated[t], buf.truncated[t] = _to_tensor(b.terminated), _to_tensor(b.truncated)
-            self.episode_step += 1
-            buf.final_values[t] = 0.0
-            if b.done.any():
-                ix = np.flatnonzero(b.done)
-                with torch.inference_mode():
-                    fv = policy.values(
-                        _to_tensor(b.final_obs[ix]), _to_tensor(b.final_global_state[ix].astype(np.float32))
-                    )
-                buf.final_values[t, torch.from_numpy(ix)] = learner.raw_values(fv)
-                finished += [float(r) for r in b.episode_return[ix]]
-                self.episode_step[ix] = 0
-                for i in ix:
-                    self.state["episodes"][i] += 1
+            finished += self.record_step(t, b, actions, log_prob, values)
             obs, gs = _to_tensor(b.obs), _to_tensor(b.global_state.astype(np.float32))
         self.obs, self.global_state = obs, gs
         if self.replay is not None:
@@ -715,6 +699,33 @@ class FinetuneJob:
         buf.compute_returns(learner.raw_values(buf.values), given(self.cfg.gamma), given(self.cfg.gae_lambda))
         times.rollout_s = time.perf_counter() - t0
         return finished
+
+    def record_step(
+        self, t: int, b, actions: torch.Tensor, log_prob: torch.Tensor, values: torch.Tensor, envs: slice = slice(None)
+    ) -> list[float]:
+        """Rollout step t of this run's environments into the buffer: the policy's outputs, and the part ``envs``
+        of the vectorised step ``b`` (all of it, or this seed's environments in a seed batch); counts finished
+        episodes (their final values for bootstrapping) -> their returns."""
+        buf = self.buf
+        buf.actions[t], buf.log_prob[t], buf.values[t] = actions, log_prob, values
+        buf.rewards[t] = _to_tensor(b.reward[envs])
+        self._check_env_data(t, reward=buf.rewards[t])
+        buf.terminated[t], buf.truncated[t] = _to_tensor(b.terminated[envs]), _to_tensor(b.truncated[envs])
+        self.episode_step += 1
+        buf.final_values[t] = 0.0
+        done = b.done[envs]
+        if not done.any():
+            return []
+        ix = np.flatnonzero(done)
+        with torch.inference_mode():
+            fv = self.policy.values(
+                _to_tensor(b.final_obs[envs][ix]), _to_tensor(b.final_global_state[envs][ix].astype(np.float32))
+            )
+        buf.final_values[t, torch.from_numpy(ix)] = self.learner.raw_values(fv)
+        self.episode_step[ix] = 0
+        for i in ix:
+            self.state["episodes"][i] += 1
+        return [float(r) for r in b.episode_return[envs][ix]]
 
     def _check_env_data(self, t: int, **fields: torch.Tensor) -> None:
         """UserError naming the environments when an observation, global state or reward ([K, ...]) of rollout
