@@ -75,6 +75,10 @@ class PretrainBenchConfig:
     """auto = cuda when available."""
     seed: int = 0
     """Seed of weights and synthetic batches."""
+    seeds: int = 0
+    """Also time this many seeds' objective forward + backward with their weights stacked under torch.func.vmap
+    (one batched call) against the same seeds' separate calls (0 = not timed): the design ``ma2cl pretrain
+    --seeds`` did not take on a CPU."""
     out: Path | None = None
     """Also write the JSON result to this file."""
 
@@ -193,6 +197,65 @@ def measure(
     return rows
 
 
+def measure_seed_batching(
+    spec, enc_cfg: EncoderConfig, objective: str, options: ObjectiveOptions | None, batch: int, seeds: int,
+    iters: int, warmup: int, device: torch.device,
+) -> dict:  # fmt: skip
+    """``seeds`` objectives (seeds 0..S-1, each its own batch and masks): objective forward + backward of all of them
+    as one ``vmap(grad)`` over their stacked weights, against one call each. ``max_grad_diff`` compares the last
+    seed's gradients: rounding-sized unless the loss draws its own noise (CURL), which vmap draws differently."""
+    import warnings
+
+    from torch.func import functional_call, grad_and_value, vmap
+
+    objs, batches = [], []
+    for s in range(seeds):
+        torch.manual_seed(s)
+        obj = build_objective(objective, copy.deepcopy(options), build_encoder(enc_cfg, spec), spec).to(device)
+        gen = torch.Generator().manual_seed(s)
+        data = random_batch(spec, batch, k=obj.window_k, generator=gen)
+        if obj.masked_agents:  # drawn per seed by the trainer (StepBatches), outside the loss
+            data["mask_index"] = torch.rand(batch, spec.n_agents, generator=gen).argsort(1)[:, : obj.masked_agents]
+        objs.append(obj)
+        batches.append({k: v.to(device) for k, v in data.items()})
+    trained = [n for n, p in objs[0].named_parameters() if p.requires_grad]
+    tensors = [dict(o.named_parameters()) | dict(o.named_buffers()) for o in objs]
+    stacked = {n: torch.stack([t[n].detach() for t in tensors]) for n in tensors[0]}
+    params = {n: stacked[n] for n in trained}
+    rest = {n: v for n, v in stacked.items() if n not in params}
+    data = {k: torch.stack([b[k] for b in batches]) for k in batches[0]}
+    base = copy.deepcopy(objs[0]).to("meta")
+
+    def loss(p, r, b):
+        return functional_call(base, (p, r), (b,))[0]
+
+    batched_grad = vmap(grad_and_value(loss), randomness="different")
+
+    def batched():
+        return batched_grad(params, rest, data)
+
+    def separate():
+        for obj, b in zip(objs, batches):
+            obj.loss(b)[0].backward()
+            obj.zero_grad(set_to_none=True)
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # vmap's per-op fallback warnings (e.g. attention on a CPU)
+        grads, _ = batched()
+        objs[-1].loss(batches[-1])[0].backward()
+        err = max(float((dict(objs[-1].named_parameters())[n].grad - grads[n][-1]).abs().max()) for n in trained)
+        objs[-1].zero_grad(set_to_none=True)
+        ms = _median_ms({"batched": batched, "separate": separate}, iters, warmup, device)
+    return {
+        "seeds": seeds,
+        "batch": batch,
+        "batched_ms": ms["batched"],
+        "separate_ms": ms["separate"],
+        "speedup": ms["separate"] / ms["batched"],
+        "max_grad_diff": err,
+    }
+
+
 def _cases(cfg: PretrainBenchConfig) -> list[tuple[str, object, EncoderConfig, ObjectiveOptions | None, tuple]]:
     """(name, spec, encoder, objective options, batches) of the cases ``cfg.case`` asks for."""
     state = state_spec(n_agents=6, obs_size=9, act_size=1, env_id="synthetic/HalfCheetah-6x1-sized")
@@ -215,7 +278,7 @@ def bench_pretrain(cfg: PretrainBenchConfig) -> dict:
         raise UserError(f"--threads {' '.join(map(str, cfg.threads))}: expected one or more positive integers")
     kind = "cuda" if cfg.device == "cuda" or (cfg.device == "auto" and torch.cuda.is_available()) else "cpu"
     device = torch.device(kind)
-    results = []
+    results, seed_rows = [], []
     before = torch.get_num_threads()
     try:
         for threads in cfg.threads:
@@ -227,6 +290,11 @@ def bench_pretrain(cfg: PretrainBenchConfig) -> dict:
                         options, cfg.precisions, cfg.compile,
                     )  # fmt: skip
                     results += [{"case": name, "threads": threads, **r} for r in rows]
+                    if cfg.seeds:
+                        row = measure_seed_batching(
+                            spec, enc_cfg, cfg.objective, options, b, cfg.seeds, cfg.iters, cfg.warmup, device
+                        )
+                        seed_rows.append({"case": name, "threads": threads, **row})
     finally:
         torch.set_num_threads(before)
     out = {
@@ -238,6 +306,8 @@ def bench_pretrain(cfg: PretrainBenchConfig) -> dict:
         "torch": torch.__version__,
         "results": results,
     }
+    if seed_rows:
+        out["seed_batching"] = seed_rows
     text = json.dumps(out, indent=2)
     print(text)
     if cfg.out is not None:

@@ -193,7 +193,10 @@ def write_table(rows: list[tuple[str, ...]], out: Path, q: bool) -> None:
         "| --- | --- | ---: | --- | ---: | --- |",
     ]
     lines += [f"| {a} | {b} | {c} | {d} | {e} | `{f}` |" for a, b, c, d, e, f in rows]
-    out.write_text("\n".join(lines) + "\n")
+    kept = ""  # the file's own sections after the generated table (from its first "## " heading) stay
+    if out.is_file() and "\n## " in out.read_text():
+        kept = "\n## " + out.read_text().split("\n## ", 1)[1]
+    out.write_text("\n".join(lines) + "\n" + kept)
     print("\n".join(lines))
 
 

@@ -77,6 +77,9 @@ class PretrainConfig:
     """Clip the gradient norm to this (0 = no clipping; the norm is logged either way)."""
     seed: int = 0
     """Seed of initialisation, batches and masks."""
+    seeds: tuple[int, ...] = ()
+    """Train these seeds' runs one after another in this process: --out DIR holds DIR/seed-<s>, each the run
+    --seed s would make (--resume continues the unfinished ones); empty = the one run of --seed."""
     workers: int = 0
     """DataLoader worker processes reading batches (0 = in-process)."""
     cache: bool = True
@@ -412,13 +415,40 @@ def _to_device(batch: dict[str, torch.Tensor], device: torch.device) -> dict[str
 
 
 def pretrain(cfg: PretrainConfig) -> dict:
-    """Run the pretraining job ``cfg``; return a summary (run dir, steps, last metrics)."""
+    """Run the pretraining job ``cfg``; return a summary (run dir, steps, last metrics). With ``--seeds``: every
+    seed's run (:func:`pretrain_seeds`)."""
+    if cfg.seeds:
+        return pretrain_seeds(cfg)
     job = _set_up(cfg)
     try:
         last_log = _train(job)
     finally:
         _close(job)
     return _summary(job, last_log)
+
+
+def pretrain_seeds(cfg: PretrainConfig) -> dict:
+    """``--seeds``: the runs of ``--seed s`` for each seed, into ``--out``/seed-<s>, one after another.
+
+    Sequential, not batched: stacking the seeds' weights under ``torch.func.vmap`` made the MA2CL update slower
+    on a CPU (``ma2cl bench pretrain --seeds``, docs/pretrain.md). With ``--resume``, finished runs return at
+    once, an interrupted one continues from its last checkpoint and seeds not started yet start."""
+    if len(set(cfg.seeds)) != len(cfg.seeds) or any(s < 0 for s in cfg.seeds):
+        raise UserError(f"--seeds {' '.join(map(str, cfg.seeds))}: expected distinct seeds >= 0")
+    _check(cfg)
+    out = Path(cfg.out)
+    if (out / "config.json").is_file():
+        raise UserError(
+            f"--out {out}: holds a single run (config.json); --seeds writes its runs into {out}/seed-<s>: "
+            f"give another --out"
+        )
+    runs = []
+    for s in cfg.seeds:
+        run_out = out / f"seed-{s}"
+        resume = cfg.resume and (run_out / "config.json").is_file()
+        runs.append(pretrain(dataclasses.replace(cfg, seed=s, seeds=(), out=run_out, resume=resume)))
+    print(f"pretrain: {len(runs)} seeds {list(cfg.seeds)} in {out}/seed-<s>", flush=True)
+    return {"run": str(out), "seeds": list(cfg.seeds), "runs": runs}
 
 
 @dataclass

@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import math
 import time
+from pathlib import Path
 
 import pytest
 import torch
@@ -59,3 +60,33 @@ def test_authors_case_reports_each_precision_and_thread_count():
     assert torch.get_num_threads() == 1  # the thread count is restored
     with pytest.raises(UserError, match="--threads 0"):
         bench_pretrain(PretrainBenchConfig(case="authors", threads=(0,), iters=1, warmup=0, device="cpu"))
+
+
+@pytest.mark.parametrize("objective", ["ma2cl", "major"])
+def test_seed_batching_rows_time_the_stacked_update_whose_gradients_match(objective):
+    res = bench_pretrain(
+        PretrainBenchConfig(objective=objective, case="mlp", mlp_batches=(8,), seeds=3, iters=2, warmup=1, device="cpu")
+    )
+    (row,) = res["seed_batching"]
+    assert (row["case"], row["seeds"], row["batch"]) == ("mlp", 3, 8)
+    assert row["batched_ms"] > 0 and row["separate_ms"] > 0
+    assert row["speedup"] == pytest.approx(row["separate_ms"] / row["batched_ms"])
+    # the batched call computes each seed's own gradients: a mix-up of seeds' weights or batches would differ by O(1)
+    assert row["max_grad_diff"] < 1e-4
+
+
+def test_run_all_rewrites_its_table_and_keeps_the_hand_written_sections(tmp_path, monkeypatch):
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location(
+        "run_all", Path(__file__).resolve().parents[1] / "bench" / "run_all.py"
+    )
+    run_all = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(run_all)
+    monkeypatch.setattr(run_all, "machine", lambda: "test machine")
+    out = tmp_path / "throughput.md"
+    out.write_text("# Throughput of every stage\n\n| old | table |\n\n## Hand-written\n\nkept text\n")
+    run_all.write_table([("a", "b", "1", "base 2", "0.50x", "ma2cl x")], out, q=True)
+    text = out.read_text()
+    assert "| old | table |" not in text and "| a | b | 1 | base 2 | 0.50x | `ma2cl x` |" in text
+    assert text.endswith("\n## Hand-written\n\nkept text\n")

@@ -250,6 +250,31 @@ def test_resume_reproduces_an_uninterrupted_run(team_data, tmp_path, objective):
     assert strip(read_metrics(full)) == strip(read_metrics(part))
 
 
+def test_seeds_make_the_runs_of_each_seed_and_resume_the_unfinished_ones(team_data, tmp_path):
+    seeds = tmp_path / "seeds"
+    summary = pretrain(_cfg(team_data, seeds, seeds=(0, 3), steps=10, checkpoint_every=5))
+    assert summary["seeds"] == [0, 3] and [r["step"] for r in summary["runs"]] == [10, 10]
+    alone = tmp_path / "alone"
+    pretrain(_cfg(team_data, alone, seed=3, steps=10, checkpoint_every=5))
+    a = load_file(str(alone / "checkpoints" / "last" / "encoder.safetensors"))
+    b = load_file(str(seeds / "seed-3" / "checkpoints" / "last" / "encoder.safetensors"))
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    other = load_file(str(seeds / "seed-0" / "checkpoints" / "last" / "encoder.safetensors"))
+    assert any(not torch.equal(a[k], other[k]) for k in a)
+    saved = json.loads((seeds / "seed-3" / "config.json").read_text())
+    assert saved["seed"] == 3 and saved["seeds"] == [] and saved["out"] == str(seeds / "seed-3")
+    # More steps with --resume: both continue; a new seed starts.
+    summary = pretrain(_cfg(team_data, seeds, seeds=(0, 3, 5), steps=15, checkpoint_every=5, resume=True))
+    assert [r["step"] for r in summary["runs"]] == [15, 15, 15]
+    assert (seeds / "seed-5" / "checkpoints" / "000000015").is_dir()
+    from ma2cl.core.errors import UserError
+
+    with pytest.raises(UserError, match="--seeds 1 1"):
+        pretrain(_cfg(team_data, tmp_path / "dup", seeds=(1, 1)))
+    with pytest.raises(UserError, match="holds a single run"):
+        pretrain(_cfg(team_data, alone, seeds=(0,)))
+
+
 def test_resume_refuses_changed_options(team_data, tmp_path):
     pretrain(_cfg(team_data, tmp_path / "r", steps=5, checkpoint_every=5))
     from ma2cl.core.errors import UserError
