@@ -13,10 +13,14 @@ as soon as the collecting process is gone (however it ended, kill -9 included), 
 can never run beside orphaned workers and store an index twice. Faults end the job with one line
 (``ma2cl.core.errors.UserError``): an unusable ``--out``, the OS refusing a write (disk full,
 permissions; what was committed is kept, and says so), a worker that died.
+
+``--ray ADDRESS`` runs the workers as Ray tasks instead, with the same shards, episode indices and
+seeds (``ma2cl.collect.ray_workers``).
 """
 
 from __future__ import annotations
 
+import contextlib
 import datetime
 import errno
 import multiprocessing as mp
@@ -53,7 +57,7 @@ from ma2cl.datasets.writer import (
     write_manifest,
 )
 
-RESUME_IGNORED = ("episodes", "workers", "resume", "progress", "out")
+RESUME_IGNORED = ("episodes", "workers", "ray", "resume", "progress", "out")
 """Options that may change on --resume; everything else must match the dataset's collector config."""
 LOW_DISK_BYTES = 64 * 2**20
 """A dead worker's message adds the free space of --out's disk when below this (HDF5 can crash on a full disk)."""
@@ -73,7 +77,10 @@ class CollectConfig:
     episodes: int = 100
     """Number of episodes the dataset should hold (with --resume: the total to reach)."""
     workers: int = 1
-    """Worker processes; each writes its own shard (0 = collect in this process, one shard)."""
+    """Worker processes; each writes its own shard (0 = collect in this process, one shard; with --ray: Ray tasks)."""
+    ray: str | None = None
+    """Run the workers as Ray tasks (1 CPU each) on the cluster at this address ('auto' = the running one,
+    'local' = start one here); --out must be a path every node sees. Needs the optional dependency ma2cl[ray]."""
     seed: int = 0
     """Base seed: episode e gets seed (seed * COLLECTION_EPISODE_STRIDE + e) mod 2^31 (``ma2cl.core.seeds``)."""
     out: Path = Path("data/dataset")
@@ -157,11 +164,11 @@ class _ShardWriteFailed(Exception):
 
 
 class _WorkerDied(Exception):
-    """A worker process ended without reporting: (shard name, exit code)."""
+    """A worker ended without reporting: (shard name, exit code of its process; or, for a Ray task, Ray's reason)."""
 
-    def __init__(self, shard: str, exitcode: int):
-        super().__init__(shard, exitcode)
-        self.shard, self.exitcode = shard, exitcode
+    def __init__(self, shard: str, exitcode: int = 0, ray_reason: str = ""):
+        super().__init__(shard, exitcode, ray_reason)
+        self.shard, self.exitcode, self.ray_reason = shard, exitcode, ray_reason
 
 
 def _write_shard(
@@ -274,7 +281,7 @@ def collect(cfg: CollectConfig) -> dict:
     workers}. Ends by printing one line: where the dataset is and how many episodes and steps it holds."""
     out = _check_request(cfg)
     spec, policy = _probe(cfg)
-    with _lock_output(out) as lock:
+    with _ray_session(cfg.ray), _lock_output(out) as lock:
         _check_out(cfg, out)  # again, under the lock: another job may have written there meanwhile
         done, attempt, steps_held = _start_attempt(cfg, out, spec, policy)
         todo = [e for e in range(cfg.episodes) if e not in done]
@@ -284,12 +291,15 @@ def collect(cfg: CollectConfig) -> dict:
             return {"episodes": 0, "steps": 0, "seconds": 0.0, "steps_per_s": 0.0, "workers": []}
         tally = _Tally(progress(total=cfg.episodes, desc="collect", unit="ep", initial=len(done), enabled=cfg.progress))
         try:
+            shards = [out / shard_name(attempt, w) for w in range(max(min(cfg.workers, len(todo)), 1))]
             if cfg.workers == 0:
-                _collect_here(cfg, out / shard_name(attempt, 0), todo, tally)
+                _collect_here(cfg, shards[0], todo, tally)
+            elif cfg.ray:
+                from ma2cl.collect.ray_workers import collect_in_ray
+
+                collect_in_ray(cfg, shards, todo, tally)
             else:
-                _collect_in_workers(
-                    cfg, [out / shard_name(attempt, w) for w in range(min(cfg.workers, len(todo)))], todo, tally, lock
-                )
+                _collect_in_workers(cfg, shards, todo, tally, lock)
         except (_ShardWriteFailed, _WorkerDied) as e:
             raise UserError(_failure_message(out, e, len(done) + tally.episodes)) from None
         finally:
@@ -315,7 +325,8 @@ def _start_attempt(cfg: CollectConfig, out: Path, spec: TeamSpec, policy: Behavi
     from ma2cl.core.jsonio import read_json
 
     started = datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds")
-    attempt_meta = {"started": started, "workers": cfg.workers, "episodes": cfg.episodes}
+    backend = "ray" if cfg.ray else "local"
+    attempt_meta = {"started": started, "workers": cfg.workers, "episodes": cfg.episodes, "backend": backend}
     record = policy_record(cfg.policy, policy)
     try:
         if not cfg.resume:
@@ -378,6 +389,8 @@ def _failure_message(out: Path, e: _ShardWriteFailed | _WorkerDied, reported: in
     n = _committed(out)
     kept = f"the {reported if n is None else n} episodes committed so far are kept"
     rerun = "run the same command with --resume to collect the rest"
+    if isinstance(e, _WorkerDied) and e.ray_reason:
+        return f"collect: the Ray task writing {out / e.shard} died ({e.ray_reason}{_low_disk(out)}); {kept}: {rerun}"
     if isinstance(e, _WorkerDied):
         code = e.exitcode
         how = f"exit code {code}" if code >= 0 else f"killed by signal {-code}"
@@ -412,6 +425,10 @@ def _check_request(cfg: CollectConfig) -> Path:
         raise UserError(f"--episodes {cfg.episodes}: expected at least 1")
     if cfg.workers < 0:
         raise UserError(f"--workers {cfg.workers}: expected at least 1 (or 0: in this process)")
+    if cfg.ray == "":
+        raise UserError("--ray: expected an address ('auto', 'local' or a cluster address)")
+    if cfg.ray is not None and cfg.workers == 0:
+        raise UserError(f"--ray {cfg.ray} --workers 0: --workers is the number of Ray tasks; expected at least 1")
     out = Path(cfg.out)
     _check_out(cfg, out)
     return out
@@ -448,6 +465,15 @@ def _check_out(cfg: CollectConfig, out: Path) -> None:
             f"--out {out}: is not empty and holds no dataset (it has {entries[0]}{more}); collect "
             f"into a new or empty directory"
         )
+
+
+def _ray_session(address: str | None) -> contextlib.AbstractContextManager:
+    """With --ray: Ray connected for the collection (``ray_workers.ray_session``); else nothing."""
+    if address is None:
+        return contextlib.nullcontext()
+    from ma2cl.collect.ray_workers import ray_session
+
+    return ray_session(address)
 
 
 def _lock_output(out: Path) -> DatasetLock:

@@ -169,19 +169,10 @@ class RayBackend:
     (the study directory must be a path every node sees)."""
 
     def __init__(self, address: str):
-        try:
-            import ray
-        except ImportError:
-            raise UserError(
-                "--ray: Ray is not installed; install the optional dependency: pip install 'ma2cl[ray]'"
-            ) from None
-        self.ray = ray
-        if not ray.is_initialized():
-            if address == "local":
-                ray.init(num_cpus=os.cpu_count(), include_dashboard=False, log_to_driver=False)
-            else:
-                ray.init(address=address, include_dashboard=False, log_to_driver=False)
-        self.remote = ray.remote(run_child)
+        from ma2cl.core.cluster import connect_ray
+
+        self.ray, _ = connect_ray(address)
+        self.remote = self.ray.remote(run_child)
         self.running: dict = {}
 
     def submit(self, job: Task, argv: list[str], log: str) -> None:
