@@ -5,12 +5,15 @@
 
 Prints a markdown table (one row per run, then one per group of seeds: the run name without its
 ``-s<seed>`` suffix) of the deterministic evaluations in each run's ``metrics.jsonl``
-(``ma2cl finetune --eval-every``). With ``--plot PNG`` also draws all runs' curves (``ma2cl plot``).
+(``ma2cl finetune --eval-every``); a seed batch's run ``DIR/seed-<s>`` is named ``DIR-s<s>``. With ``--plot PNG``
+also draws all runs' curves (``ma2cl plot``); with ``--json FILE`` writes each run's resolved config and evaluation
+curve ([step, mean return] pairs).
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import re
 from pathlib import Path
 
@@ -23,13 +26,21 @@ def first_reach(steps: list[int], values: list[float], target: float) -> int | N
     return next((s for s, v in zip(steps, values) if v >= target), None)
 
 
+def run_label(run: Path) -> str:
+    """The run's name: its directory's, or ``DIR-s<s>`` for the run ``DIR/seed-<s>`` of a seed batch."""
+    m = re.fullmatch(r"seed-(\d+)", run.name)
+    return f"{run.parent.name}-s{m.group(1)}" if m else run.name
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("runs", type=Path, nargs="+", help="run directories of ma2cl finetune")
     ap.add_argument("--target", type=float, default=None, help="report the first evaluation step at or above this")
     ap.add_argument("--baseline", type=float, default=None, help="report final return minus this (e.g. zero action)")
     ap.add_argument("--plot", type=Path, default=None, help="also write the curves to this PNG")
+    ap.add_argument("--json", type=Path, default=None, help="also write each run's config and evaluation curve here")
     args = ap.parse_args()
+    exported = {}
 
     head = ["run", "steps run", "final eval", "best eval"]
     if args.target is not None:
@@ -51,11 +62,14 @@ def main() -> None:
         steps, values = curve(run, "eval/mean_return")
         if not steps:
             continue
-        groups.setdefault(re.sub(r"-s\d+$", "", run.name), []).append((steps, values))
+        name = run_label(run)
+        exported[name] = {
+            "config": json.loads((run / "config.json").read_text()),
+            "eval": [[int(a), float(b)] for a, b in zip(steps, values)],
+        }
+        groups.setdefault(re.sub(r"-s\d+$", "", name), []).append((steps, values))
         reach = first_reach(steps, values, args.target) if args.target is not None else None
-        lines.append(
-            row(run.name, steps[-1], values[-1], max(values), "not reached" if reach is None else f"{reach:,}")
-        )
+        lines.append(row(name, steps[-1], values[-1], max(values), "not reached" if reach is None else f"{reach:,}"))
     for name, curves in groups.items():
         finals = np.array([v[-1] for _, v in curves])
         reaches = [first_reach(s, v, args.target) for s, v in curves] if args.target is not None else []
@@ -76,6 +90,8 @@ def main() -> None:
             )
         )
     print("\n".join(lines))
+    if args.json is not None:
+        args.json.write_text(json.dumps(exported, indent=1) + "\n")
     if args.plot is not None:
         plot(PlotConfig(runs=list(args.runs), out=args.plot, title="deterministic evaluation return"))
 
