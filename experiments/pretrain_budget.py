@@ -58,7 +58,7 @@ def summarise(run: Path, acc_tol: float, loss_tol: float) -> dict:
     }
 
 
-def plot(results: list[dict], path: Path) -> None:
+def plot(results: list[dict], path: Path, title: str) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -76,7 +76,7 @@ def plot(results: list[dict], path: Path) -> None:
         ax.set_xlabel("updates (batch 128)")
         ax.grid(alpha=0.3)
     axes[1].legend()
-    fig.suptitle("Pretraining on 4-drone Flock (random tier): dotted = where the curves flatten")
+    fig.suptitle(f"Pretraining validation curves ({title}); dotted: where they flatten")
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)
@@ -87,6 +87,7 @@ def main() -> None:
     ap.add_argument("runs", nargs="+", type=Path)
     ap.add_argument("--acc-tol", type=float, default=0.01)
     ap.add_argument("--loss-tol", type=float, default=0.05)
+    ap.add_argument("--title", default="", help="what the data is, for the figure's title")
     ap.add_argument("--json", type=Path)
     ap.add_argument("--plot", type=Path)
     args = ap.parse_args()
@@ -101,7 +102,7 @@ def main() -> None:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(results, indent=1) + "\n")
     if args.plot:
-        plot(results, args.plot)
+        plot(results, args.plot, args.title)
 
 
 if __name__ == "__main__":
