@@ -44,6 +44,7 @@ def summarise(run: Path, acc_tol: float, loss_tol: float) -> dict:
     config = json.loads((run / "config.json").read_text())
     return {
         "run": str(run),
+        "name": run.name,
         "objective": config["objective"],
         "encoder": config["encoder"]["kind"],
         "batch": config["batch"],
@@ -66,7 +67,7 @@ def plot(results: list[dict], path: Path, title: str) -> None:
 
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.8))
     for r in results:
-        name = f"{r['objective']}/{r['encoder']}"
+        name = r["name"]
         for ax, key in zip(axes, ("val_loss", "val_acc")):
             (line,) = ax.plot(r["steps"], r[key], label=name)
             ax.axvline(r["flat_step"], color=line.get_color(), linestyle=":", linewidth=1)
@@ -94,7 +95,8 @@ def main() -> None:
     results = [summarise(run, args.acc_tol, args.loss_tol) for run in args.runs if (run / "metrics.jsonl").is_file()]
     for r in results:
         print(
-            f"{r['objective']}/{r['encoder']}: flat at {r['flat_step']} updates (loss {r['flat_loss_step']}, "
+            f"{r['name']} ({r['objective']}/{r['encoder']}): flat at {r['flat_step']} updates "
+            f"(loss {r['flat_loss_step']}, "
             f"acc {r['flat_acc_step']}); final val_loss {r['final_val_loss']:.4f} val_acc {r['final_val_acc']:.3f} "
             f"at {r['steps'][-1]}"
         )

@@ -5,6 +5,7 @@
 # one continues.
 # Usage: TASK=flock|cheetah6x1 experiments/pretrain_budget.sh [STEPS] [RUNS...]
 #        (defaults: TASK=flock, 3000 updates, runs ma2cl-mlp ma2cl-mat major-mlp; a run is OBJECTIVE-ENCODER)
+#        EXTRA="--loss.negatives batch" TAG=-batchneg ...: extra pretrain flags, runs named RUN$TAG.
 # Writes runs/budget/TASK/, then experiments/pretrain_budget.py writes experiments/results/pretrain-budget-TASK.json
 # and docs/img/pretrain-budget-TASK.png.
 set -euo pipefail
@@ -26,14 +27,15 @@ esac
 resume=""; [ -f "$DATA/manifest.json" ] && resume="--resume"
 # shellcheck disable=SC2086
 $MA2CL collect "${COLLECT[@]}" --workers 1 --no-progress --seed 0 --out "$DATA" $resume
+TAG=${TAG:-}
 for run in $RUNS; do
-  out="$OUT/$run"
+  out="$OUT/$run$TAG"
   resume=""; [ -f "$out/config.json" ] && resume="--resume"
   # shellcheck disable=SC2086
   $MA2CL pretrain "$DATA" --objective "${run%-*}" --encoder "${run#*-}" --steps "$STEPS" --batch 128 \
     --val-every "$VAL_EVERY" --val-batches 8 --checkpoint-every 1000 --no-progress --no-tensorboard --seed 0 \
-    --out "$out" $resume
+    --out "$out" ${EXTRA:-} $resume
 done
-runs=(); for run in $RUNS; do runs+=("$OUT/$run"); done
+runs=(); for run in $OUT/*/; do [ -f "$run/config.json" ] && runs+=("${run%/}"); done
 .venv/bin/python experiments/pretrain_budget.py "${runs[@]}" --title "$TASK, random tier" \
   --json "experiments/results/pretrain-budget-$TASK.json" --plot "docs/img/pretrain-budget-$TASK.png"

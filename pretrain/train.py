@@ -748,7 +748,13 @@ def _summary(job: _Job, last_log: dict) -> dict:
     """The job's return value; rank 0 also prints it as one line."""
     cfg = job.cfg
     summary = {"run": str(cfg.out), "step": max(job.start, cfg.steps), **last_log}
-    if job.dist.rank == 0:
+    if job.dist.rank == 0 and job.start >= cfg.steps:
+        print(
+            f"pretrain: {cfg.out} already holds {job.start} steps (--steps {cfg.steps}); nothing to train; "
+            f"pass a larger --steps to continue",
+            flush=True,
+        )
+    elif job.dist.rank == 0:
         shown = " ".join(
             f"{k} {float(v):.4g}" for k, v in last_log.items() if k in ("loss", "acc", "val_loss", "val_acc")
         )

@@ -250,7 +250,7 @@ def test_resume_reproduces_an_uninterrupted_run(team_data, tmp_path, objective):
     assert strip(read_metrics(full)) == strip(read_metrics(part))
 
 
-def test_seeds_make_the_runs_of_each_seed_and_resume_the_unfinished_ones(team_data, tmp_path):
+def test_seeds_make_the_runs_of_each_seed_and_resume_the_unfinished_ones(team_data, tmp_path, capsys):
     seeds = tmp_path / "seeds"
     summary = pretrain(_cfg(team_data, seeds, seeds=(0, 3), steps=10, checkpoint_every=5))
     assert summary["seeds"] == [0, 3] and [r["step"] for r in summary["runs"]] == [10, 10]
@@ -267,6 +267,9 @@ def test_seeds_make_the_runs_of_each_seed_and_resume_the_unfinished_ones(team_da
     summary = pretrain(_cfg(team_data, seeds, seeds=(0, 3, 5), steps=15, checkpoint_every=5, resume=True))
     assert [r["step"] for r in summary["runs"]] == [15, 15, 15]
     assert (seeds / "seed-5" / "checkpoints" / "000000015").is_dir()
+    capsys.readouterr()
+    pretrain(_cfg(team_data, seeds, seeds=(0,), steps=15, checkpoint_every=5, resume=True))  # finished: says so
+    assert f"{seeds / 'seed-0'} already holds 15 steps (--steps 15); nothing to train" in capsys.readouterr().out
     from ma2cl.core.errors import UserError
 
     with pytest.raises(UserError, match="--seeds 1 1"):
