@@ -132,7 +132,9 @@ def make_policy(name: str, spec: TeamSpec, noise: float = 0.3, deterministic: bo
     """``name``: a name in ``POLICIES`` (random, zero, scripted) or the directory of a trained run."""
     if name in POLICIES:
         return POLICIES[name](spec, noise, deterministic)
-    path = Path(name)
+    from ma2cl.core.runs import checkpoint_dir
+
+    path = checkpoint_dir(Path(name))
     if not path.is_dir():
         raise UserError(
             f"--policy {name}: expected {', '.join(POLICIES)} or the directory of a trained run "

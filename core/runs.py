@@ -137,9 +137,21 @@ def last_checkpoint(run: Path) -> Path | None:
     return link.resolve()
 
 
-def resolve_checkpoint(path: Path) -> Path:
-    """Accept a run directory, its checkpoints folder, or one checkpoint directory."""
+def checkpoint_dir(path: Path) -> Path:
+    """``RUN/checkpoints/STEP`` with STEP as a plain number (``checkpoints/28000``) -> the checkpoint's directory,
+    whose name is the step in 9 digits (``checkpoints/000028000``); any other path as it is."""
     path = Path(path)
+    if not path.exists() and path.parent.name == CHECKPOINTS and path.name.isdigit():
+        padded = path.parent / f"{int(path.name):09d}"
+        if padded.is_dir():
+            return padded
+    return path
+
+
+def resolve_checkpoint(path: Path) -> Path:
+    """Accept a run directory, its checkpoints folder, or one checkpoint directory (``checkpoints/STEP`` with the
+    step as a plain number too)."""
+    path = checkpoint_dir(path)
     if (path / CHECKPOINTS / LAST).exists():
         return (path / CHECKPOINTS / LAST).resolve()
     if (path / LAST).exists():

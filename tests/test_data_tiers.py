@@ -234,6 +234,9 @@ def test_collect_from_one_checkpoint_records_it(tmp_path, capsys):
     actions = {name: open_dataset(tmp_path / name).read("actions") for name in ("early", "last", "pinned")}
     np.testing.assert_array_equal(actions["last"], actions["pinned"])
     assert not np.array_equal(actions["early"], actions["last"])
+    plain = collect_from(run / "checkpoints" / "16", "plain")  # the step as a plain number: the same checkpoint
+    assert plain["behaviour"]["policy"]["checkpoint"] == policy["checkpoint"]
+    np.testing.assert_array_equal(open_dataset(tmp_path / "plain").read("actions"), actions["early"])
     ds = open_dataset(tmp_path / "early")
     assert early["behaviour"]["mean_return"] == pytest.approx(ds.read("reward").astype(np.float64).sum() / 2)
     assert ds.meta["mean_return"] == pytest.approx(early["behaviour"]["mean_return"])
