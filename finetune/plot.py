@@ -31,6 +31,11 @@ def curve(run: Path, metric: str) -> tuple[list[int], list[float]]:
     return [r["step"] for r in rows], [r[metric] for r in rows]
 
 
+def run_label(run: Path) -> str:
+    """A run's name in legends: its directory's, or ``DIR/seed-<s>`` for a run of a ``--seeds`` batch."""
+    return f"{run.parent.name}/{run.name}" if run.name.startswith("seed-") else run.name
+
+
 def plot(cfg: PlotConfig) -> Path:
     import matplotlib
 
@@ -46,7 +51,7 @@ def plot(cfg: PlotConfig) -> Path:
         steps, values = curve(run, cfg.metric)
         if not steps:
             raise UserError(f"{run}/metrics.jsonl: no '{cfg.metric}' rows (try --metric train/episode_return)")
-        ax.plot(steps, values, marker="o" if len(steps) < 30 else None, label=Path(run).name)
+        ax.plot(steps, values, marker="o" if len(steps) < 30 else None, label=run_label(Path(run)))
     ax.set_xlabel("environment steps")
     ax.set_ylabel(cfg.metric)
     ax.set_title(cfg.title or cfg.metric)
