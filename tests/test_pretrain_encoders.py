@@ -46,12 +46,16 @@ def test_output_shape_and_agent_permutation(kind, base, obs):
 
 
 def test_per_agent_encoders_do_not_mix_agents_but_mat_does():
+    torch.manual_seed(0)
     spec = state_spec(n_agents=3, obs_size=9)
     x = torch.randn(4, 3, 9)
     y = x.clone()
     y[:, 2] += 1.0  # change agent 2 only
     mlp = build_encoder(EncoderConfig(kind="mlp"), spec)
     mat = build_encoder(EncoderConfig(kind="mat"), spec)
+    with torch.no_grad():  # the reference init (gain 0.01 attention) mixes agents at rounding level: test the wiring
+        for p in [*mlp.parameters(), *mat.parameters()]:
+            p.normal_(0.0, 0.3)
     torch.testing.assert_close(mlp(x)[:, :2], mlp(y)[:, :2])
     assert not torch.allclose(mat(x)[:, :2], mat(y)[:, :2])
 
