@@ -23,3 +23,21 @@ def team_data(tmp_path_factory):
     spec = drone_like_spec(n_agents=4)
     write_dataset(path, spec, linear_team_episodes(spec, 30, 40, noise=0.1, seed=0))
     return path
+
+
+@pytest.fixture
+def writer_pid():
+    """``writer_pid(path)``: the pid of the process that has ``path`` open, from /proc (None if none has): the
+    fault-injection tests kill the worker writing a given shard."""
+    from pathlib import Path
+
+    def find(path) -> int | None:
+        for d in Path("/proc").iterdir():
+            try:
+                if d.name.isdigit() and any(os.readlink(fd) == str(path) for fd in (d / "fd").iterdir()):
+                    return int(d.name)
+            except OSError:
+                continue
+        return None
+
+    return find

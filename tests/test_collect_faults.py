@@ -220,19 +220,8 @@ def test_disk_full_keeps_the_committed_episodes_and_says_so(tmp_path, monkeypatc
     assert last_line == f"collect: {out}: 4 episodes, 80 steps (2 episodes collected now)"
 
 
-def _writer_of(shard: Path) -> int | None:
-    """The pid of the process that has ``shard`` open."""
-    for d in PROC.iterdir():
-        try:
-            if d.name.isdigit() and any(os.readlink(fd) == str(shard) for fd in (d / "fd").iterdir()):
-                return int(d.name)
-        except OSError:
-            continue
-    return None
-
-
 @needs_proc
-def test_a_worker_killed_midway_is_one_line_that_counts_what_is_kept(tmp_path):
+def test_a_worker_killed_midway_is_one_line_that_counts_what_is_kept(tmp_path, writer_pid):
     out = tmp_path / "d"
     shard = out / "shard-00-001.h5"
 
@@ -240,7 +229,7 @@ def test_a_worker_killed_midway_is_one_line_that_counts_what_is_kept(tmp_path):
         deadline = time.time() + 60
         while time.time() < deadline and (not shard.exists() or shard.stat().st_size < 200_000):
             time.sleep(0.05)
-        pid = _writer_of(shard)
+        pid = writer_pid(shard)
         if pid is not None:
             os.kill(pid, signal.SIGKILL)
 

@@ -56,17 +56,6 @@ def _committed(out: Path) -> int:
         return 0
 
 
-def _writer_of(shard: Path) -> int | None:
-    """The pid of the process that has ``shard`` open (None if none has)."""
-    for d in PROC.iterdir():
-        try:
-            if d.name.isdigit() and any(os.readlink(fd) == str(shard) for fd in (d / "fd").iterdir()):
-                return int(d.name)
-        except OSError:
-            continue
-    return None
-
-
 def test_ray_tasks_collect_the_local_workers_dataset(local_ray, tmp_path):
     local = collect(_cfg(tmp_path / "local"))
     on_ray = collect(_cfg(tmp_path / "ray", ray="auto"))
@@ -84,7 +73,9 @@ def test_ray_tasks_collect_the_local_workers_dataset(local_ray, tmp_path):
 
 
 @pytest.mark.skipif(not (PROC / "self" / "fd").exists(), reason="finds the task's process through /proc")
-def test_a_killed_task_is_one_line_and_a_ray_resume_fills_exactly_the_missing_indices(local_ray, tmp_path, capsys):
+def test_a_killed_task_is_one_line_and_a_ray_resume_fills_exactly_the_missing_indices(
+    local_ray, tmp_path, writer_pid, capsys
+):
     out = tmp_path / "d"
     shard = out / "shard-00-001.h5"
 
@@ -92,7 +83,7 @@ def test_a_killed_task_is_one_line_and_a_ray_resume_fills_exactly_the_missing_in
         deadline = time.time() + 60
         while time.time() < deadline and _committed(out) < 20:
             time.sleep(0.05)
-        pid = _writer_of(shard)
+        pid = writer_pid(shard)
         if pid is not None:
             os.kill(pid, signal.SIGKILL)
 
