@@ -193,9 +193,8 @@ def write_table(rows: list[tuple[str, ...]], out: Path, q: bool) -> None:
         "| --- | --- | ---: | --- | ---: | --- |",
     ]
     lines += [f"| {a} | {b} | {c} | {d} | {e} | `{f}` |" for a, b, c, d, e, f in rows]
-    kept = ""  # the file's own sections after the generated table (from its first "## " heading) stay
-    if out.is_file() and "\n## " in out.read_text():
-        kept = "\n## " + out.read_text().split("\n## ", 1)[1]
+    old = out.read_text() if out.is_file() else ""
+    kept = "\n## " + old.split("\n## ", 1)[1] if "\n## " in old else ""  # the file's own sections stay
     out.write_text("\n".join(lines) + "\n" + kept)
     print("\n".join(lines))
 

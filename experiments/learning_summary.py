@@ -4,9 +4,9 @@
     python experiments/learning_summary.py --baseline -78.4 runs/exp/lf-kin-pid-*
 
 Prints a markdown table (one row per run, then one per group of seeds: the run name without its
-``-s<seed>`` suffix) of the deterministic evaluations in each run's ``metrics.jsonl``
-(``ma2cl finetune --eval-every``); a seed batch's run ``DIR/seed-<s>`` is named ``DIR-s<s>``. With ``--plot PNG``
-also draws all runs' curves (``ma2cl plot``); with ``--json FILE`` writes each run's resolved config and evaluation
+``-s<seed>`` or ``/seed-<seed>`` suffix) of the deterministic evaluations in each run's ``metrics.jsonl``
+(``ma2cl finetune --eval-every``); a seed batch's runs ``DIR/seed-<s>`` are grouped as ``DIR``. With
+``--plot PNG`` also draws all runs' curves (``ma2cl plot``); with ``--json FILE`` writes each run's resolved config and evaluation
 curve ([step, mean return] pairs).
 """
 
@@ -19,17 +19,11 @@ from pathlib import Path
 
 import numpy as np
 
-from ma2cl.finetune.plot import PlotConfig, curve, plot
+from ma2cl.finetune.plot import PlotConfig, curve, plot, run_label
 
 
 def first_reach(steps: list[int], values: list[float], target: float) -> int | None:
     return next((s for s, v in zip(steps, values) if v >= target), None)
-
-
-def run_label(run: Path) -> str:
-    """The run's name: its directory's, or ``DIR-s<s>`` for the run ``DIR/seed-<s>`` of a seed batch."""
-    m = re.fullmatch(r"seed-(\d+)", run.name)
-    return f"{run.parent.name}-s{m.group(1)}" if m else run.name
 
 
 def main() -> None:
@@ -67,7 +61,7 @@ def main() -> None:
             "config": json.loads((run / "config.json").read_text()),
             "eval": [[int(a), float(b)] for a, b in zip(steps, values)],
         }
-        groups.setdefault(re.sub(r"-s\d+$", "", name), []).append((steps, values))
+        groups.setdefault(re.sub(r"(-s|/seed-)\d+$", "", name), []).append((steps, values))
         reach = first_reach(steps, values, args.target) if args.target is not None else None
         lines.append(row(name, steps[-1], values[-1], max(values), "not reached" if reach is None else f"{reach:,}"))
     for name, curves in groups.items():
