@@ -6,8 +6,8 @@
 Prints a markdown table (one row per run, then one per group of seeds: the run name without its
 ``-s<seed>`` or ``/seed-<seed>`` suffix) of the deterministic evaluations in each run's ``metrics.jsonl``
 (``ma2cl finetune --eval-every``); a seed batch's runs ``DIR/seed-<s>`` are grouped as ``DIR``. With
-``--plot PNG`` also draws all runs' curves (``ma2cl plot``); with ``--json FILE`` writes each run's resolved config and evaluation
-curve ([step, mean return] pairs).
+``--plot PNG`` also draws all runs' curves (``ma2cl plot``); with ``--json FILE`` writes each run's resolved
+config and evaluation curve ([step, mean return] pairs).
 """
 
 from __future__ import annotations
