@@ -73,7 +73,8 @@ class CollectConfig:
     """Environment and its options (those of its family)."""
     policy: str = "random"
     """Behaviour policy: random, zero, scripted (drones), the directory of a trained fine-tune run (its last
-    checkpoint) or one checkpoint of it (RUN/checkpoints/<step>; `ma2cl tiers RUN` lists them)."""
+    checkpoint), one checkpoint of it (RUN/checkpoints/<step>; `ma2cl tiers RUN` lists them) or its best
+    (RUN/checkpoints/best: the best eval return logged at a checkpoint's step)."""
     episodes: int = 100
     """Number of episodes the dataset should hold (with --resume: the total to reach)."""
     workers: int = 1

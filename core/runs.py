@@ -137,14 +137,54 @@ def last_checkpoint(run: Path) -> Path | None:
     return link.resolve()
 
 
+BEST = "best"
+"""``RUN/checkpoints/best``: the checkpoint with the best evaluation return logged at its step."""
+
+
+def checkpoint_returns(run: Path) -> list[dict]:
+    """Every checkpoint of ``run``, by step: {step, checkpoint (directory), eval_return (the run's
+    ``eval/mean_return`` logged at that step; None if it has none)}."""
+    run = Path(run)
+    root = run / CHECKPOINTS
+    if not root.is_dir():
+        raise UserError(f"{run}: no {CHECKPOINTS}/ (expected a run directory written by 'ma2cl finetune')")
+    evals = {}
+    for row in read_metrics(run):
+        value = row.get("eval/mean_return")
+        if isinstance(value, (int, float)) and math.isfinite(value):
+            evals[int(row["step"])] = float(value)  # the last row of a step wins (as after a resume)
+    dirs = sorted((int(p.name), p) for p in root.iterdir() if p.is_dir() and p.name.isdigit())
+    return [{"step": s, "checkpoint": str(p), "eval_return": evals.get(s)} for s, p in dirs]
+
+
+def best_checkpoint(checkpoints: list[dict]) -> dict:
+    """The entry of :func:`checkpoint_returns` with the best eval return (the later one on a tie); a UserError
+    when none has an evaluation at its step."""
+    rated = [c for c in checkpoints if c["eval_return"] is not None]
+    if not rated:
+        raise UserError(
+            f"no checkpoint has an evaluation at its step (eval/mean_return in metrics.jsonl at steps "
+            f"{[c['step'] for c in checkpoints]}); train with --eval-every dividing --checkpoint-every"
+        )
+    return max(rated, key=lambda c: (c["eval_return"], c["step"]))
+
+
 def checkpoint_dir(path: Path) -> Path:
     """``RUN/checkpoints/STEP`` with STEP as a plain number (``checkpoints/28000``) -> the checkpoint's directory,
-    whose name is the step in 9 digits (``checkpoints/000028000``); any other path as it is."""
+    whose name is the step in 9 digits (``checkpoints/000028000``); ``RUN/checkpoints/best`` -> the checkpoint
+    with the best ``eval/mean_return`` at its step (:func:`best_checkpoint`); any other path as it is."""
     path = Path(path)
-    if not path.exists() and path.parent.name == CHECKPOINTS and path.name.isdigit():
+    if path.exists() or path.parent.name != CHECKPOINTS:
+        return path
+    if path.name.isdigit():
         padded = path.parent / f"{int(path.name):09d}"
         if padded.is_dir():
             return padded
+    if path.name == BEST and path.parent.is_dir():
+        try:
+            return Path(best_checkpoint(checkpoint_returns(path.parent.parent))["checkpoint"])
+        except UserError as e:
+            raise UserError(f"{path}: {e}") from None
     return path
 
 

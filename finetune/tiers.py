@@ -8,7 +8,7 @@ about a third of the expert's return, measured as the normalised score
 - a checkpoint's return R is the ``eval/mean_return`` the run logged at the checkpoint's step
   (deterministic episodes on the run's fixed evaluation seeds); checkpoints without an evaluation at their
   step are listed but not picked (train with ``--eval-every`` dividing ``--checkpoint-every``);
-- the expert is the checkpoint with the best return;
+- the expert is the checkpoint with the best return (``RUN/checkpoints/best`` names it in ``--policy``);
 - medium is the checkpoint whose score is closest to ``--fraction`` (default 0.33); ``--random-return`` is
   R_random, e.g. ``ma2cl info DATA_RANDOM --json`` -> ``behaviour.mean_return`` of a random dataset of the
   same task (without it R_random = 0, i.e. the score is R / R_expert).
@@ -42,24 +42,6 @@ class TiersConfig:
     """Print the result as JSON instead of text."""
 
 
-def checkpoint_returns(run: Path) -> list[dict]:
-    """Every checkpoint of ``run``, by step: {step, checkpoint (directory), eval_return (the run's
-    ``eval/mean_return`` logged at that step; None if it has none)}."""
-    from ma2cl.core.runs import CHECKPOINTS, read_metrics
-
-    run = Path(run)
-    root = run / CHECKPOINTS
-    if not root.is_dir():
-        raise UserError(f"{run}: no {CHECKPOINTS}/ (expected a run directory written by 'ma2cl finetune')")
-    evals = {}
-    for row in read_metrics(run):
-        value = row.get("eval/mean_return")
-        if isinstance(value, (int, float)) and math.isfinite(value):
-            evals[int(row["step"])] = float(value)  # the last row of a step wins (as after a resume)
-    dirs = sorted((int(p.name), p) for p in root.iterdir() if p.is_dir() and p.name.isdigit())
-    return [{"step": s, "checkpoint": str(p), "eval_return": evals.get(s)} for s, p in dirs]
-
-
 def pick_tiers(checkpoints: list[dict], fraction: float = 0.33, random_return: float | None = None) -> dict:
     """{checkpoints (each with its normalised ``score``), expert, medium}: the expert is the checkpoint with the
     best eval return, medium the one whose score (R - R_random) / (R_expert - R_random) is closest to
@@ -67,13 +49,9 @@ def pick_tiers(checkpoints: list[dict], fraction: float = 0.33, random_return: f
     not exceed ``random_return``."""
     if not math.isfinite(fraction) or not 0.0 <= fraction <= 1.0:
         raise UserError(f"--fraction {fraction}: expected a number in [0, 1]")
-    rated = [c for c in checkpoints if c["eval_return"] is not None]
-    if not rated:
-        raise UserError(
-            f"no checkpoint has an evaluation at its step (eval/mean_return in metrics.jsonl at steps "
-            f"{[c['step'] for c in checkpoints]}); train with --eval-every dividing --checkpoint-every"
-        )
-    expert = max(rated, key=lambda c: (c["eval_return"], c["step"]))
+    from ma2cl.core.runs import best_checkpoint
+
+    expert = best_checkpoint(checkpoints)
     r_random = 0.0 if random_return is None else float(random_return)
     span = expert["eval_return"] - r_random
     if not span > 0:
@@ -128,6 +106,8 @@ def collect_command(run: Path, checkpoint: str, tier: str) -> str:
 
 def tiers(cfg: TiersConfig) -> dict:
     """List the checkpoints and the picks (text, or JSON with ``--json``); returns the JSON-able result."""
+    from ma2cl.core.runs import checkpoint_returns
+
     result = {"run": str(cfg.run), **pick_tiers(checkpoint_returns(cfg.run), cfg.fraction, cfg.random_return)}
     for tier in ("expert", "medium"):
         result[tier] = {**result[tier], "collect": collect_command(cfg.run, result[tier]["checkpoint"], tier)}

@@ -22,9 +22,10 @@ from ma2cl.core.cli import main
 from ma2cl.core.config import load_json, parse, save_json
 from ma2cl.core.errors import UserError
 from ma2cl.core.jsonio import read_json
+from ma2cl.core.runs import checkpoint_dir, checkpoint_returns
 from ma2cl.datasets.reader import open_dataset
 from ma2cl.datasets.writer import write_dataset
-from ma2cl.finetune.tiers import checkpoint_returns, collect_command, pick_tiers
+from ma2cl.finetune.tiers import collect_command, pick_tiers
 from ma2cl.finetune.train import FinetuneConfig, finetune
 
 torch.set_num_threads(1)
@@ -286,6 +287,11 @@ def test_tier_picker_normalises_by_the_random_return(tmp_path, capsys):
         (400, 100.0),
         (500, 95.0),
     ]
+    # --policy RUN/checkpoints/best names the same checkpoint as the expert pick
+    assert checkpoint_dir(run / "checkpoints" / "best") == run / "checkpoints" / "000000400"
+    unrated = synthetic_run(tmp_path / "unrated", {}, [100, 200])
+    with pytest.raises(UserError, match=r"unrated/checkpoints/best: no checkpoint has an evaluation"):
+        checkpoint_dir(unrated / "checkpoints" / "best")
     plain = pick_tiers(listed, 0.33)  # scores R / 100: 0.1, 0.4, 0.7, 1.0, 0.95
     assert plain["expert"]["step"] == 400 and plain["medium"]["step"] == 200
     normalised = pick_tiers(listed, 0.33, random_return=-20.0)  # (R + 20) / 120: 0.25, 0.5, 0.75, 1.0
