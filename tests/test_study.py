@@ -240,3 +240,18 @@ def test_ray_backend_gives_the_local_results(local_study, tmp_path):
             )
             a, b = load_file(local / rel), load_file(out / rel)
             assert a.keys() == b.keys() and all(bool((a[k] == b[k]).all()) for k in a)
+
+
+def test_walltime_benchmark_reduces_only_the_finetuning_budget():
+    """bench/study_walltime.py runs a committed spec at another --steps; --eval-every must divide it."""
+    from ma2cl.bench.study_walltime import reduced_spec
+    from ma2cl.study.spec import read_spec_file
+
+    spec = ROOT / "experiments" / "studies" / "cheetah6x1-small.toml"
+    full, small = read_spec_file(spec), reduced_spec(spec, 40000)
+    args = small["finetune"]["args"]
+    assert args[args.index("--steps") + 1] == "40000"
+    assert [a for a in args if a != "40000"] == [a for a in full["finetune"]["args"] if a != "200000"]
+    assert {k: v for k, v in small.items() if k != "finetune"} == {k: v for k, v in full.items() if k != "finetune"}
+    with pytest.raises(UserError, match="--steps 30000: expected a positive multiple of the spec's --eval-every"):
+        reduced_spec(spec, 30000)
