@@ -34,11 +34,11 @@ from ma2cl.collect.vec import VecTeamEnv
 from ma2cl.core.errors import UserError
 from ma2cl.core.seeds import EpisodeSeeds
 from ma2cl.finetune.train import (
-    GATHER_PER_EPOCH_BYTES,
     FinetuneConfig,
     FinetuneJob,
     NonFiniteUpdate,
     PhaseTimes,
+    epoch_minibatches,
     given,
     legacy_defaults,
     nonfinite_tensors,
@@ -324,31 +324,18 @@ class BatchedLearner:
         if cfg.value_norm_update == "rollout":
             self.value_norm_update(data["returns"], data["active"])
         data["advantages"] = vmap(normalize_advantages)(data["advantages"], data["active"])
-        rows, minibatches = data["obs"].shape[1], given(cfg.minibatches)
-        mb = rows // minibatches
+        rows = data["obs"].shape[1]
         k = self.objective.window_k if self.objective is not None else 0
         starts = [buf.window_starts(k) for buf in bufs] if self.objective is not None else None
         sums: list[dict[str, float]] = [{} for _ in range(S)]
         count = 0
         self.call.train()
-        seed_ix = torch.arange(S)[:, None]
         for epoch in range(given(cfg.epochs)):
             perms = []
             for s in range(S):
                 with streams.use(s):
                     perms.append(torch.randperm(rows))
-            perm = torch.stack(perms)  # [S, rows]
-            shuffled = {
-                k: v[seed_ix, perm]
-                for k, v in data.items()
-                if v[0].numel() * v.element_size() <= GATHER_PER_EPOCH_BYTES
-            }
-            for m in range(minibatches):
-                idx = perm[:, m * mb : (m + 1) * mb]
-                batch = {
-                    k: shuffled[k][:, m * mb : (m + 1) * mb] if k in shuffled else v[seed_ix, idx]
-                    for k, v in data.items()
-                }
+            for m, batch in enumerate(epoch_minibatches(data, torch.stack(perms), given(cfg.minibatches))):
                 where = f"epoch {epoch + 1}, minibatch {m + 1}"
                 for s, metrics in enumerate(self.minibatch_step(batch, bufs, starts, streams, where)):
                     for key, v in metrics.items():

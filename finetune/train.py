@@ -18,6 +18,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Any, Literal, TypedDict, TypeVar, cast
@@ -329,7 +330,27 @@ def legacy_defaults(cfg: FinetuneConfig) -> tuple[FinetuneConfig, tuple[str, ...
 # ----------------------------------------------------------------------------- the learner
 
 GATHER_PER_EPOCH_BYTES = 64 * 2**20
-"""Rollout fields up to this size are shuffled once per epoch; larger ones per minibatch."""
+"""Rollout fields up to this size (per seed) are shuffled once per epoch; larger ones per minibatch."""
+
+
+def epoch_minibatches(data: dict[str, torch.Tensor], perm: torch.Tensor, minibatches: int) -> Iterator[dict]:
+    """One PPO epoch's minibatches of the rollout ``data`` in the order ``perm``: [rows] for one run, or [S, rows]
+    for S seeds whose fields are [S, rows, ...] (each seed its own order). Small fields are gathered once and
+    the minibatches are contiguous slices of them (views); large ones (image observations) are gathered per
+    minibatch, never copied whole."""
+    seeded = perm.dim() == 2
+    seed_ix = (torch.arange(perm.shape[0])[:, None],) if seeded else ()
+    rows = (slice(None),) if seeded else ()
+
+    def per_seed_bytes(v: torch.Tensor) -> int:
+        return (v[0] if seeded else v).numel() * v.element_size()
+
+    shuffled = {k: v[(*seed_ix, perm)] for k, v in data.items() if per_seed_bytes(v) <= GATHER_PER_EPOCH_BYTES}
+    mb = perm.shape[-1] // minibatches
+    for m in range(minibatches):
+        part = slice(m * mb, (m + 1) * mb)
+        idx = perm[(*rows, part)]
+        yield {k: shuffled[k][(*rows, part)] if k in shuffled else v[(*seed_ix, idx)] for k, v in data.items()}
 
 
 class Learner:
@@ -404,20 +425,13 @@ class Learner:
             self.value_norm.update(data["returns"], data["active"])
         data["advantages"] = normalize_advantages(data["advantages"], data["active"])
         rows = data["obs"].shape[0]
-        epochs, minibatches = given(cfg.epochs), given(cfg.minibatches)
-        mb = rows // minibatches
         window_starts = buf.window_starts(self.objective.window_k) if self.objective is not None else None
         sums: dict[str, float] = {}
         count = 0
         self.policy.train()
-        for epoch in range(epochs):
+        for epoch in range(given(cfg.epochs)):
             perm = torch.randperm(rows)
-            # small fields: one gather per epoch, minibatches are contiguous slices of it (views);
-            # large ones (image observations) are gathered per minibatch, never copied whole
-            shuffled = {k: v[perm] for k, v in data.items() if v.numel() * v.element_size() <= GATHER_PER_EPOCH_BYTES}
-            for m in range(minibatches):
-                idx = perm[m * mb : (m + 1) * mb]
-                batch = {k: shuffled[k][m * mb : (m + 1) * mb] if k in shuffled else v[idx] for k, v in data.items()}
+            for m, batch in enumerate(epoch_minibatches(data, perm, given(cfg.minibatches))):
                 metrics = self.minibatch_step(batch, buf, window_starts, f"epoch {epoch + 1}, minibatch {m + 1}")
                 for k, v in metrics.items():
                     sums[k] = sums.get(k, 0.0) + v
