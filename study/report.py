@@ -74,10 +74,16 @@ def cell_report(variants: dict[str, list[Job]], seed: int = 0) -> dict:
 
 
 def markdown(study: Study, cells: dict[str, dict]) -> str:
-    lines = [f"# Study {study.name}", "", study.meta.get("description", ""), ""]
+    return "\n".join([f"# Study {study.name}", "", study.meta.get("description", ""), "", *cell_tables(cells)]) + "\n"
+
+
+def cell_tables(cells: dict[str, dict], level: int = 2) -> list[str]:
+    """One table per environment x algorithm (a heading of ``level``): each variant's runs, final step, IQM final
+    return with its 95% interval, mean, and P(> scratch) with its interval."""
+    lines: list[str] = []
     for key, rep in cells.items():
         lines += [
-            f"## {key}",
+            f"{'#' * level} {key}",
             "",
             "| variant | runs | final step | IQM final return [95% CI] | mean | P(> scratch) [95% CI] |",
         ]
@@ -91,7 +97,19 @@ def markdown(study: Study, cells: dict[str, dict]) -> str:
                 f"{agg['mean']:.1f} | {p} |"
             )
         lines.append("")
-    return "\n".join(lines) + "\n"
+    return lines
+
+
+def compute(out: Path) -> dict:
+    """What the study's finished jobs took: processes (a batch of seeds is one) and their summed hours, from the
+    done markers (``seconds`` of the process that finished each job)."""
+    from ma2cl.core.jsonio import read_json
+
+    processes: dict[tuple, float] = {}
+    for marker in sorted((out / ".study" / "done").glob("*.json")):
+        done = read_json(marker)
+        processes[tuple(done.get("argv", [done.get("id")]))] = float(done.get("seconds", 0.0))
+    return {"processes": len(processes), "process_hours": round(sum(processes.values()) / 3600, 3)}
 
 
 def write_report(study: Study, out: Path) -> dict:
@@ -109,7 +127,7 @@ def write_report(study: Study, out: Path) -> dict:
         if rep.get("improvement_over_scratch"):
             pairs = {f"{v} > scratch": p for v, p in rep["improvement_over_scratch"].items()}
             plot_probability_of_improvement(pairs).savefig(figures / f"improvement-{slug}.png", dpi=120)
-    report = {"study": study.name, "cells": cells}
+    report = {"study": study.name, "cells": cells, "compute": compute(out)}
     write_json(out / "report.json", report)
     (out / "report.md").write_text(markdown(study, cells))
     print(f"study {study.name}: report in {out / 'report.md'} (json, figures in {figures})", flush=True)

@@ -275,9 +275,3 @@ def test_sample_efficiency_with_one_seed_reports_values_without_interval(tmp_pat
     row = next(line for line in se.markdown(results).splitlines() if line.startswith("| mappo/pretrained"))
     assert row.startswith(f"| mappo/pretrained | {env['mappo/pretrained']['final'][0]:.1f} |") and "| - |" in row
     se.plot("drones/flock", env, tmp_path / "curves.png")
-
-
-def test_results_page_carries_the_statistics_section_make_results_writes():
-    page = (ROOT / "docs" / "results.md").read_text()
-    for line in _script("make_results").STATISTICS:
-        assert line in page

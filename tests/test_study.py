@@ -255,3 +255,38 @@ def test_walltime_benchmark_reduces_only_the_finetuning_budget():
     assert {k: v for k, v in small.items() if k != "finetune"} == {k: v for k, v in full.items() if k != "finetune"}
     with pytest.raises(UserError, match="--steps 30000: expected a positive multiple of the spec's --eval-every"):
         reduced_spec(spec, 30000)
+
+
+def test_results_page_blocks_come_from_the_study_report(local_study, tmp_path):
+    """experiments/make_results.py writes a study's block (command, compute, tables, figures) into the page and
+    rewrites only that block on a second run; the report counts a batch of seeds as one process."""
+    import importlib.util
+
+    spec_, out = local_study
+    report = json.loads((out / "report.json").read_text())
+    markers = {tuple(json.loads(m.read_text())["argv"]) for m in (out / ".study" / "done").glob("*.json")}
+    assert report["compute"]["processes"] == len(markers) == 4  # collect, pretrain, 2 variants x 2 seeds batched
+    assert report["compute"]["process_hours"] > 0
+    spec = importlib.util.spec_from_file_location("make_results", ROOT / "experiments" / "make_results.py")
+    make_results = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(make_results)
+    (tmp_path / "docs").mkdir()
+    page = tmp_path / "docs" / "results.md"
+    page.write_text("# Results\n\nThe answer, by hand.\n")
+    argv = ["--study", str(out), "--page", str(page), "--results", str(tmp_path / "results")]
+    make_results.main(argv)
+    first = page.read_text()
+    assert first.startswith("# Results\n\nThe answer, by hand.\n\n<!-- study:tiny -->\n")
+    assert "### flock/mappo" in first and "| frozen | 2 |" in first and first.rstrip().endswith("<!-- /study:tiny -->")
+    figures = sorted(p.name for p in (tmp_path / "docs" / "img").iterdir())
+    assert figures == ["study-tiny-curves-flock-mappo.png", "study-tiny-improvement-flock-mappo.png"]
+    assert all(f"(img/{f})" in first for f in figures)
+    assert json.loads((tmp_path / "results" / "study-tiny-report.json").read_text()) == report
+    page.write_text(
+        first.replace("<!-- /study:tiny -->", "<!-- /study:tiny -->\n\nMore by hand.").replace(
+            "| frozen | 2 |", "| stale |"
+        )
+    )
+    make_results.main(argv)
+    second = page.read_text()
+    assert second == first.rstrip("\n") + "\n\nMore by hand.\n"
