@@ -26,6 +26,7 @@ import numpy as np
 from ma2cl.collect.registry import EnvOptions, env_options
 from ma2cl.core.errors import UserError
 from ma2cl.finetune.algorithms import AlgoName, algorithm_names
+from ma2cl.finetune.train import AuxName
 
 
 @dataclass
@@ -48,6 +49,8 @@ class FinetuneBenchConfig:
     """Team steps (all environments together) of the raw environment loop."""
     preset: Literal["auto", "default", "maqc", "mamujoco"] = "auto"
     """PPO epochs / minibatches etc. of this preset (auto = from the env id)."""
+    aux: AuxName = "none"
+    """Auxiliary objective during training (ma2cl finetune --aux), e.g. ma2cl; none = PPO alone."""
     seed: int = 0
     """Seed (with --seeds S: seeds seed .. seed + S - 1)."""
     seeds: int = 0
@@ -99,6 +102,7 @@ def train_sps(env: EnvOptions, algo: str, cfg: FinetuneBenchConfig, seeds: tuple
                 env=env,
                 algo=algo,
                 preset=cfg.preset,
+                aux=cfg.aux,
                 envs=n_envs,
                 rollout=rollout,
                 workers=cfg.workers,
@@ -131,6 +135,7 @@ def seeds_row(env_id: str, env: EnvOptions, algo: str, cfg: FinetuneBenchConfig)
     return {
         "env": env_id,
         "algo": algo,
+        "aux": cfg.aux,
         "seeds": cfg.seeds,
         "workers": cfg.workers,
         "batched_steps_per_s": batched["train_sps"],
