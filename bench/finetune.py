@@ -24,6 +24,7 @@ from typing import Literal
 import numpy as np
 
 from ma2cl.collect.registry import EnvOptions, env_options
+from ma2cl.core.device import DeviceName
 from ma2cl.core.errors import UserError
 from ma2cl.finetune.algorithms import AlgoName, algorithm_names
 from ma2cl.finetune.train import AuxName
@@ -49,6 +50,8 @@ class FinetuneBenchConfig:
     """Team steps (all environments together) of the raw environment loop."""
     preset: Literal["auto", "default", "maqc", "mamujoco"] = "auto"
     """PPO epochs / minibatches etc. of this preset (auto = from the env id)."""
+    device: DeviceName = "cpu"
+    """Where the learner runs (ma2cl finetune --device)."""
     aux: AuxName = "none"
     """Auxiliary objective during training (ma2cl finetune --aux), e.g. ma2cl; none = PPO alone."""
     seed: int = 0
@@ -103,6 +106,7 @@ def train_sps(env: EnvOptions, algo: str, cfg: FinetuneBenchConfig, seeds: tuple
                 algo=algo,
                 preset=cfg.preset,
                 aux=cfg.aux,
+                device=cfg.device,
                 envs=n_envs,
                 rollout=rollout,
                 workers=cfg.workers,
@@ -136,6 +140,7 @@ def seeds_row(env_id: str, env: EnvOptions, algo: str, cfg: FinetuneBenchConfig)
         "env": env_id,
         "algo": algo,
         "aux": cfg.aux,
+        "device": cfg.device,
         "seeds": cfg.seeds,
         "workers": cfg.workers,
         "batched_steps_per_s": batched["train_sps"],

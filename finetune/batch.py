@@ -147,7 +147,7 @@ def clip_grad_norms(params: list[Tensor], max_norm: float, seeds: int) -> Tensor
     -> the seeds' total norms before clipping [S]."""
     grads = [p.grad for p in params if p.grad is not None]
     if not grads:
-        return torch.zeros(seeds)
+        return torch.zeros(seeds, device=params[0].device if params else None)
     norms = torch.stack([g.flatten(1).norm(dim=1) for g in grads]).norm(dim=0)  # [S]
     coef = (max_norm / (norms + 1e-6)).clamp(max=1.0)
     for g in grads:
@@ -163,7 +163,7 @@ class BatchedLearner:
         self.learners = [job.learner for job in jobs]
         self.seeds = len(jobs)
         first = self.learners[0]
-        self.cfg, self.dims, self.objective = first.cfg, first.dims, first.objective
+        self.cfg, self.dims, self.objective, self.device = first.cfg, first.dims, first.objective, first.device
         copies = []
         for learner in self.learners:
             mods: dict[str, nn.Module] = {"policy": learner.policy}
@@ -292,9 +292,10 @@ class BatchedLearner:
             with streams.use(s):
                 window = bufs[s].sample_windows(self.objective.window_k, given(self.cfg.aux_batch), starts=starts[s])
                 if window is None:
-                    losses.append(torch.zeros(()))
+                    losses.append(torch.zeros((), device=self.device))
                     metrics.append({})
                     continue
+                window = {k: v.to(self.device) for k, v in window.items()}
                 loss, m = functional_call(self.objective, {n: t[s] for n, t in state.items()}, (window,))
             losses.append(loss)
             metrics.append({"aux_loss": float(loss.detach()), **{f"aux_{k}": float(v) for k, v in m.items()}})
@@ -320,7 +321,7 @@ class BatchedLearner:
 
         cfg, S = self.cfg, self.seeds
         flats = [buf.flat() for buf in bufs]
-        data = {k: torch.stack([f[k] for f in flats]) for k in flats[0]}  # [S, rows, ...]
+        data = {k: torch.stack([f[k] for f in flats]).to(self.device) for k in flats[0]}  # [S, rows, ...]
         if cfg.value_norm_update == "rollout":
             self.value_norm_update(data["returns"], data["active"])
         data["advantages"] = vmap(normalize_advantages)(data["advantages"], data["active"])
@@ -455,10 +456,15 @@ class SeedBatch:
             job.buf.obs[t], job.buf.global_state[t] = obs[sl], gs[sl]
             with self.streams.use(s):
                 noise.append(action_noise(job.spec, K))
+        dev = self.learner.device
         with torch.no_grad():
-            return self.learner.policy_call(
-                "act", obs.view(S, K, *obs.shape[1:]), gs.view(S, K, -1), noise=torch.stack(noise)
+            out = self.learner.policy_call(
+                "act",
+                obs.view(S, K, *obs.shape[1:]).to(dev),
+                gs.view(S, K, -1).to(dev),
+                noise=torch.stack(noise).to(dev),
             )
+        return tuple(x.cpu() for x in out)
 
     def rollout(self, times: PhaseTimes) -> list[list[float]]:
         """``FinetuneJob.rollout`` of every seed at once -> each seed's returns of finished episodes."""
@@ -480,15 +486,17 @@ class SeedBatch:
                 finished[s] += job.record_step(t, b, actions[s], log_prob[s], values[s], envs=sl)
             self.obs = torch.from_numpy(np.ascontiguousarray(b.obs))
             self.global_state = torch.from_numpy(b.global_state.astype(np.float32))
+        dev = self.learner.device
         with torch.no_grad():
             last = self.learner.policy_call(
-                "values", self.obs.view(S, K, *self.obs.shape[1:]), self.global_state.view(S, K, -1)
-            )
+                "values", self.obs.view(S, K, *self.obs.shape[1:]).to(dev), self.global_state.view(S, K, -1).to(dev)
+            ).cpu()
         for s, job in enumerate(self.jobs):
             sl = slice(s * K, (s + 1) * K)
             job._check_env_data(T, observation=self.obs[sl], global_state=self.global_state[sl])
             job.buf.obs[T], job.buf.global_state[T], job.buf.values[T] = self.obs[sl], self.global_state[sl], last[s]
-            raw = job.learner.raw_values(job.buf.values)
+            with torch.no_grad():
+                raw = job.learner.raw_values(job.buf.values.to(dev)).cpu()
             job.buf.compute_returns(raw, given(job.cfg.gamma), given(job.cfg.gae_lambda))
         times.rollout_s = time.perf_counter() - t0
         return finished

@@ -256,17 +256,21 @@ class TrainedPolicy:
     def act(self, step: TeamStep) -> np.ndarray:
         obs = obs_tensor(step.obs)[None]
         gs = torch.as_tensor(np.asarray(step.global_state, np.float32))[None]
-        actions, _, _ = self.policy.act(obs, gs, deterministic=self.deterministic)
-        out = actions[0].numpy()
-        return out.astype(np.int64) if self.spec.act_kind == "discrete" else np.clip(out, -1, 1).astype(np.float32)
+        return self._actions(obs, gs)[0]
 
     @torch.no_grad()
     def act_batch(self, obs: np.ndarray, global_state: np.ndarray) -> np.ndarray:
         """obs [K, N, ...], global_state [K, S] -> actions [K, N, A] (or [K, N])."""
-        actions, _, _ = self.policy.act(
-            obs_tensor(obs), torch.as_tensor(np.asarray(global_state, np.float32)), deterministic=self.deterministic
-        )
-        out = actions.numpy()
+        return self._actions(obs_tensor(obs), torch.as_tensor(np.asarray(global_state, np.float32)))
+
+    def _actions(self, obs: torch.Tensor, gs: torch.Tensor) -> np.ndarray:
+        """The policy's actions for CPU inputs, on the policy's device (sampling noise from the CPU generator)."""
+        from ma2cl.finetune.distributions import action_noise
+
+        dev = next(self.policy.parameters()).device
+        noise = None if self.deterministic else action_noise(self.spec, obs.shape[0]).to(dev)
+        actions, _, _ = self.policy.act(obs.to(dev), gs.to(dev), deterministic=self.deterministic, noise=noise)
+        out = actions.cpu().numpy()
         return out.astype(np.int64) if self.spec.act_kind == "discrete" else np.clip(out, -1, 1).astype(np.float32)
 
 

@@ -28,6 +28,7 @@ import torch
 import tyro
 
 from ma2cl.collect.registry import DronesOptions, EnvOptions
+from ma2cl.core.device import DeviceName
 from ma2cl.core.env import TeamSpec
 from ma2cl.core.errors import UserError
 from ma2cl.core.seeds import EpisodeSeeds
@@ -166,6 +167,11 @@ class FinetuneConfig:
     """Environment worker processes (0 = step in this process; unset = one per CPU core, at most --envs)."""
     threads: int = 1
     """Torch CPU threads of the learner."""
+    device: DeviceName = "cpu"
+    """Where the learner runs (policy forward passes, PPO updates, the auxiliary loss): cpu, cuda, or auto (cuda
+    when present). The environments always step in CPU processes; every random draw of training comes from the
+    CPU generator, so a run is the same on either device up to floating-point rounding. Not part of a run's
+    identity: --resume may continue on another device."""
     tensorboard: bool = True
     """Also write TensorBoard event files."""
     log_dataset: Path | None = None
@@ -339,7 +345,8 @@ def epoch_minibatches(data: dict[str, torch.Tensor], perm: torch.Tensor, minibat
     the minibatches are contiguous slices of them (views); large ones (image observations) are gathered per
     minibatch, never copied whole."""
     seeded = perm.dim() == 2
-    seed_ix = (torch.arange(perm.shape[0])[:, None],) if seeded else ()
+    perm = perm.to(next(iter(data.values())).device)
+    seed_ix = (torch.arange(perm.shape[0], device=perm.device)[:, None],) if seeded else ()
     rows = (slice(None),) if seeded else ()
 
     def per_seed_bytes(v: torch.Tensor) -> int:
@@ -357,13 +364,16 @@ class Learner:
     """Policy, value normaliser, optimisers and the optional auxiliary objective; one PPO update."""
 
     def __init__(self, cfg: FinetuneConfig, spec: TeamSpec, policy: Policy | None = None):
+        from ma2cl.core.device import device_kind
         from ma2cl.finetune.distributions import action_mask
         from ma2cl.finetune.policy import build_policy
         from ma2cl.finetune.ppo import ValueNorm
 
         self.cfg, self.spec = cfg, spec
+        self.device = torch.device(device_kind(cfg.device))
         self.policy: Policy = build_policy(cfg, spec) if policy is None else policy
-        self.value_norm = ValueNorm() if cfg.value_norm else None
+        cast(torch.nn.Module, self.policy).to(self.device)
+        self.value_norm = ValueNorm().to(self.device) if cfg.value_norm else None
         encoder_params = list(self.policy.encoder.parameters())
         enc_ids = {id(p) for p in encoder_params}
         if cfg.encoder_mode == "frozen":
@@ -372,7 +382,7 @@ class Learner:
         self.objective = None
         aux_params: list[torch.nn.Parameter] = []
         if cfg.aux != "none":
-            self.objective = build_aux_objective(cfg, self.policy.encoder, spec)
+            self.objective = build_aux_objective(cfg, self.policy.encoder, spec).to(self.device)
             own = {id(p) for p in self.policy.parameters()}
             aux_params = [p for p in self.objective.parameters() if p.requires_grad and id(p) not in own]
         actor_rest = [p for p in self.policy.actor_parameters() if id(p) not in enc_ids]
@@ -389,7 +399,7 @@ class Learner:
             self.optimizers["critic"] = torch.optim.Adam([{"params": critic, "lr": cfg.critic_lr}], eps=eps, fused=True)
         self.actor_params = [p for g in groups for p in g["params"]]
         self.base_lrs = {name: [g["lr"] for g in opt.param_groups] for name, opt in self.optimizers.items()}
-        self.dims = action_mask(spec)
+        self.dims = action_mask(spec).to(self.device)
         """[N, A] 1 for each agent's real action dimensions (the per-dimension ratios and entropies that count)."""
 
     def modules(self) -> dict[str, torch.nn.Module]:
@@ -411,6 +421,23 @@ class Learner:
         """Critic outputs in return units (denormalised when a ValueNorm is used)."""
         return self.value_norm.denormalize(normalised) if self.value_norm is not None else normalised
 
+    @torch.inference_mode()
+    def act(self, obs: torch.Tensor, global_state: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        """The rollout's policy pass on CPU tensors: (actions, log_prob, values) on the CPU, computed on the
+        learner's device with the sampling noise drawn from the CPU generator."""
+        from ma2cl.finetune.distributions import action_noise
+
+        dev = self.device
+        noise = action_noise(self.spec, obs.shape[0]).to(dev)
+        out = self.policy.act(obs.to(dev), global_state.to(dev), noise=noise)
+        return tuple(x.cpu() for x in out)
+
+    @torch.inference_mode()
+    def values(self, obs: torch.Tensor, global_state: torch.Tensor, raw: bool = False) -> torch.Tensor:
+        """The critic's values [B, N] of CPU observations, on the CPU (``raw``: in return units)."""
+        v = self.policy.values(obs.to(self.device), global_state.to(self.device))
+        return (self.raw_values(v) if raw else v).cpu()
+
     def update(self, buf) -> dict[str, float]:
         """PPO epochs x minibatches over the rollout ``buf`` (returns already computed) -> mean metrics.
 
@@ -420,7 +447,7 @@ class Learner:
         from ma2cl.finetune.ppo import normalize_advantages
 
         cfg = self.cfg
-        data = buf.flat()
+        data = {k: v.to(self.device) for k, v in buf.flat().items()}
         if self.value_norm is not None and cfg.value_norm_update == "rollout":
             self.value_norm.update(data["returns"], data["active"])
         data["advantages"] = normalize_advantages(data["advantages"], data["active"])
@@ -479,7 +506,7 @@ class Learner:
         if self.objective is not None:
             window = buf.sample_windows(self.objective.window_k, given(cfg.aux_batch), starts=window_starts)
             if window is not None:
-                aux_loss, aux_metrics = self.objective.loss(window)
+                aux_loss, aux_metrics = self.objective.loss({k: v.to(self.device) for k, v in window.items()})
                 loss = loss + cfg.aux_weight * aux_loss
                 metrics["aux_loss"] = aux_loss.item()
                 metrics.update({f"aux_{k}": float(v) for k, v in aux_metrics.items()})
@@ -591,7 +618,7 @@ class FinetuneJob:
             cfg,
             resume=cfg.resume,
             tensorboard=cfg.tensorboard,
-            ignore_on_resume=("resume", "steps", "out", "seeds", *unrecorded),
+            ignore_on_resume=("resume", "steps", "out", "seeds", "device", *unrecorded),
         )
         self.state = TrainState(
             update=0,
@@ -691,8 +718,7 @@ class FinetuneJob:
         for t in range(T):
             self._check_env_data(t, observation=obs, global_state=gs)
             buf.obs[t], buf.global_state[t] = obs, gs
-            with torch.inference_mode():
-                actions, log_prob, values = policy.act(obs, gs)
+            actions, log_prob, values = learner.act(obs, gs)
             env_actions = actions.numpy()
             if self.spec.act_kind == "continuous":
                 env_actions = np.clip(env_actions, -1.0, 1.0)
@@ -708,9 +734,10 @@ class FinetuneJob:
             self.replay.end_rollout()
         self._check_env_data(T, observation=obs, global_state=gs)
         buf.obs[T], buf.global_state[T] = obs, gs
+        buf.values[T] = learner.values(obs, gs)
         with torch.inference_mode():
-            buf.values[T] = policy.values(obs, gs)
-        buf.compute_returns(learner.raw_values(buf.values), given(self.cfg.gamma), given(self.cfg.gae_lambda))
+            raw = learner.raw_values(buf.values.to(learner.device)).cpu()
+        buf.compute_returns(raw, given(self.cfg.gamma), given(self.cfg.gae_lambda))
         times.rollout_s = time.perf_counter() - t0
         return finished
 
@@ -731,11 +758,10 @@ class FinetuneJob:
         if not done.any():
             return []
         ix = np.flatnonzero(done)
-        with torch.inference_mode():
-            fv = self.policy.values(
-                _to_tensor(b.final_obs[envs][ix]), _to_tensor(b.final_global_state[envs][ix].astype(np.float32))
-            )
-        buf.final_values[t, torch.from_numpy(ix)] = self.learner.raw_values(fv)
+        final_obs, final_gs = b.final_obs[envs][ix], b.final_global_state[envs][ix].astype(np.float32)
+        buf.final_values[t, torch.from_numpy(ix)] = self.learner.values(
+            _to_tensor(final_obs), _to_tensor(final_gs), raw=True
+        )
         self.episode_step[ix] = 0
         for i in ix:
             self.state["episodes"][i] += 1

@@ -419,9 +419,11 @@ class MA2CL(Objective):
         self.add_ema_target(self.target_projector, self.projector)
 
     def sample_mask(self, batch: int, device: torch.device) -> Tensor:
-        """Indices of the masked agents: [B, N_m] int64, distinct within a row, uniform."""
-        noise = torch.rand(batch, self.spec.n_agents, device=device)
-        return noise.argsort(dim=1)[:, : self.options.masked_agents]
+        """Indices of the masked agents: [B, N_m] int64, distinct within a row, uniform. Drawn from the CPU generator
+        (then moved to ``device``), so that a run draws the same masks on either device and a seed-batched
+        trainer's per-seed CPU streams cover them."""
+        noise = torch.rand(batch, self.spec.n_agents)
+        return noise.argsort(dim=1)[:, : self.options.masked_agents].to(device)
 
     def masked_inputs(
         self, obs_t: Tensor, obs_prev: Tensor, act_t: Tensor, act_prev: Tensor, idx: Tensor
@@ -438,12 +440,12 @@ class MA2CL(Objective):
             o_rep, a_rep = obs_prev[rows, idx], act_prev[rows, idx]
         elif strategy == "previous_noise":
             o_rep = obs_prev[rows, idx].float()
-            o_rep = o_rep + scale * torch.randn_like(o_rep)
+            o_rep = o_rep + scale * torch.randn(o_rep.shape).to(o_rep.device)
             a_rep = act_prev[rows, idx]
         elif strategy == "noise":
             shape = (*idx.shape, *obs_t.shape[2:])
-            o_rep = scale * torch.randn(shape, device=obs_t.device)
-            a_rep = std * torch.randn((*idx.shape, act_t.shape[-1]), device=act_t.device)
+            o_rep = scale * torch.randn(shape).to(obs_t.device)  # the CPU generator, as the masks
+            a_rep = std * torch.randn((*idx.shape, act_t.shape[-1])).to(act_t.device)
         else:  # zero
             o_rep = torch.zeros((*idx.shape, *obs_t.shape[2:]), dtype=obs_t.dtype, device=obs_t.device)
             a_rep = torch.zeros((*idx.shape, act_t.shape[-1]), dtype=act_t.dtype, device=act_t.device)

@@ -267,10 +267,9 @@ def _check_config(cfg: ProbeConfig) -> torch.device:
         raise UserError("--baseline random needs an encoder run: it is that architecture at random init")
     if not cfg.alphas or min(cfg.alphas) <= 0:
         raise UserError(f"--alphas {cfg.alphas}: expected positive values")
-    if cfg.device == "cuda" and not torch.cuda.is_available():
-        raise UserError("--device cuda: no CUDA device is available")
-    use_cuda = cfg.device == "cuda" or (cfg.device == "auto" and torch.cuda.is_available())
-    return torch.device("cuda" if use_cuda else "cpu")
+    from ma2cl.core.device import device_kind
+
+    return torch.device(device_kind(cfg.device))
 
 
 def _featurizers(cfg: ProbeConfig, spec, device: torch.device) -> dict:

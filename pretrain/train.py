@@ -539,9 +539,9 @@ def _check_resume_steps(cfg: PretrainConfig) -> None:
 
 def _placement(cfg: PretrainConfig) -> tuple[Dist, torch.device, bool]:
     """The process group (under torchrun), this process's device, and whether compile is on."""
-    if cfg.device == "cuda" and not torch.cuda.is_available():
-        raise UserError("--device cuda: no CUDA device is available (use --device cpu or auto)")
-    kind = "cuda" if cfg.device == "cuda" or (cfg.device == "auto" and torch.cuda.is_available()) else "cpu"
+    from ma2cl.core.device import device_kind
+
+    kind = device_kind(cfg.device)
     dist_info = init_distributed(kind)
     device = torch.device(kind, dist_info.local_rank) if kind == "cuda" else torch.device("cpu")
     if kind == "cuda":

@@ -21,6 +21,8 @@ from ma2cl.pretrain.encoders import EncoderConfig, build_encoder
 ENV = EnvConfig(env="drones/leader_follower", obs="kin", agents=2, episode_steps=6)
 SEEDS = (0, 3)
 UPDATES = 3
+needs_cuda = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+DEVICES = ["cpu", pytest.param("cuda", marks=needs_cuda)]
 
 
 def tiny(out: Path, **kw) -> FinetuneConfig:
@@ -105,12 +107,13 @@ CASES = {
 }
 
 
+@pytest.mark.parametrize("device", DEVICES)
 @pytest.mark.parametrize("case", list(CASES))
-def test_a_seed_in_a_batch_is_its_separate_run(case, tmp_path):
+def test_a_seed_in_a_batch_is_its_separate_run(case, device, tmp_path):
     kw = dict(CASES[case])
     if "encoder" in kw:
         kw["encoder"] = pretrained(tmp_path, kw["encoder"])
-    cfg = tiny(tmp_path, **kw)
+    cfg = tiny(tmp_path, device=device, **kw)
     together = batched(cfg)
     for s, seed in enumerate(SEEDS):
         alone = separate(cfg, seed)
@@ -130,9 +133,10 @@ def test_a_seed_in_a_batch_is_its_separate_run(case, tmp_path):
     assert not torch.equal(together[0]["first"]["actions"], together[1]["first"]["actions"])
 
 
-def test_seeds_write_ordinary_run_directories_and_resume(tmp_path, capsys):
+@pytest.mark.parametrize("device", DEVICES)
+def test_seeds_write_ordinary_run_directories_and_resume(device, tmp_path, capsys):
     out = tmp_path / "runs"
-    cfg = dataclasses.replace(tiny(out), steps=32, seeds=SEEDS, checkpoint_every=16, final_eval=True)
+    cfg = dataclasses.replace(tiny(out, device=device), steps=32, seeds=SEEDS, checkpoint_every=16, final_eval=True)
     finetune(cfg)
     for seed in SEEDS:
         run = out / f"seed-{seed}"
@@ -160,3 +164,28 @@ def test_bad_seed_lists_are_refused(tmp_path):
         resolve(tiny(tmp_path, seeds=(1, 1)))
     with pytest.raises(UserError, match="--log-dataset with --seeds"):
         resolve(tiny(tmp_path, seeds=(0, 1), log_dataset=tmp_path / "replay"))
+
+
+@needs_cuda
+@pytest.mark.parametrize("case", ["mappo", "mat-aux"])
+def test_the_learner_on_cuda_trains_like_the_cpu_run(case, tmp_path):
+    """--device cuda: the same first rollout (noise and masks come from the CPU generator), and the same losses and
+    weights after 3 updates up to floating-point rounding."""
+    cpu = separate(tiny(tmp_path / "cpu", **CASES[case]), SEEDS[1])
+    gpu = separate(tiny(tmp_path / "gpu", device="cuda", **CASES[case]), SEEDS[1])
+    for k, v in cpu["first"].items():
+        torch.testing.assert_close(gpu["first"][k], v, rtol=1e-4, atol=1e-5, msg=k)
+    for u, ((m_g, _), (m_c, _)) in enumerate(zip(gpu["metrics"], cpu["metrics"])):
+        for key in m_c:
+            assert m_g[key] == pytest.approx(m_c[key], rel=1e-3, abs=1e-5), f"update {u + 1}: {key}"
+    for key, v in cpu["params"].items():
+        g = gpu["params"][key]
+        assert g.device.type == "cuda"
+        assert float((g.cpu() - v).norm() / v.norm().clamp(min=1e-6)) < 1e-3, key
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="the refusal needs a machine without CUDA")
+def test_device_cuda_without_a_gpu_is_refused_before_anything_is_written(tmp_path):
+    with pytest.raises(UserError, match="--device cuda: no CUDA device is available"):
+        finetune(tiny(tmp_path / "run", device="cuda"))
+    assert not (tmp_path / "run").exists()
