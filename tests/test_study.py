@@ -262,11 +262,14 @@ def test_results_page_blocks_come_from_the_study_report(local_study, tmp_path):
     rewrites only that block on a second run; the report counts a batch of seeds as one process."""
     import importlib.util
 
-    spec_, out = local_study
-    report = json.loads((out / "report.json").read_text())
+    from ma2cl.study.report import compute
+
+    spec_, out = local_study  # (shared: other tests may have resumed some of its jobs since)
     markers = {tuple(json.loads(m.read_text())["argv"]) for m in (out / ".study" / "done").glob("*.json")}
-    assert report["compute"]["processes"] == len(markers) == 4  # collect, pretrain, 2 variants x 2 seeds batched
-    assert report["compute"]["process_hours"] > 0
+    jobs = len(list((out / ".study" / "done").glob("*.json")))
+    assert compute(out)["processes"] == len(markers) < jobs  # a batch of seeds is one process
+    assert compute(out)["process_hours"] > 0
+    report = json.loads((out / "report.json").read_text())
     spec = importlib.util.spec_from_file_location("make_results", ROOT / "experiments" / "make_results.py")
     make_results = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(make_results)
