@@ -56,14 +56,20 @@ def cell_report(variants: dict[str, list[Job]], seed: int = 0) -> dict:
 
     curves = {v: c for v, jobs in variants.items() if (c := _variant_curves(jobs)) is not None}
     finals = {v: c[0][:, -1:] for v, c in curves.items()}  # [runs, 1 task]
+    # the mean over a run's evaluations (the area under its learning curve / steps): sample efficiency in one number
+    overall = {v: c[0].mean(axis=1, keepdims=True) for v, c in curves.items()}
     report: dict = {
         "runs": {v: len(c[0]) for v, c in curves.items()},
         "final_step": {v: int(c[1][-1]) for v, c in curves.items()},
         "final": aggregate(finals, seed=seed) if finals else {},
+        "mean_over_evals": aggregate(overall, seed=seed) if overall else {},
     }
     if BASELINE in finals:
         report["improvement_over_scratch"] = {
             v: probability_of_improvement(x, finals[BASELINE], seed=seed) for v, x in finals.items() if v != BASELINE
+        }
+        report["improvement_over_scratch_mean_over_evals"] = {
+            v: probability_of_improvement(x, overall[BASELINE], seed=seed) for v, x in overall.items() if v != BASELINE
         }
     steps = {v: c[1] for v, c in curves.items()}
     shared = sorted(set.intersection(*(set(s.tolist()) for s in steps.values()))) if steps else []
@@ -78,23 +84,32 @@ def markdown(study: Study, cells: dict[str, dict]) -> str:
 
 
 def cell_tables(cells: dict[str, dict], level: int = 2) -> list[str]:
-    """One table per environment x algorithm (a heading of ``level``): each variant's runs, final step, IQM final
-    return with its 95% interval, mean, and P(> scratch) with its interval."""
+    """One table per environment x algorithm (a heading of ``level``): each variant's runs and final step; the IQM
+    of its final return and of its mean return over all evaluations, each with its 95% interval and the
+    probability of beating scratch (with its interval)."""
+
+    def interval(agg: dict | None) -> str:
+        return f"{agg['iqm']:.1f} [{agg['iqm_ci'][0]:.1f}, {agg['iqm_ci'][1]:.1f}]" if agg else "-"
+
+    def probability(poi: dict | None) -> str:
+        return f"{poi['probability']:.2f} [{poi['ci'][0]:.2f}, {poi['ci'][1]:.2f}]" if poi else "-"
+
     lines: list[str] = []
     for key, rep in cells.items():
         lines += [
             f"{'#' * level} {key}",
             "",
-            "| variant | runs | final step | IQM final return [95% CI] | mean | P(> scratch) [95% CI] |",
+            "| variant | runs | final step | IQM final return [95% CI] | P(final > scratch) | "
+            "IQM mean over evaluations [95% CI] | P(mean over evaluations > scratch) |",
+            "| --- | ---: | ---: | --- | --- | --- | --- |",
         ]
-        lines += ["| --- | ---: | ---: | --- | ---: | --- |"]
-        for v, agg in rep["final"].items():
-            poi = rep.get("improvement_over_scratch", {}).get(v)
-            p = f"{poi['probability']:.2f} [{poi['ci'][0]:.2f}, {poi['ci'][1]:.2f}]" if poi else "-"
-            lo, hi = agg["iqm_ci"]
+        for v in rep["final"]:
+            p_final = rep.get("improvement_over_scratch", {}).get(v)
+            p_overall = rep.get("improvement_over_scratch_mean_over_evals", {}).get(v)
+            overall = rep.get("mean_over_evals", {}).get(v)
             lines.append(
-                f"| {v} | {rep['runs'][v]} | {rep['final_step'][v]:,} | {agg['iqm']:.1f} [{lo:.1f}, {hi:.1f}] | "
-                f"{agg['mean']:.1f} | {p} |"
+                f"| {v} | {rep['runs'][v]} | {rep['final_step'][v]:,} | {interval(rep['final'][v])} | "
+                f"{probability(p_final)} | {interval(overall)} | {probability(p_overall)} |"
             )
         lines.append("")
     return lines

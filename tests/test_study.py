@@ -185,6 +185,16 @@ def test_tiny_study_runs_every_stage(local_study, capsys):
         ]
         agg = report["final"][variant]
         assert agg["mean"] == pytest.approx(sum(finals) / 2) and min(finals) <= agg["iqm"] <= max(finals)
+        overall = [
+            [
+                r["eval/mean_return"]
+                for r in read_metrics(out / "finetune/flock/mappo" / variant / f"seed-{s}")
+                if "eval/mean_return" in r
+            ]
+            for s in (0, 1)
+        ]
+        means = [sum(e) / len(e) for e in overall]
+        assert report["mean_over_evals"][variant]["mean"] == pytest.approx(sum(means) / 2)
     assert 0.0 <= report["improvement_over_scratch"]["frozen"]["probability"] <= 1.0
     assert "| frozen | 2 |" in (out / "report.md").read_text()
     # the frozen encoder is the pretrained one
