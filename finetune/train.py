@@ -156,7 +156,8 @@ class FinetuneConfig:
 
     # --- evaluation, checkpoints, logging
     eval_every: int = 50_000
-    """Deterministic evaluation every this many env steps (0 = only at the end)."""
+    """Deterministic evaluation every this many env steps (0 = only at the end): at the first update at or past
+    each multiple of it, so that with --eval-every dividing --checkpoint-every every checkpoint is evaluated."""
     eval_episodes: int = 5
     """Episodes per evaluation."""
     final_eval: bool = True
@@ -552,6 +553,14 @@ def build_aux_objective(cfg: FinetuneConfig, encoder: torch.nn.Module, spec: Tea
 # ----------------------------------------------------------------------------- the job
 
 
+def crossed(before: int, now: int, every: int) -> bool:
+    """Whether the steps from ``before`` to ``now`` reach a multiple of ``every``: evaluations and checkpoints fall
+    at the first update at or past each multiple, so with ``--eval-every`` dividing ``--checkpoint-every`` every
+    checkpoint step has its evaluation (whatever the update size), which ``ma2cl tiers`` rates it by. ``every`` of
+    0 or less: every update."""
+    return every <= 0 or now // every > before // every
+
+
 def _to_tensor(x: np.ndarray) -> torch.Tensor:
     return torch.from_numpy(np.ascontiguousarray(x))
 
@@ -839,12 +848,14 @@ class FinetuneJob:
             row["train/episode_return"] = float(np.mean(finished))
         self.run.log(state["env_steps"], **row)
         last = self.done
-        if (cfg.eval_every and state["env_steps"] - state["last_eval"] >= cfg.eval_every) or (last and cfg.final_eval):
+        if (cfg.eval_every and crossed(state["last_eval"], state["env_steps"], cfg.eval_every)) or (
+            last and cfg.final_eval
+        ):
             self.last_eval_return = self.evaluate()
         self.bar.set_postfix_str(
             f"return {row.get('train/episode_return', float('nan')):.1f} eval {self.last_eval_return:.1f}"
         )
-        if state["env_steps"] - state["last_checkpoint"] >= cfg.checkpoint_every or last:
+        if crossed(state["last_checkpoint"], state["env_steps"], cfg.checkpoint_every) or last:
             self.checkpoint()
 
     def evaluate(self) -> float:

@@ -22,7 +22,7 @@ from ma2cl.core.cli import main
 from ma2cl.core.config import load_json, parse, save_json
 from ma2cl.core.errors import UserError
 from ma2cl.core.jsonio import read_json
-from ma2cl.core.runs import checkpoint_dir, checkpoint_returns
+from ma2cl.core.runs import checkpoint_dir, checkpoint_returns, read_metrics
 from ma2cl.datasets.reader import open_dataset
 from ma2cl.datasets.writer import write_dataset
 from ma2cl.finetune.tiers import collect_command, pick_tiers
@@ -342,3 +342,14 @@ def test_retracted_episodes_are_not_read(tmp_path):
     (path / "manifest.json").write_text(json.dumps(manifest))
     with pytest.raises(UserError, match="field 'shard_limits'"):
         open_dataset(path)
+
+
+def test_every_checkpoint_is_evaluated_when_eval_every_divides_checkpoint_every(tmp_path):
+    """Evaluations fall at the first update at or past each multiple of --eval-every, so with 16 steps per update
+    and --eval-every 24 dividing --checkpoint-every 48, the checkpoints at 48 and 96 both have their evaluation
+    (counting steps since the last evaluation would put them at 32, 64, 96 and leave 48 unrated)."""
+    run = finetune(tiny(tmp_path / "run", None, 8, steps=96, eval_every=24, checkpoint_every=48, final_eval=False))
+    evals = [r["step"] for r in read_metrics(run) if "eval/mean_return" in r]
+    assert evals == [32, 48, 80, 96]
+    listed = checkpoint_returns(run)
+    assert [c["step"] for c in listed] == [48, 96] and all(c["eval_return"] is not None for c in listed)
