@@ -495,9 +495,7 @@ class SeedBatch:
             sl = slice(s * K, (s + 1) * K)
             job._check_env_data(T, observation=self.obs[sl], global_state=self.global_state[sl])
             job.buf.obs[T], job.buf.global_state[T], job.buf.values[T] = self.obs[sl], self.global_state[sl], last[s]
-            with torch.no_grad():
-                raw = job.learner.raw_values(job.buf.values.to(dev)).cpu()
-            job.buf.compute_returns(raw, given(job.cfg.gamma), given(job.cfg.gae_lambda))
+            job.learner.compute_returns(job.buf)
         times.rollout_s = time.perf_counter() - t0
         return finished
 

@@ -237,6 +237,7 @@ class TrainedPolicy:
 
     def __init__(self, policy: nn.Module, deterministic: bool, run_dir: Path | None = None):
         self.policy = policy.eval()
+        self.device = next(policy.parameters()).device
         self.spec: TeamSpec = policy.spec
         self.deterministic = deterministic
         self.run_dir = run_dir
@@ -267,7 +268,7 @@ class TrainedPolicy:
         """The policy's actions for CPU inputs, on the policy's device (sampling noise from the CPU generator)."""
         from ma2cl.finetune.distributions import action_noise
 
-        dev = next(self.policy.parameters()).device
+        dev = self.device
         noise = None if self.deterministic else action_noise(self.spec, obs.shape[0]).to(dev)
         actions, _, _ = self.policy.act(obs.to(dev), gs.to(dev), deterministic=self.deterministic, noise=noise)
         out = actions.cpu().numpy()

@@ -439,6 +439,13 @@ class Learner:
         v = self.policy.values(obs.to(self.device), global_state.to(self.device))
         return (self.raw_values(v) if raw else v).cpu()
 
+    def compute_returns(self, buf) -> None:
+        """GAE returns and advantages of the finished rollout ``buf`` from its values in return units (denormalised
+        on the learner's device)."""
+        with torch.inference_mode():
+            raw = self.raw_values(buf.values.to(self.device)).cpu()
+        buf.compute_returns(raw, given(self.cfg.gamma), given(self.cfg.gae_lambda))
+
     def update(self, buf) -> dict[str, float]:
         """PPO epochs x minibatches over the rollout ``buf`` (returns already computed) -> mean metrics.
 
@@ -744,9 +751,7 @@ class FinetuneJob:
         self._check_env_data(T, observation=obs, global_state=gs)
         buf.obs[T], buf.global_state[T] = obs, gs
         buf.values[T] = learner.values(obs, gs)
-        with torch.inference_mode():
-            raw = learner.raw_values(buf.values.to(learner.device)).cpu()
-        buf.compute_returns(raw, given(self.cfg.gamma), given(self.cfg.gae_lambda))
+        learner.compute_returns(buf)
         times.rollout_s = time.perf_counter() - t0
         return finished
 
