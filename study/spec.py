@@ -25,6 +25,7 @@ A study is three stages of ordinary jobs, each the command line of the ``ma2cl``
     [finetune.variants]
     scratch = []
     ma2cl-frozen = {args = ["--encoder", "{pretrain.ma2cl-random-{algo}}", "--encoder-mode", "frozen"]}
+    aux = {args = ["--aux", "ma2cl"], seeds = [0, 1, 2, 3, 4, 5, 6, 7, 8, 9]}  # more seeds than the study's
 
     [train.expert-mappo]        # one named fine-tuning run (e.g. the policy a data tier is collected with)
     args = ["mamujoco/HalfCheetah-6x1", "--algo", "mappo", "--steps", "2000000", "--log-dataset", "{out}/replay"]
@@ -33,8 +34,9 @@ In arguments, ``{env}``, ``{algo}``, ``{variant}``, ``{seed}`` and ``{out}`` (th
 replaced first, then ``{collect.NAME}``, ``{pretrain.NAME}`` and ``{train.NAME}`` by that job's output directory:
 the reference is also the dependency, so jobs may appear in any order (circular references are refused). A job
 starts as soon as the jobs it refers to are done. A variant given as a table may name ``algos`` / ``envs`` it
-applies to. The runner adds ``--out`` and, for the fine-tuning grid and ``per_seed`` jobs, ``--seed``; those
-flags are refused in the spec.
+applies to and its own ``seeds`` (instead of the study's: e.g. more seeds for the variants a comparison hinges
+on). The runner adds ``--out`` and, for the fine-tuning grid and ``per_seed`` jobs, ``--seed``; those flags are
+refused in the spec.
 """
 
 from __future__ import annotations
@@ -143,12 +145,12 @@ class SpecReader:
             raise self.fail(where, f"name {name!r}: expected letters, digits, '-' or '_'")
         return name
 
-    def seeds(self, study: dict) -> list[int]:
+    def seeds(self, study: dict, where: str = "study") -> list[int]:
         seeds = study.get("seeds", [0])
         if not isinstance(seeds, list) or not seeds or not all(isinstance(s, int) and s >= 0 for s in seeds):
-            raise self.fail("study", f"seeds: expected a non-empty list of integers >= 0, got {seeds!r}")
+            raise self.fail(where, f"seeds: expected a non-empty list of integers >= 0, got {seeds!r}")
         if len(set(seeds)) != len(seeds):
-            raise self.fail("study", f"seeds: {seeds} repeats a seed")
+            raise self.fail(where, f"seeds: {seeds} repeats a seed")
         return seeds
 
     def number(self, where: str, key: str, value: Any, default: float) -> float:
@@ -295,7 +297,7 @@ def _references(
 
 
 def _variants(r: SpecReader, table: Any) -> dict[str, dict[str, Any]]:
-    """``[finetune.variants]``: name -> {args, algos (None = all), envs (None = all)}."""
+    """``[finetune.variants]``: name -> {args, algos (None = all), envs (None = all), seeds (None = the study's)}."""
     if not isinstance(table, dict) or not table:
         raise r.fail("finetune.variants", "expected a table of at least one variant (e.g. scratch = [])")
     variants = {}
@@ -303,8 +305,9 @@ def _variants(r: SpecReader, table: Any) -> dict[str, dict[str, Any]]:
         where = f"finetune.variants.{r.name('finetune.variants', name)}"
         if isinstance(v, list):
             v = {"args": v}
-        t = r.table(where, v, ("args", "algos", "envs"))
+        t = r.table(where, v, ("args", "algos", "envs", "seeds"))
         variants[name] = {
+            "seeds": r.seeds({"seeds": t["seeds"]}, where) if "seeds" in t else None,
             "args": r.strings(where, t.get("args", []), seeded=True),
             "algos": r.strings(where, t["algos"], runner_flags=False) if "algos" in t else None,
             "envs": r.strings(where, t["envs"], runner_flags=False) if "envs" in t else None,
@@ -342,7 +345,7 @@ def _finetune_jobs(
                     continue
                 where = f"finetune.variants.{vname}"
                 raw = [env, "--algo", algo, *common, *env_args.get(env, []), *algo_args.get(algo, []), *v["args"]]
-                for seed in seeds:
+                for seed in v["seeds"] or seeds:
                     rel = Path(env_slug(env)) / algo / vname / f"seed-{seed}"
                     values = {
                         "env": env,

@@ -88,6 +88,26 @@ def test_grid_expands_env_algo_variant_seed_with_references(tmp_path):
     assert len(set(ids)) == len(ids) and len({j.out for j in study.jobs}) == len(ids)
 
 
+def test_a_variant_may_have_its_own_seeds(tmp_path):
+    spec = write(
+        tmp_path,
+        '[study]\nseeds = [0, 1]\n[finetune]\nenvs = ["drones/flock"]\n'
+        '[finetune.variants]\nscratch = {args = [], seeds = [0, 1, 2]}\naux = ["--aux", "ma2cl"]\n',
+    )
+    ft = load_study(spec, tmp_path / "out").stage("finetune")
+    assert [j.id.split("/", 3)[-1] for j in ft] == [
+        "scratch/seed-0",
+        "scratch/seed-1",
+        "scratch/seed-2",
+        "aux/seed-0",
+        "aux/seed-1",
+    ]
+    assert ft[2].seed == 2 and ft[2].out.name == "seed-2"
+    bad = write(tmp_path, '[finetune]\nenvs = ["drones/flock"]\n[finetune.variants]\na = {args = [], seeds = [1, 1]}\n')
+    with pytest.raises(UserError, match=r"\[finetune.variants.a\]: seeds: \[1, 1\] repeats a seed"):
+        load_study(bad, tmp_path / "out")
+
+
 @pytest.mark.parametrize(
     "text, message",
     [
