@@ -51,6 +51,7 @@ import numpy as np
 import torch
 import tyro
 
+from ma2cl.core.config import save_json
 from ma2cl.core.errors import UserError
 from ma2cl.core.jsonio import write_json
 
@@ -376,7 +377,7 @@ def _add_held_out(entry: dict, held: dict, y_own: dict, own_names: list[str], al
 
 
 def probe(cfg: ProbeConfig, extra: dict | None = None) -> dict:
-    """Run the probes of ``cfg``; write the report if ``--out``; return the report dict.
+    """Run the probes of ``cfg``; write the report and the resolved config if ``--out``; return the report dict.
 
     ``extra``: name -> featurizer (``obs [B, N, ...] -> [B, N, F]`` tensors) probed after the encoders and
     baselines, e.g. hand-made features in tests."""
@@ -426,6 +427,7 @@ def probe(cfg: ProbeConfig, extra: dict | None = None) -> dict:
         report["encoders"][name] = entry
     if cfg.out is not None:
         write_report(report, Path(cfg.out))
+        save_json(cfg, Path(cfg.out) / "config.json")  # the resolved job (--config OUT/config.json reruns it)
     print(json.dumps(report, indent=2) if cfg.json else markdown_table(report))
     if cfg.out is not None:  # on stderr with --json, so that stdout stays one JSON document
         where = f"probe: report in {Path(cfg.out) / 'probe.json'} (and probe.md, figure) in {cfg.out}"

@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 
 from ma2cl.core.cli import main
+from ma2cl.core.config import load_json
 from ma2cl.core.errors import UserError
 from ma2cl.datasets.reader import open_dataset
 from ma2cl.datasets.writer import write_dataset
@@ -118,6 +120,8 @@ def test_probe_end_to_end_report(probe_data, tmp_path, capsys):
     ds = open_dataset(probe_data)
     assert sum(report["episodes"].values()) == ds.n_episodes
     assert report["rows"]["test"] == int(ds.episode_length[ds.split("test")].sum()) * 3
+    saved = load_json(ProbeConfig, out / "config.json")  # the resolved job, loadable with --config
+    assert list(saved.baseline) == ["random", "raw"] and Path(saved.data) == probe_data and saved.json
 
 
 def test_splits_are_disjoint(probe_data):
