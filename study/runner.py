@@ -18,7 +18,9 @@ import os
 import subprocess
 import sys
 import time
+from collections.abc import Iterator
 from concurrent.futures import FIRST_COMPLETED, Future, ThreadPoolExecutor, wait
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated
@@ -202,6 +204,35 @@ def dry_run(study: Study, out: Path, batch_seeds: bool = True) -> None:
     )
 
 
+@contextmanager
+def study_lock(out: Path) -> Iterator[None]:
+    """Hold ``DIR/.study/lock`` while a study runs: a second ``ma2cl study`` on the same directory would start
+    the same unfinished jobs again (two processes writing one run), so it is refused. The lock is the kernel's
+    (flock): it goes with the process, however that ends."""
+    import fcntl
+
+    path = out / ".study" / "lock"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "a+") as f:
+        try:
+            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            f.seek(0)
+            holder = f.read().strip() or "unknown"
+            raise UserError(
+                f"--out {out}: another ma2cl study is running on this directory (pid {holder}); "
+                f"wait for it to end, or stop it and rerun (finished jobs are kept)"
+            ) from None
+        f.truncate(0)
+        f.write(str(os.getpid()))
+        f.flush()
+        try:
+            yield
+        finally:
+            f.truncate(0)
+            fcntl.flock(f, fcntl.LOCK_UN)
+
+
 def record(out: Path, study: Study) -> None:
     """``DIR/study.json``: the spec file's text and every job's resolved command (what the study ran)."""
     out.mkdir(parents=True, exist_ok=True)
@@ -280,9 +311,10 @@ def run_study(cfg: StudyConfig) -> Path:
     if cfg.jobs is not None and cfg.jobs < 1:
         raise UserError(f"--jobs {cfg.jobs}: expected 1 or more")
     record(out, study)
-    backend = RayBackend(cfg.ray) if cfg.ray else LocalBackend(cfg.jobs or default_slots(study))
-    t0 = time.perf_counter()
-    failed = schedule(study, out, backend, tuple(cfg.stages), cfg.batch_seeds)
+    with study_lock(out):
+        backend = RayBackend(cfg.ray) if cfg.ray else LocalBackend(cfg.jobs or default_slots(study))
+        t0 = time.perf_counter()
+        failed = schedule(study, out, backend, tuple(cfg.stages), cfg.batch_seeds)
     finished = sum(job_status(out, j) == "done" for j in study.jobs)
     print(
         f"study {study.name}: {finished}/{len(study.jobs)} jobs done in {time.perf_counter() - t0:.0f} s; "

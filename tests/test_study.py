@@ -4,6 +4,7 @@ local Ray instance give the same results), skipping finished jobs, resuming inte
 from __future__ import annotations
 
 import json
+import os
 import shutil
 from pathlib import Path
 
@@ -15,7 +16,7 @@ from ma2cl.core.config import load_json
 from ma2cl.core.errors import UserError
 from ma2cl.core.runs import read_metrics
 from ma2cl.finetune.train import FinetuneConfig
-from ma2cl.study.runner import StudyConfig, done_marker, group_tasks, job_status, run_study
+from ma2cl.study.runner import StudyConfig, done_marker, group_tasks, job_status, run_study, study_lock
 from ma2cl.study.spec import load_study
 
 pytestmark = pytest.mark.xdist_group("study")  # one worker runs the tiny study once (make test: --dist loadgroup)
@@ -239,6 +240,14 @@ def test_interrupted_job_is_resumed(local_study, capsys):
     commands = [line for line in log.splitlines() if line.startswith("$ ma2cl finetune")]
     assert len(commands) == 1 and commands[0].endswith("--resume")  # its first run was the seeds' batched process
     assert (job.out / "metrics.jsonl").read_text() == before  # nothing trained twice
+
+
+def test_a_second_runner_on_the_same_directory_is_refused(local_study):
+    spec, out = local_study
+    with study_lock(out):  # as if another ma2cl study held the directory
+        with pytest.raises(UserError, match=rf"--out {out}: another ma2cl study is running .*pid {os.getpid()}"):
+            run_study(StudyConfig(spec=spec, out=out))
+    run_study(StudyConfig(spec=spec, out=out))  # released: the same command runs (every job already done)
 
 
 def test_failed_job_blocks_its_dependents(tmp_path, capsys):
