@@ -56,7 +56,7 @@ JOBS: dict[str, tuple[str, str, str, str]] = {
         "ma2cl.study.runner",
         "StudyConfig",
         "run_study",
-        "Run a study spec: a grid of collect, pretrain and fine-tune jobs, resumable, locally or on Ray.",
+        "Run a study spec: a grid of collect, pretrain, fine-tune and probe jobs, resumable, locally or on Ray.",
     ),
     "demo": (
         "ma2cl.core.demo",

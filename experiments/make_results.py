@@ -6,8 +6,11 @@ Each ``--study DIR`` is what ``ma2cl study experiments/studies/NAME.toml --out D
 ``report.json`` and ``report/*.png``, study/report.py). Its block in docs/results.md, the lines between
 ``<!-- study:NAME -->`` and ``<!-- /study:NAME -->``, is rewritten: the command, the compute it took, the
 report's table per environment x algorithm and its figures (copied to ``docs/img/study-NAME-*.png``). The
-report's JSON is copied to ``experiments/results/study-NAME-report.json``. A study without a block gets one at
-the end of the page. Text outside the blocks (the answer, the discussion) is written by hand and never touched.
+report's JSON is copied to ``experiments/results/study-NAME-report.json``. Each of the study's probe jobs
+(``[probe.P]``, ``OUT/probe/P/probe.json``) has its own block, ``<!-- study:NAME/probe:P -->``: its command and
+table, its figure (``docs/img/study-NAME-probe-P.png``) and JSON (``experiments/results/study-NAME-probe-P.json``).
+A block not on the page yet is added at its end. Text outside the blocks (the answer, the discussion) is written
+by hand and never touched.
 """
 
 from __future__ import annotations
@@ -52,6 +55,34 @@ def study_block(out: Path, docs: Path = DOCS, results: Path = RESULTS) -> tuple[
     return name, lines
 
 
+def probe_blocks(out: Path, docs: Path = DOCS, results: Path = RESULTS) -> list[tuple[str, list[str]]]:
+    """(block name, lines) of every finished probe job of the study in ``out``; copies its figure and JSON."""
+    from ma2cl.pretrain.probe import markdown_table
+
+    record = json.loads((out / "study.json").read_text())
+    commands = {j["id"]: j["argv"] for j in record["jobs"]}
+    blocks = []
+    for report_file in sorted((out / "probe").glob("*/probe.json")):
+        probe, job_id = report_file.parent.name, f"probe/{report_file.parent.name}"
+        if job_id not in commands:
+            continue  # not a job of this spec (any more)
+        stem = f"study-{record['name']}-probe-{probe}"
+        shutil.copy(report_file, results / f"{stem}.json")
+        report = json.loads(report_file.read_text())
+        lines = [
+            f"Command (`[probe.{probe}]` of the study): `{' '.join(commands[job_id])}`; test R^2 of ridge probes "
+            f"on {report['data']} (JSON: `experiments/results/{stem}.json`).",
+            "",
+            markdown_table(report),
+            "",
+        ]
+        if (report_file.parent / "probe.png").is_file():
+            shutil.copy(report_file.parent / "probe.png", docs / "img" / f"{stem}.png")
+            lines += [f"![{record['name']}: probes ({probe})](img/{stem}.png)", ""]
+        blocks.append((f"{record['name']}/probe:{probe}", lines))
+    return blocks
+
+
 def replace_block(page: str, name: str, lines: list[str]) -> str:
     """``page`` with the block of study ``name`` holding ``lines`` (appended at the end when it has none)."""
     start, end = f"<!-- study:{name} -->", f"<!-- /study:{name} -->"
@@ -73,6 +104,9 @@ def main(argv: list[str] | None = None) -> None:
         name, lines = study_block(out, args.page.parent, args.results)
         page = replace_block(page, name, lines)
         print(f"{args.page}: study {name} from {out}")
+        for block, lines in probe_blocks(out, args.page.parent, args.results):
+            page = replace_block(page, block, lines)
+            print(f"{args.page}: {block} from {out}")
     args.page.write_text(page.rstrip("\n") + "\n")
 
 

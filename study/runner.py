@@ -1,12 +1,12 @@
-"""``ma2cl study SPEC --out DIR``: run a study's jobs stage by stage (collect, pretrain, finetune), resumably.
+"""``ma2cl study SPEC --out DIR``: run a study's jobs (collect, pretrain, finetune, probe), resumably.
 
 Every job is the ordinary ``ma2cl`` command of its stage in a child process (``python -m ma2cl ...``) writing its
 log to ``DIR/logs/<job id>.log``. A job that finished is recorded in ``DIR/.study/done/`` and skipped on the next
 call; one that was interrupted (its output directory exists) is continued with ``--resume``, which every stage
-supports exactly. The jobs of a stage run in parallel on a local thread pool of ``--jobs`` slots (each slot
-waits on one child process), or with ``--ray ADDRESS`` as Ray tasks with the spec's CPU/GPU requests (``local``
-starts a Ray instance on this machine). A job whose dependency failed is not started; the call ends with the
-failed ids and exit code 2.
+but the (short) probe supports exactly; a probe is rerun. The jobs run in parallel on a local thread pool of
+``--jobs`` slots (each slot waits on one child process), or with ``--ray ADDRESS`` as Ray tasks with the spec's
+CPU/GPU requests (``local`` starts a Ray instance on this machine). A job whose dependency failed is not started;
+the call ends with the failed ids and exit code 2.
 
     ma2cl study experiments/studies/cheetah6x1.toml --out runs/study --dry-run
     ma2cl study experiments/studies/cheetah6x1.toml --out runs/study --jobs 2

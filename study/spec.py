@@ -1,6 +1,8 @@
-"""Study spec files: a grid of ``ma2cl`` jobs (collections, pretraining jobs, fine-tuning runs) in TOML or JSON.
+"""Study spec files: a grid of ``ma2cl`` jobs (collections, pretraining jobs, fine-tuning runs, probes) in TOML or
+JSON.
 
-A study is three stages of ordinary jobs, each the command line of the ``ma2cl`` subcommand of that name::
+A study is four stages of ordinary jobs (collect, pretrain, finetune, probe), each the command line of the
+``ma2cl`` subcommand of that name::
 
     [study]
     name = "cheetah6x1"
@@ -30,6 +32,9 @@ A study is three stages of ordinary jobs, each the command line of the ``ma2cl``
     [train.expert-mappo]        # one named fine-tuning run (e.g. the policy a data tier is collected with)
     args = ["mamujoco/HalfCheetah-6x1", "--algo", "mappo", "--steps", "2000000", "--log-dataset", "{out}/replay"]
 
+    [probe.random-data]         # -> OUT/probe/random-data: linear probes of encoders on a dataset
+    args = ["{pretrain.ma2cl-random-mappo}", "--data", "{collect.random}", "--baseline", "random"]
+
 In arguments, ``{env}``, ``{algo}``, ``{variant}``, ``{seed}`` and ``{out}`` (the job's own output directory) are
 replaced first, then ``{collect.NAME}``, ``{pretrain.NAME}`` and ``{train.NAME}`` by that job's output directory:
 the reference is also the dependency, so jobs may appear in any order (circular references are refused). A job
@@ -50,8 +55,10 @@ from typing import Any
 
 from ma2cl.core.errors import UserError
 
-STAGES = ("collect", "pretrain", "finetune")
+STAGES = ("collect", "pretrain", "finetune", "probe")
 """The ``ma2cl`` commands a job runs."""
+RESUMABLE = ("collect", "pretrain", "finetune")
+"""Stages whose command continues an interrupted job with ``--resume`` (a probe is rerun whole: it is short)."""
 REFERENCE = re.compile(r"\{(collect|pretrain|train)\.([A-Za-z0-9_-]+)\}")
 NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_-]*$")
 RUNNER_FLAGS = ("--out", "--resume")
@@ -79,6 +86,7 @@ class Job:
     def argv(self, resume: bool = False) -> list[str]:
         """The ``ma2cl`` command line (without the program name)."""
         seed = ["--seed", str(self.seed)] if self.seed is not None else []
+        resume = resume and self.stage in RESUMABLE
         return [self.stage, *self.args, *seed, "--out", str(self.out), *(["--resume"] if resume else [])]
 
 
@@ -165,9 +173,9 @@ def env_slug(env_id: str) -> str:
     return env_id.split("/", 1)[-1].replace("/", "-")
 
 
-NAMED_KINDS = {"collect": "collect", "pretrain": "pretrain", "train": "finetune"}
+NAMED_KINDS = {"collect": "collect", "pretrain": "pretrain", "train": "finetune", "probe": "probe"}
 """Tables of named jobs -> their ``ma2cl`` command (``[train.NAME]``: one fine-tuning run, e.g. the policy that
-collects a tier's data)."""
+collects a tier's data; ``[probe.NAME]``: linear probes of pretrained encoders on a dataset)."""
 
 
 def load_study(path: Path, out: Path) -> Study:
@@ -188,13 +196,15 @@ def load_study(path: Path, out: Path) -> Study:
     if "finetune" in data:
         study.jobs += _finetune_jobs(r, data["finetune"], Path(out), seeds, cpus, gpus, outputs)
     if not study.jobs:
-        raise UserError(f"{path}: no jobs (expected [collect.NAME], [pretrain.NAME], [train.NAME] or [finetune])")
+        raise UserError(
+            f"{path}: no jobs (expected [collect.NAME], [pretrain.NAME], [train.NAME], [probe.NAME] or [finetune])"
+        )
     _check_acyclic(r, study.jobs)
     return study
 
 
 def _named_tables(r: SpecReader, data: dict) -> list[tuple[str, str, dict]]:
-    """(kind, name, table) of every ``[collect.NAME]``, ``[pretrain.NAME]`` and ``[train.NAME]``."""
+    """(kind, name, table) of every ``[collect.NAME]``, ``[pretrain.NAME]``, ``[train.NAME]`` and ``[probe.NAME]``."""
     named = []
     for kind in NAMED_KINDS:
         tables = data.get(kind, {})

@@ -33,18 +33,22 @@ TINY_FT = [
 ]
 
 
+PROBE = ["{pretrain.ma2cl-mappo}", "--data", "{collect.random}", "--baseline", "raw", "--alphas", "0.1", "1"]
+
+
 def toml_list(args: list[str]) -> str:
     return "[" + ", ".join(f'"{a}"' for a in args) + "]"
 
 
 def tiny_spec(tmp: Path, variants: str, collect_args: list[str] | None = None, seeds: str = "[0]") -> Path:
-    collect = collect_args or ["drones/flock", *TINY_ENV, "--policy", "random", "--episodes", "3", "--workers", "0"]
+    collect = collect_args or ["drones/flock", *TINY_ENV, "--policy", "random", "--episodes", "10", "--workers", "0"]
     pre = ["{collect.random}", "--objective", "ma2cl", "--encoder", "mlp", "--steps", "3", "--batch", "8"]
     spec = tmp / "tiny.toml"
     spec.write_text(
         f'[study]\nname = "tiny"\nseeds = {seeds}\n\n'
         f"[collect.random]\nargs = {toml_list([*collect, '--no-progress'])}\n\n"
         f"[pretrain.ma2cl-mappo]\nargs = {toml_list([*pre, '--embed-dim', '16', '--no-progress'])}\n\n"
+        f"[probe.random-data]\nargs = {toml_list(PROBE)}\n\n"
         f'[finetune]\nenvs = ["drones/flock"]\nalgos = ["mappo"]\nargs = {toml_list(TINY_FT)}\n\n'
         f"[finetune.variants]\n{variants}\n"
     )
@@ -160,7 +164,12 @@ def test_committed_studies_dry_run(spec, tmp_path, capsys):
     # every fine-tuning configuration's seeds are one --seeds process writing the seeds' own run directories
     for task in tasks:
         if task.members[0].id.startswith("finetune/"):  # the grid (a [train.NAME] job is one run)
-            assert [j.seed for j in task.members] == study.meta["seeds"]
+            config = [
+                j.seed
+                for j in study.jobs
+                if j.id.startswith("finetune/") and j.out.parent == task.members[0].out.parent
+            ]
+            assert [j.seed for j in task.members] == config and set(study.meta["seeds"]) <= set(config)
             argv = task.argv()
             assert argv[argv.index("--out") + 1] == str(task.members[0].out.parent)
     assert not (tmp_path / "s").exists()  # a dry run writes nothing
@@ -186,7 +195,12 @@ def local_study(tmp_path_factory):
 def test_tiny_study_runs_every_stage(local_study, capsys):
     spec, out = local_study
     study = load_study(spec, out)
-    assert [job_status(out, j) for j in study.jobs] == ["done"] * 6
+    assert [job_status(out, j) for j in study.jobs] == ["done"] * 7
+    probe = json.loads((out / "probe" / "random-data" / "probe.json").read_text())  # the [probe.NAME] job
+    assert set(probe["encoders"]) == {"ma2cl-mappo", "raw"} and probe["data"] == str(out / "collect" / "random")
+    assert (out / "probe" / "random-data" / "config.json").is_file()
+    probe_job = next(j for j in study.jobs if j.stage == "probe")
+    assert probe_job.deps == ("pretrain/ma2cl-mappo", "collect/random") and "--resume" not in probe_job.argv(True)
     for seed in (0, 1):
         run = out / "finetune" / "flock" / "mappo" / "scratch" / f"seed-{seed}"
         assert load_json(FinetuneConfig, run / "config.json").seed == seed
@@ -319,11 +333,21 @@ def test_results_page_blocks_come_from_the_study_report(local_study, tmp_path):
     make_results.main(argv)
     first = page.read_text()
     assert first.startswith("# Results\n\nThe answer, by hand.\n\n<!-- study:tiny -->\n")
-    assert "### flock/mappo" in first and "| frozen | 2 |" in first and first.rstrip().endswith("<!-- /study:tiny -->")
+    assert "### flock/mappo" in first and "| frozen | 2 |" in first and "<!-- /study:tiny -->\n" in first
+    # the probe job's block follows: its command, table and figure
+    probe = first.split("<!-- study:tiny/probe:random-data -->\n", 1)[1]
+    assert probe.rstrip().endswith("<!-- /study:tiny/probe:random-data -->") and "ma2cl probe " in probe
+    assert "| ma2cl-mappo |" in probe and "| raw |" in probe
     figures = sorted(p.name for p in (tmp_path / "docs" / "img").iterdir())
-    assert figures == ["study-tiny-curves-flock-mappo.png", "study-tiny-improvement-flock-mappo.png"]
+    assert figures == [
+        "study-tiny-curves-flock-mappo.png",
+        "study-tiny-improvement-flock-mappo.png",
+        "study-tiny-probe-random-data.png",
+    ]
     assert all(f"(img/{f})" in first for f in figures)
     assert json.loads((tmp_path / "results" / "study-tiny-report.json").read_text()) == report
+    probe_json = (tmp_path / "results" / "study-tiny-probe-random-data.json").read_text()
+    assert json.loads(probe_json) == json.loads((out / "probe" / "random-data" / "probe.json").read_text())
     page.write_text(
         first.replace("<!-- /study:tiny -->", "<!-- /study:tiny -->\n\nMore by hand.").replace(
             "| frozen | 2 |", "| stale |"
@@ -331,4 +355,4 @@ def test_results_page_blocks_come_from_the_study_report(local_study, tmp_path):
     )
     make_results.main(argv)
     second = page.read_text()
-    assert second == first.rstrip("\n") + "\n\nMore by hand.\n"
+    assert second == first.replace("<!-- /study:tiny -->", "<!-- /study:tiny -->\n\nMore by hand.")
