@@ -23,6 +23,12 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 DOCS = ROOT / "docs"
 RESULTS = ROOT / "experiments" / "results"
+FIGURES = {
+    "curves": "IQM evaluation return vs steps, 95% bands",
+    "improvement": "P(> scratch)",
+    "profile": "fraction of runs with final return > tau, 95% bands",
+}
+"""What each kind of the report's figures (study/report.py) shows, for its caption."""
 
 
 def study_block(out: Path, docs: Path = DOCS, results: Path = RESULTS) -> tuple[str, list[str]]:
@@ -50,7 +56,7 @@ def study_block(out: Path, docs: Path = DOCS, results: Path = RESULTS) -> tuple[
     for png in sorted((out / "report").glob("*.png")):
         target = f"study-{name}-{png.name}"
         shutil.copy(png, docs / "img" / target)
-        what = "IQM evaluation return vs steps, 95% bands" if png.name.startswith("curves") else "P(> scratch)"
+        what = FIGURES.get(png.name.split("-", 1)[0], png.stem)
         lines += [f"![{name}: {what} ({png.stem.split('-', 1)[1]})](img/{target})", ""]
     return name, lines
 

@@ -1,6 +1,7 @@
 """A study's results: per environment x algorithm, every variant's final evaluation return over its seeds (IQM with a
-stratified bootstrap 95% interval, ``core/stats.py``), the probability that it improves on ``scratch``, and IQM
-sample-efficiency curves; written as ``DIR/report.json``, ``DIR/report.md`` and figures ``DIR/report/*.png``.
+stratified bootstrap 95% interval, ``core/stats.py``), the probability that it improves on ``scratch``, IQM
+sample-efficiency curves and the performance profile of the final returns; written as ``DIR/report.json``,
+``DIR/report.md`` and figures ``DIR/report/*.png``.
 
     ma2cl study experiments/studies/pilot-flock.toml --out runs/studies/pilot-flock --report-only
 """
@@ -17,6 +18,8 @@ from ma2cl.study.spec import Job, Study
 
 BASELINE = "scratch"
 """The variant the others are compared with."""
+PROFILE_POINTS = 50
+"""Thresholds of the performance profile, evenly spaced over the range of the final returns."""
 
 
 def eval_curve(run: Path) -> tuple[np.ndarray, np.ndarray]:
@@ -52,7 +55,7 @@ def _variant_curves(jobs: list[Job]) -> tuple[np.ndarray, np.ndarray] | None:
 
 def cell_report(variants: dict[str, list[Job]], seed: int = 0) -> dict:
     """One environment x algorithm: aggregates of the final returns, P(> scratch), the curves."""
-    from ma2cl.core.stats import aggregate, probability_of_improvement, sample_efficiency
+    from ma2cl.core.stats import aggregate, performance_profile, probability_of_improvement, sample_efficiency
 
     curves = {v: c for v, jobs in variants.items() if (c := _variant_curves(jobs)) is not None}
     finals = {v: c[0][:, -1:] for v, c in curves.items()}  # [runs, 1 task]
@@ -71,6 +74,10 @@ def cell_report(variants: dict[str, list[Job]], seed: int = 0) -> dict:
         report["improvement_over_scratch_mean_over_evals"] = {
             v: probability_of_improvement(x, overall[BASELINE], seed=seed) for v, x in overall.items() if v != BASELINE
         }
+    if finals:  # the distribution of final returns: the fraction of each variant's runs above each return
+        pooled = np.concatenate([f.ravel() for f in finals.values()])
+        taus = np.linspace(pooled.min(), pooled.max(), PROFILE_POINTS)
+        report["profile"] = performance_profile(finals, taus, seed=seed)
     steps = {v: c[1] for v, c in curves.items()}
     shared = sorted(set.intersection(*(set(s.tolist()) for s in steps.values()))) if steps else []
     if shared:
@@ -129,7 +136,7 @@ def compute(out: Path) -> dict:
 
 def write_report(study: Study, out: Path) -> dict:
     """Aggregate the finished fine-tuning runs of ``study`` under ``out``; -> the report (also written)."""
-    from ma2cl.core.stats_plots import plot_probability_of_improvement, plot_sample_efficiency
+    from ma2cl.core.stats_plots import plot_performance_profile, plot_probability_of_improvement, plot_sample_efficiency
 
     cells = {f"{env}/{algo}": cell_report(v) for (env, algo), v in sorted(_cells(study, out).items())}
     figures = out / "report"
@@ -142,6 +149,9 @@ def write_report(study: Study, out: Path) -> dict:
         if rep.get("improvement_over_scratch"):
             pairs = {f"{v} > scratch": p for v, p in rep["improvement_over_scratch"].items()}
             plot_probability_of_improvement(pairs).savefig(figures / f"improvement-{slug}.png", dpi=120)
+        if "profile" in rep:
+            fig = plot_performance_profile(rep["profile"], xlabel="final evaluation return tau")
+            fig.savefig(figures / f"profile-{slug}.png", dpi=120)
     report = {"study": study.name, "cells": cells, "compute": compute(out)}
     write_json(out / "report.json", report)
     (out / "report.md").write_text(markdown(study, cells))

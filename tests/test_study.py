@@ -231,6 +231,16 @@ def test_tiny_study_runs_every_stage(local_study, capsys):
         means = [sum(e) / len(e) for e in overall]
         assert report["mean_over_evals"][variant]["mean"] == pytest.approx(sum(means) / 2)
     assert 0.0 <= report["improvement_over_scratch"]["frozen"]["probability"] <= 1.0
+    # the performance profile: at each threshold, the fraction of a variant's 2 final returns above it
+    profile = report["profile"]["scratch"]
+    finals = [
+        [r for r in read_metrics(out / "finetune/flock/mappo/scratch" / f"seed-{s}") if "eval/mean_return" in r][-1][
+            "eval/mean_return"
+        ]
+        for s in (0, 1)
+    ]
+    assert profile["fraction"] == [sum(f > t for f in finals) / 2 for t in profile["taus"]]
+    assert (out / "report" / "profile-flock-mappo.png").is_file()
     assert "| frozen | 2 |" in (out / "report.md").read_text()
     # the frozen encoder is the pretrained one
     pre = load_file(out / "pretrain" / "ma2cl-mappo" / "checkpoints" / "last" / "encoder.safetensors")
@@ -343,6 +353,7 @@ def test_results_page_blocks_come_from_the_study_report(local_study, tmp_path):
         "study-tiny-curves-flock-mappo.png",
         "study-tiny-improvement-flock-mappo.png",
         "study-tiny-probe-random-data.png",
+        "study-tiny-profile-flock-mappo.png",
     ]
     assert all(f"(img/{f})" in first for f in figures)
     assert json.loads((tmp_path / "results" / "study-tiny-report.json").read_text()) == report
