@@ -8,7 +8,10 @@ sample-efficiency curves and the performance profile of the final returns; writt
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from functools import partial
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -19,6 +22,8 @@ from ma2cl.study.spec import Job, Study
 BASELINE = "scratch"
 """The variant the others are compared with."""
 PROFILE_POINTS = 50
+PANEL = 3
+"""Variants beside scratch in one panel of the curves and profile figures."""
 """Thresholds of the performance profile, evenly spaced over the range of the final returns."""
 
 
@@ -134,6 +139,35 @@ def compute(out: Path) -> dict:
     return {"processes": len(processes), "process_hours": round(sum(processes.values()) / 3600, 3)}
 
 
+def panels(names: list[str]) -> list[list[str]]:
+    """The variants of a figure, in panels of scratch + up to ``PANEL`` others (one panel when all fit): many
+    variants' lines and bands in one axes cannot be told apart."""
+    if len(names) <= PANEL + 1:
+        return [names]
+    base = [BASELINE] if BASELINE in names else []
+    others = [n for n in names if n != BASELINE]
+    return [base + others[i : i + PANEL] for i in range(0, len(others), PANEL)]
+
+
+def panel_figure(names: list[str], draw: Callable[..., Any], values: dict[str, Any]) -> Any:
+    """A figure of :func:`panels`, two per row (shared y axis), each drawn by ``draw(its variants' values, ax=ax)``."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    groups = panels(names)
+    cols = min(2, len(groups))
+    rows = -(-len(groups) // cols)
+    fig = Figure(figsize=(5.0 * cols, 3.6 * rows))
+    FigureCanvasAgg(fig)
+    axes = fig.subplots(rows, cols, squeeze=False, sharey=True)
+    for ax, group in zip(axes.flat, groups):
+        draw({n: values[n] for n in group}, ax=ax)
+    for ax in axes.flat[len(groups) :]:
+        ax.set_visible(False)
+    fig.tight_layout()
+    return fig
+
+
 def write_report(study: Study, out: Path) -> dict:
     """Aggregate the finished fine-tuning runs of ``study`` under ``out``; -> the report (also written)."""
     from ma2cl.core.stats_plots import plot_performance_profile, plot_probability_of_improvement, plot_sample_efficiency
@@ -144,14 +178,15 @@ def write_report(study: Study, out: Path) -> dict:
     for key, rep in cells.items():
         slug = key.replace("/", "-")
         if "curves" in rep:
-            fig = plot_sample_efficiency(rep["curves"]["iqm"], rep["curves"]["steps"])
+            iqm, steps = rep["curves"]["iqm"], rep["curves"]["steps"]
+            fig = panel_figure(list(iqm), partial(plot_sample_efficiency, steps=steps), iqm)
             fig.savefig(figures / f"curves-{slug}.png", dpi=120)
         if rep.get("improvement_over_scratch"):
             pairs = {f"{v} > scratch": p for v, p in rep["improvement_over_scratch"].items()}
             plot_probability_of_improvement(pairs).savefig(figures / f"improvement-{slug}.png", dpi=120)
         if "profile" in rep:
-            fig = plot_performance_profile(rep["profile"], xlabel="final evaluation return tau")
-            fig.savefig(figures / f"profile-{slug}.png", dpi=120)
+            draw = partial(plot_performance_profile, xlabel="final evaluation return tau")
+            panel_figure(list(rep["profile"]), draw, rep["profile"]).savefig(figures / f"profile-{slug}.png", dpi=120)
     report = {"study": study.name, "cells": cells, "compute": compute(out)}
     write_json(out / "report.json", report)
     (out / "report.md").write_text(markdown(study, cells))

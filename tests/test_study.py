@@ -320,6 +320,15 @@ def test_walltime_benchmark_reduces_only_the_finetuning_budget():
         reduced_spec(spec, 30000)
 
 
+def test_figures_of_many_variants_are_panels_each_with_scratch():
+    from ma2cl.study.report import panels
+
+    assert panels(["scratch", "a", "b", "c"]) == [["scratch", "a", "b", "c"]]  # all fit in one
+    many = ["a", "scratch", "b", "c", "d", "e"]
+    assert panels(many) == [["scratch", "a", "b", "c"], ["scratch", "d", "e"]]
+    assert panels(["a", "b", "c", "d", "e"]) == [["a", "b", "c"], ["d", "e"]]  # no scratch in the study
+
+
 def test_results_page_blocks_come_from_the_study_report(local_study, tmp_path):
     """experiments/make_results.py writes a study's block (command, compute, tables, figures) into the page and
     rewrites only that block on a second run; the report counts a batch of seeds as one process."""
