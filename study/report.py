@@ -58,9 +58,17 @@ def _variant_curves(jobs: list[Job]) -> tuple[np.ndarray, np.ndarray] | None:
     return values, np.array(common)
 
 
-def cell_report(variants: dict[str, list[Job]], seed: int = 0) -> dict:
-    """One environment x algorithm: aggregates of the final returns, P(> scratch), the curves."""
-    from ma2cl.core.stats import aggregate, performance_profile, probability_of_improvement, sample_efficiency
+def cell_report(variants: dict[str, list[Job]], seed: int = 0, reference: tuple[float, float] | None = None) -> dict:
+    """One environment x algorithm: aggregates of the final returns, P(> scratch), the curves, the performance
+    profile; with ``reference`` (the returns that score 0 and 1) also the normalised final returns, which the
+    profile is then of."""
+    from ma2cl.core.stats import (
+        aggregate,
+        normalise,
+        performance_profile,
+        probability_of_improvement,
+        sample_efficiency,
+    )
 
     curves = {v: c for v, jobs in variants.items() if (c := _variant_curves(jobs)) is not None}
     finals = {v: c[0][:, -1:] for v, c in curves.items()}  # [runs, 1 task]
@@ -79,16 +87,39 @@ def cell_report(variants: dict[str, list[Job]], seed: int = 0) -> dict:
         report["improvement_over_scratch_mean_over_evals"] = {
             v: probability_of_improvement(x, overall[BASELINE], seed=seed) for v, x in overall.items() if v != BASELINE
         }
-    if finals:  # the distribution of final returns: the fraction of each variant's runs above each return
-        pooled = np.concatenate([f.ravel() for f in finals.values()])
+    scores = finals
+    if reference is not None and finals:
+        scores = {v: normalise(f, *reference) for v, f in finals.items()}
+        report["normalised"] = {"low": reference[0], "high": reference[1], "final": aggregate(scores, seed=seed)}
+    if scores:  # the distribution of final scores: the fraction of each variant's runs above each threshold
+        pooled = np.concatenate([f.ravel() for f in scores.values()])
         taus = np.linspace(pooled.min(), pooled.max(), PROFILE_POINTS)
-        report["profile"] = performance_profile(finals, taus, seed=seed)
+        report["profile"] = performance_profile(scores, taus, seed=seed)
+        report["profile_of"] = "normalised final return" if reference is not None else "final return"
     steps = {v: c[1] for v, c in curves.items()}
     shared = sorted(set.intersection(*(set(s.tolist()) for s in steps.values()))) if steps else []
     if shared:
         at = {v: c[0][:, np.searchsorted(c[1], shared)][:, None, :] for v, c in curves.items()}  # [runs, 1, points]
         report["curves"] = {"steps": shared, "iqm": sample_efficiency(at, seed=seed)}
     return report
+
+
+def reference_returns(study: Study, env: str) -> tuple[float, float] | None:
+    """The mean returns of the spec's ``normalise`` datasets of ``env`` (its slug), once both exist (else None,
+    said on stdout)."""
+    from ma2cl.datasets.reader import open_dataset
+
+    if env not in study.normalise:
+        return None
+    missing = [p for p in study.normalise[env] if not p.is_dir()]
+    if missing:
+        print(f"study {study.name}: {env} scores not normalised: {missing[0]} not collected yet", flush=True)
+        return None
+    low, high = (open_dataset(p).behaviour()["mean_return"] for p in study.normalise[env])
+    if low is None or high is None or low == high:
+        print(f"study {study.name}: {env} scores not normalised: reference returns {low} and {high}", flush=True)
+        return None
+    return float(low), float(high)
 
 
 def markdown(study: Study, cells: dict[str, dict]) -> str:
@@ -106,14 +137,19 @@ def cell_tables(cells: dict[str, dict], level: int = 2) -> list[str]:
     def probability(poi: dict | None) -> str:
         return f"{poi['probability']:.2f} [{poi['ci'][0]:.2f}, {poi['ci'][1]:.2f}]" if poi else "-"
 
+    def score(agg: dict | None) -> str:
+        return f"{agg['iqm']:.2f} [{agg['iqm_ci'][0]:.2f}, {agg['iqm_ci'][1]:.2f}]" if agg else "-"
+
     lines: list[str] = []
     for key, rep in cells.items():
+        norm = rep.get("normalised")
         lines += [
             f"{'#' * level} {key}",
             "",
-            "| variant | runs | final step | IQM final return [95% CI] | P(final > scratch) | "
-            "IQM mean over evaluations [95% CI] | P(mean over evaluations > scratch) |",
-            "| --- | ---: | ---: | --- | --- | --- | --- |",
+            "| variant | runs | final step | IQM final return [95% CI] | "
+            + ("IQM normalised final [95% CI] | " if norm else "")
+            + "P(final > scratch) | IQM mean over evaluations [95% CI] | P(mean over evaluations > scratch) |",
+            "| --- | ---: | ---: | --- | " + ("--- | " if norm else "") + "--- | --- | --- |",
         ]
         for v in rep["final"]:
             p_final = rep.get("improvement_over_scratch", {}).get(v)
@@ -121,9 +157,16 @@ def cell_tables(cells: dict[str, dict], level: int = 2) -> list[str]:
             overall = rep.get("mean_over_evals", {}).get(v)
             lines.append(
                 f"| {v} | {rep['runs'][v]} | {rep['final_step'][v]:,} | {interval(rep['final'][v])} | "
-                f"{probability(p_final)} | {interval(overall)} | {probability(p_overall)} |"
+                + (f"{score(norm['final'].get(v))} | " if norm else "")
+                + f"{probability(p_final)} | {interval(overall)} | {probability(p_overall)} |"
             )
         lines.append("")
+        if norm:
+            lines += [
+                f"Normalised final return: (R - {norm['low']:.1f}) / ({norm['high']:.1f} - {norm['low']:.1f}), the "
+                "mean returns of the spec's `normalise` datasets scoring 0 and 1.",
+                "",
+            ]
     return lines
 
 
@@ -172,7 +215,10 @@ def write_report(study: Study, out: Path) -> dict:
     """Aggregate the finished fine-tuning runs of ``study`` under ``out``; -> the report (also written)."""
     from ma2cl.core.stats_plots import plot_performance_profile, plot_probability_of_improvement, plot_sample_efficiency
 
-    cells = {f"{env}/{algo}": cell_report(v) for (env, algo), v in sorted(_cells(study, out).items())}
+    cells = {
+        f"{env}/{algo}": cell_report(v, reference=reference_returns(study, env))
+        for (env, algo), v in sorted(_cells(study, out).items())
+    }
     figures = out / "report"
     figures.mkdir(parents=True, exist_ok=True)
     for key, rep in cells.items():
@@ -185,7 +231,7 @@ def write_report(study: Study, out: Path) -> dict:
             pairs = {f"{v} > scratch": p for v, p in rep["improvement_over_scratch"].items()}
             plot_probability_of_improvement(pairs).savefig(figures / f"improvement-{slug}.png", dpi=120)
         if "profile" in rep:
-            draw = partial(plot_performance_profile, xlabel="final evaluation return tau")
+            draw = partial(plot_performance_profile, xlabel=f"{rep['profile_of']} tau")
             panel_figure(list(rep["profile"]), draw, rep["profile"]).savefig(figures / f"profile-{slug}.png", dpi=120)
     report = {"study": study.name, "cells": cells, "compute": compute(out)}
     write_json(out / "report.json", report)

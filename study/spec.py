@@ -23,6 +23,7 @@ A study is four stages of ordinary jobs (collect, pretrain, finetune, probe), ea
     args = ["--steps", "1000000"]         # every run
     algo_args = {mat = ["--clip", "0.2"]}  # runs of that algorithm
     env_args = {}                          # runs on that environment
+    normalise = {"mamujoco/HalfCheetah-6x1" = ["{collect.random}", "{collect.expert}"]}  # score 0 and 1
 
     [finetune.variants]
     scratch = []
@@ -99,6 +100,8 @@ class Study:
     jobs: list[Job] = field(default_factory=list)
     meta: dict[str, Any] = field(default_factory=dict)
     """The ``[study]`` table (seeds, cpus, gpus, description, ...)."""
+    normalise: dict[str, tuple[Path, Path]] = field(default_factory=dict)
+    """``[finetune] normalise``: environment slug -> the datasets whose mean returns are its scores' 0 and 1."""
 
     def stage(self, name: str) -> list[Job]:
         return [j for j in self.jobs if j.stage == name]
@@ -195,6 +198,7 @@ def load_study(path: Path, out: Path) -> Study:
         study.jobs += _named_jobs(r, kind, name_, t, outputs, seeds, cpus, gpus)
     if "finetune" in data:
         study.jobs += _finetune_jobs(r, data["finetune"], Path(out), seeds, cpus, gpus, outputs)
+        study.normalise = _normalise(r, data["finetune"], outputs)
     if not study.jobs:
         raise UserError(
             f"{path}: no jobs (expected [collect.NAME], [pretrain.NAME], [train.NAME], [probe.NAME] or [finetune])"
@@ -325,6 +329,23 @@ def _variants(r: SpecReader, table: Any) -> dict[str, dict[str, Any]]:
     return variants
 
 
+def _normalise(r: SpecReader, table: dict, outputs: dict) -> dict[str, tuple[Path, Path]]:
+    """``normalise = {ENV = ["{collect.random}", "{collect.expert}"]}``: the datasets whose mean returns (their
+    behaviour policies') score 0 and 1 on that environment, for normalised returns in the report."""
+    where = "finetune.normalise"
+    envs = r.strings("finetune.envs", table.get("envs", []), runner_flags=False)
+    refs = _per_key_args(r, where, table.get("normalise", {}), envs)
+    found = {}
+    for env, pair in refs.items():
+        if len(pair) != 2:
+            raise r.fail(where, f"{env}: expected [low dataset, high dataset] (e.g. the random and expert tiers)")
+        paths, _ = _references(r, f"{where}.{env}", pair, outputs, None)
+        if any(REFERENCE.search(a) is None for a in pair):
+            raise r.fail(where, f"{env}: {pair}: expected references to datasets such as {{collect.random}}")
+        found[env_slug(env)] = (Path(paths[0]), Path(paths[1]))
+    return found
+
+
 def _per_key_args(r: SpecReader, where: str, table: Any, keys: list[str]) -> dict[str, list[str]]:
     """``algo_args`` / ``env_args``: a table of argument lists for keys of the grid."""
     t = r.table(where, table, tuple(keys))
@@ -335,7 +356,8 @@ def _finetune_jobs(
     r: SpecReader, table: Any, out: Path, seeds: list[int], cpus: float, gpus: float, outputs: dict
 ) -> list[Job]:
     """The grid env x algo x variant x seed."""
-    t = r.table("finetune", table, ("envs", "algos", "args", "algo_args", "env_args", "variants", "cpus", "gpus"))
+    keys = ("envs", "algos", "args", "algo_args", "env_args", "variants", "cpus", "gpus", "normalise")
+    t = r.table("finetune", table, keys)
     envs = r.strings("finetune.envs", t.get("envs", []), runner_flags=False)
     algos = r.strings("finetune.algos", t.get("algos", ["mappo"]), runner_flags=False)
     if not envs or not algos:

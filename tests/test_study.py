@@ -320,6 +320,35 @@ def test_walltime_benchmark_reduces_only_the_finetuning_budget():
         reduced_spec(spec, 30000)
 
 
+def test_normalised_scores_name_two_datasets_per_environment(tmp_path):
+    head = '[collect.r]\nargs = ["x"]\n[collect.e]\nargs = ["x"]\n[finetune]\nenvs = ["drones/flock"]\n'
+    spec = write(
+        tmp_path, head + 'normalise = {"drones/flock" = ["{collect.r}", "{collect.e}"]}\n[finetune.variants]\ns = []\n'
+    )
+    study = load_study(spec, tmp_path / "out")
+    assert study.normalise == {"flock": (tmp_path / "out" / "collect" / "r", tmp_path / "out" / "collect" / "e")}
+    for bad, message in [
+        ('["{collect.r}"]', "expected \\[low dataset, high dataset\\]"),
+        ('["{collect.r}", "data/expert"]', r".*'data/expert'\]: expected references to datasets"),
+    ]:
+        spec = write(tmp_path, head + f'normalise = {{"drones/flock" = {bad}}}\n[finetune.variants]\ns = []\n')
+        with pytest.raises(UserError, match=r"\[finetune.normalise\]: drones/flock: " + message):
+            load_study(spec, tmp_path / "out")
+
+
+def test_normalised_report_is_the_affine_map_of_the_returns(local_study):
+    from ma2cl.study.report import _cells, cell_report
+
+    spec, out = local_study
+    variants = next(iter(_cells(load_study(spec, out), out).values()))
+    raw, norm = cell_report(variants), cell_report(variants, reference=(-300.0, 100.0))
+    assert "normalised" not in raw and raw["profile_of"] == "final return"
+    assert norm["profile_of"] == "normalised final return" and norm["final"] == raw["final"]
+    for v, agg in raw["final"].items():  # the IQM commutes with an increasing affine map
+        assert norm["normalised"]["final"][v]["iqm"] == pytest.approx((agg["iqm"] + 300.0) / 400.0)
+    assert norm["profile"]["scratch"]["fraction"] == raw["profile"]["scratch"]["fraction"]  # same order of runs
+
+
 def test_figures_of_many_variants_are_panels_each_with_scratch():
     from ma2cl.study.report import panels
 
