@@ -34,13 +34,23 @@ def eval_curve(run: Path) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _cells(study: Study, out: Path) -> dict[tuple[str, str], dict[str, list[Job]]]:
-    """(env, algo) -> variant -> its finished fine-tuning runs (the grid's, ``finetune/<env>/<algo>/<variant>``)."""
+    """(env, algo) -> variant -> its finished fine-tuning runs (the grid's, ``finetune/<env>/<algo>/<variant>``).
+    Runs still going are left out (and counted on stdout): their last evaluation is not the final one, and a
+    variant's curves are cut to the steps all its runs have."""
+    from ma2cl.study.runner import job_status
+
     cells: dict[tuple[str, str], dict[str, list[Job]]] = {}
+    unfinished = 0
     for job in study.jobs:
         parts = job.id.split("/")
-        if parts[0] != "finetune" or len(parts) != 5 or not (job.out / "metrics.jsonl").is_file():
+        if parts[0] != "finetune" or len(parts) != 5:
+            continue
+        if job_status(out, job) != "done":
+            unfinished += (job.out / "metrics.jsonl").is_file()
             continue
         cells.setdefault((parts[1], parts[2]), {}).setdefault(parts[3], []).append(job)
+    if unfinished:
+        print(f"study {study.name}: the report leaves out {unfinished} run(s) not finished yet", flush=True)
     return cells
 
 
@@ -163,8 +173,8 @@ def cell_tables(cells: dict[str, dict], level: int = 2) -> list[str]:
         lines.append("")
         if norm:
             lines += [
-                f"Normalised final return: (R - {norm['low']:.1f}) / ({norm['high']:.1f} - {norm['low']:.1f}), the "
-                "mean returns of the spec's `normalise` datasets scoring 0 and 1.",
+                f"Normalised final return: 0 at a return of {norm['low']:.1f}, 1 at {norm['high']:.1f} (the mean "
+                "returns of the spec's `normalise` datasets).",
                 "",
             ]
     return lines

@@ -349,6 +349,23 @@ def test_normalised_report_is_the_affine_map_of_the_returns(local_study):
     assert norm["profile"]["scratch"]["fraction"] == raw["profile"]["scratch"]["fraction"]  # same order of runs
 
 
+def test_report_leaves_out_runs_not_finished(local_study, capsys):
+    from ma2cl.study.report import _cells
+
+    spec, out = local_study
+    study = load_study(spec, out)
+    job = next(j for j in study.jobs if j.id.endswith("frozen/seed-1"))
+    marker = done_marker(out, job)
+    saved = marker.read_text()
+    marker.unlink()  # as if the run were still going (its metrics are on disk)
+    try:
+        cells = _cells(study, out)
+    finally:
+        marker.write_text(saved)
+    assert [j.id for j in cells[("flock", "mappo")]["frozen"]] == [job.id.replace("seed-1", "seed-0")]
+    assert "leaves out 1 run(s) not finished yet" in capsys.readouterr().out
+
+
 def test_figures_of_many_variants_are_panels_each_with_scratch():
     from ma2cl.study.report import panels
 
