@@ -15,6 +15,7 @@ the call ends with the failed ids and exit code 2.
 from __future__ import annotations
 
 import os
+import shutil
 import subprocess
 import sys
 import time
@@ -57,10 +58,80 @@ class StudyConfig:
     batch_seeds: bool = True
     """Run the seeds of one fine-tuning configuration as one batched process (ma2cl finetune --seeds; each seed's
     run directory is the same as a separate run's); --no-batch-seeds = one process per seed."""
+    rerun_changed: bool = False
+    """Run again the finished jobs whose arguments the spec has changed since, and every job that uses their
+    outputs (their outputs are deleted first); without it such a study is refused."""
 
 
 def done_marker(out: Path, job: Job) -> Path:
     return out / ".study" / "done" / (job.id.replace("/", "__") + ".json")
+
+
+def portable_args(args: list[str] | tuple[str, ...], root: str) -> list[str]:
+    """A job's arguments with the study directory written as ``{out}`` (however ``--out`` was spelled)."""
+    return [a.replace(root, "{out}") for a in args]
+
+
+def recorded_args(done: dict, job: Job, out: Path) -> list[str] | None:
+    """The arguments a finished job ran with (portable), from its done marker: its ``args``, or for markers
+    written before those were recorded, its command line less the flags the runner adds (None: not readable)."""
+    if "args" in done:
+        return list(done["args"])
+    argv = list(done.get("argv", []))[1:]
+    argv = argv[:-1] if argv[-1:] == ["--resume"] else argv
+    if len(argv) < 2 or argv[-2] != "--out":
+        return None
+    written, argv, rel = argv[-1], argv[:-2], job.out.relative_to(out)
+    if "--seeds" in argv:  # a batch of seeds: --out is the configuration's directory
+        argv, rel = argv[: argv.index("--seeds")], rel.parent
+    elif job.seed is not None and argv[-2:-1] == ["--seed"]:
+        argv = argv[:-2]
+    suffix = "/" + rel.as_posix()
+    return portable_args(argv, written[: -len(suffix)]) if written.endswith(suffix) else None
+
+
+def changed_jobs(study: Study, out: Path) -> dict[str, str]:
+    """Finished jobs the spec no longer describes: id -> why (its arguments differ from those it ran with, or it
+    uses the output of such a job)."""
+    from ma2cl.core.jsonio import read_json
+
+    why: dict[str, str] = {}
+    for job in study.jobs:  # stage order: a job's dependencies come first unless the spec lists them later
+        marker = done_marker(out, job)
+        if not marker.is_file():
+            continue
+        ran, now = recorded_args(read_json(marker), job, out), portable_args(job.args, str(out))
+        if ran is not None and ran != now:
+            diff = next(
+                (f"{a!r} -> {b!r}" for a, b in zip(ran, now) if a != b), f"{ran[len(now) :] or now[len(ran) :]}"
+            )
+            why[job.id] = f"its arguments changed ({diff})"
+    grew = True
+    while grew:  # and everything downstream of them
+        grew = False
+        for job in study.jobs:
+            hit = [d for d in job.deps if d in why]
+            if job.id not in why and hit and done_marker(out, job).is_file():
+                why[job.id], grew = f"it uses {hit[0]}", True
+    return why
+
+
+def rerun_changed(study: Study, out: Path, changed: dict[str, str], rerun: bool) -> None:
+    """Refuse a study whose finished jobs the spec has changed, or (``rerun``) delete their outputs and done
+    markers so that they run again."""
+    if not changed:
+        return
+    if not rerun:
+        listed = "; ".join(f"{j}: {w}" for j, w in list(changed.items())[:5]) + (" ..." if len(changed) > 5 else "")
+        raise UserError(
+            f"--out {out}: {len(changed)} finished job(s) differ from the spec now: {listed}. Add --rerun-changed "
+            f"to run them again (their outputs are deleted), or restore the spec"
+        )
+    by_id = {j.id: j for j in study.jobs}
+    for job_id, why in changed.items():
+        print(f"study: {job_id} runs again: {why}", flush=True)
+        done_marker(out, by_id[job_id]).unlink()
+        shutil.rmtree(by_id[job_id].out, ignore_errors=True)
 
 
 def job_status(out: Path, job: Job) -> str:
@@ -192,9 +263,11 @@ class RayBackend:
 
 def dry_run(study: Study, out: Path, batch_seeds: bool = True) -> None:
     """One line per process the study would start (a job, or a configuration's seeds): its status and command."""
+    changed = changed_jobs(study, out)
     pending = [j for j in study.jobs if job_status(out, j) != "done"]
     for job in (j for j in study.jobs if job_status(out, j) == "done"):
-        print(f"{'done':<6} {job.id}")
+        note = f" (changed: {changed[job.id]}; --rerun-changed runs it again)" if job.id in changed else ""
+        print(f"{'done':<6} {job.id}{note}")
     for task in group_tasks(pending, out, batch_seeds):
         print(f"{'resume' if task.resume else 'start':<6} {task.id}: ma2cl {' '.join(task.argv())}")
     counts = {s: sum(job_status(out, j) == s for j in study.jobs) for s in ("start", "resume", "done")}
@@ -255,9 +328,9 @@ class Progress:
         self.finished += len(task.members)
         for job in task.members:
             if rc == 0:
-                write_json(
-                    done_marker(self.out, job), {"id": job.id, "seconds": round(seconds, 1), "argv": task.argv()}
-                )
+                args = portable_args(job.args, str(self.out))
+                done = {"id": job.id, "seconds": round(seconds, 1), "argv": task.argv(), "args": args}
+                write_json(done_marker(self.out, job), done)
             else:
                 self.failed.append(job.id)
         state = "done" if rc == 0 else f"FAILED (exit {rc}; log {self.out / 'logs' / (task.id + '.log')})"
@@ -310,8 +383,9 @@ def run_study(cfg: StudyConfig) -> Path:
         return out
     if cfg.jobs is not None and cfg.jobs < 1:
         raise UserError(f"--jobs {cfg.jobs}: expected 1 or more")
-    record(out, study)
     with study_lock(out):
+        rerun_changed(study, out, changed_jobs(study, out), cfg.rerun_changed)
+        record(out, study)
         backend = RayBackend(cfg.ray) if cfg.ray else LocalBackend(cfg.jobs or default_slots(study))
         t0 = time.perf_counter()
         failed = schedule(study, out, backend, tuple(cfg.stages), cfg.batch_seeds)

@@ -15,8 +15,19 @@ from ma2cl.core.cli import main
 from ma2cl.core.config import load_json
 from ma2cl.core.errors import UserError
 from ma2cl.core.runs import read_metrics
+from ma2cl.datasets.reader import open_dataset
 from ma2cl.finetune.train import FinetuneConfig
-from ma2cl.study.runner import StudyConfig, done_marker, group_tasks, job_status, run_study, study_lock
+from ma2cl.study.runner import (
+    StudyConfig,
+    changed_jobs,
+    done_marker,
+    group_tasks,
+    job_status,
+    portable_args,
+    recorded_args,
+    run_study,
+    study_lock,
+)
 from ma2cl.study.spec import load_study
 
 pytestmark = pytest.mark.xdist_group("study")  # one worker runs the tiny study once (make test: --dist loadgroup)
@@ -272,6 +283,39 @@ def test_a_second_runner_on_the_same_directory_is_refused(local_study):
         with pytest.raises(UserError, match=rf"--out {out}: another ma2cl study is running .*pid {os.getpid()}"):
             run_study(StudyConfig(spec=spec, out=out))
     run_study(StudyConfig(spec=spec, out=out))  # released: the same command runs (every job already done)
+
+
+def test_a_changed_spec_reruns_only_on_request(tmp_path, capsys):
+    """A finished job whose arguments the spec changed (and the jobs using its output) is refused, then run
+    again with --rerun-changed; unchanged jobs are not."""
+    spec = tiny_spec(tmp_path, FROZEN)
+    out = tmp_path / "out"
+    run_study(StudyConfig(spec=spec, out=out, stages=("collect", "pretrain")))
+    spec.write_text(spec.read_text().replace('"--episodes", "10"', '"--episodes", "11"'))
+    study = load_study(spec, out)
+    with pytest.raises(
+        UserError,
+        match=r"2 finished job\(s\) differ from the spec now: collect/random: its "
+        r"arguments changed \('10' -> '11'\); pretrain/ma2cl-mappo: it uses collect/random",
+    ):
+        run_study(StudyConfig(spec=spec, out=out, stages=("collect", "pretrain")))
+    run_study(StudyConfig(spec=spec, out=out, stages=("collect", "pretrain"), rerun_changed=True))
+    assert "collect/random runs again" in capsys.readouterr().out
+    assert open_dataset(out / "collect" / "random").n_episodes == 11
+    assert all(job_status(out, j) == "done" for j in study.jobs if j.stage in ("collect", "pretrain"))
+    assert changed_jobs(study, out) == {}
+
+
+def test_recorded_arguments_of_older_markers_ignore_the_spelling_of_out(tmp_path):
+    spec = tiny_spec(tmp_path, FROZEN, seeds="[0, 1]")
+    study = load_study(spec, tmp_path / "out")
+    job = next(j for j in study.jobs if j.id.endswith("frozen/seed-1"))
+    # a batch of seeds written with another spelling of the same study directory, before "args" was recorded
+    root = "../elsewhere/out"
+    argv = [a.replace(str(tmp_path / "out"), root) for a in job.args]
+    marker = {"argv": ["finetune", *argv, "--seeds", "0", "1", "--out", f"{root}/finetune/flock/mappo/frozen"]}
+    assert recorded_args(marker, job, tmp_path / "out") == portable_args(job.args, str(tmp_path / "out"))
+    assert "{out}/pretrain/ma2cl-mappo" in recorded_args(marker, job, tmp_path / "out")
 
 
 def test_failed_job_blocks_its_dependents(tmp_path, capsys):
