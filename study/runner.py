@@ -91,8 +91,8 @@ def recorded_args(done: dict, job: Job, out: Path) -> list[str] | None:
 
 
 def changed_jobs(study: Study, out: Path) -> dict[str, str]:
-    """Finished jobs the spec no longer describes: id -> why (its arguments differ from those it ran with, or it
-    uses the output of such a job)."""
+    """Jobs whose outputs the spec no longer describes: id -> why (a finished job's arguments differ from those it
+    ran with, or a finished or interrupted job uses the output of such a job)."""
     from ma2cl.core.jsonio import read_json
 
     why: dict[str, str] = {}
@@ -107,11 +107,11 @@ def changed_jobs(study: Study, out: Path) -> dict[str, str]:
             )
             why[job.id] = f"its arguments changed ({diff})"
     grew = True
-    while grew:  # and everything downstream of them
+    while grew:  # and everything downstream of them, finished or interrupted (it would resume on the old output)
         grew = False
         for job in study.jobs:
             hit = [d for d in job.deps if d in why]
-            if job.id not in why and hit and done_marker(out, job).is_file():
+            if job.id not in why and hit and job_status(out, job) != "start":
                 why[job.id], grew = f"it uses {hit[0]}", True
     return why
 
@@ -124,13 +124,13 @@ def rerun_changed(study: Study, out: Path, changed: dict[str, str], rerun: bool)
     if not rerun:
         listed = "; ".join(f"{j}: {w}" for j, w in list(changed.items())[:5]) + (" ..." if len(changed) > 5 else "")
         raise UserError(
-            f"--out {out}: {len(changed)} finished job(s) differ from the spec now: {listed}. Add --rerun-changed "
-            f"to run them again (their outputs are deleted), or restore the spec"
+            f"--out {out}: the outputs of {len(changed)} job(s) differ from the spec now: {listed}. Add "
+            f"--rerun-changed to run them again (their outputs are deleted), or restore the spec"
         )
     by_id = {j.id: j for j in study.jobs}
     for job_id, why in changed.items():
         print(f"study: {job_id} runs again: {why}", flush=True)
-        done_marker(out, by_id[job_id]).unlink()
+        done_marker(out, by_id[job_id]).unlink(missing_ok=True)
         shutil.rmtree(by_id[job_id].out, ignore_errors=True)
 
 

@@ -286,21 +286,24 @@ def test_a_second_runner_on_the_same_directory_is_refused(local_study):
 
 
 def test_a_changed_spec_reruns_only_on_request(tmp_path, capsys):
-    """A finished job whose arguments the spec changed (and the jobs using its output) is refused, then run
-    again with --rerun-changed; unchanged jobs are not."""
+    """A finished job whose arguments the spec changed (and the jobs using its output, finished or interrupted) is
+    refused, then run again with --rerun-changed; unchanged jobs are not."""
     spec = tiny_spec(tmp_path, FROZEN)
     out = tmp_path / "out"
     run_study(StudyConfig(spec=spec, out=out, stages=("collect", "pretrain")))
     spec.write_text(spec.read_text().replace('"--episodes", "10"', '"--episodes", "11"'))
     study = load_study(spec, out)
+    partial = out / "probe" / "random-data"  # an interrupted job on the old outputs: it would resume on them
+    partial.mkdir(parents=True)
+    (partial / "probe.json").write_text("{}")
     with pytest.raises(
         UserError,
-        match=r"2 finished job\(s\) differ from the spec now: collect/random: its "
-        r"arguments changed \('10' -> '11'\); pretrain/ma2cl-mappo: it uses collect/random",
+        match=r"the outputs of 3 job\(s\) differ from the spec now: collect/random: its arguments changed "
+        r"\('10' -> '11'\); pretrain/ma2cl-mappo: it uses collect/random; probe/random-data: it uses",
     ):
         run_study(StudyConfig(spec=spec, out=out, stages=("collect", "pretrain")))
     run_study(StudyConfig(spec=spec, out=out, stages=("collect", "pretrain"), rerun_changed=True))
-    assert "collect/random runs again" in capsys.readouterr().out
+    assert "collect/random runs again" in capsys.readouterr().out and not partial.exists()
     assert open_dataset(out / "collect" / "random").n_episodes == 11
     assert all(job_status(out, j) == "done" for j in study.jobs if j.stage in ("collect", "pretrain"))
     assert changed_jobs(study, out) == {}
