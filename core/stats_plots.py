@@ -58,7 +58,8 @@ def plot_probability_of_improvement(pairs: Mapping[str, Improvement], ax: Any = 
     """One row per comparison (``"X > Y"`` labels, say): its 95% interval as a horizontal bar and the
     point estimate as a tick, on a 0-1 axis with the no-difference line at 0.5."""
     own = ax is None
-    ax = new_axes(5.0, 0.9 + 0.5 * len(pairs)) if own else ax
+    longest = max((len(label) for label in pairs), default=0)
+    ax = new_axes(3.5 + 0.08 * longest, 0.9 + 0.5 * len(pairs)) if own else ax  # room for the labels
     for row, pair in enumerate(pairs.values()):
         low, high = pair["ci"]
         color = f"C{row % 10}"
