@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from tiny_runs import TINY_FINETUNE
 
 from ma2cl.collect.collector import CollectConfig, collect
 from ma2cl.collect.registry import EnvConfig, MamujocoOptions, make_env
@@ -34,25 +35,8 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def tiny(out: Path, log: Path | None, episode_steps: int, **kw) -> FinetuneConfig:
     """Updates of 2 envs x 8 steps on HalfCheetah-2x3 (as tests/test_finetune_jobs.py's tiny runs)."""
-    base = dict(
-        env=EnvConfig(env="mamujoco/HalfCheetah-2x3", episode_steps=episode_steps),
-        steps=32,
-        envs=2,
-        rollout=8,
-        epochs=1,
-        minibatches=2,
-        eval_every=0,
-        eval_episodes=1,
-        checkpoint_every=10**9,
-        workers=0,
-        tensorboard=False,
-        progress=False,
-        embed_dim=16,
-        hidden=16,
-        out=out,
-        log_dataset=log,
-    )
-    return FinetuneConfig(**{**base, **kw})
+    env = EnvConfig(env="mamujoco/HalfCheetah-2x3", episode_steps=episode_steps)
+    return FinetuneConfig(**{**TINY_FINETUNE, "env": env, "out": out, "log_dataset": log, **kw})
 
 
 def info_json(path: Path, capsys) -> dict:

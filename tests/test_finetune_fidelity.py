@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from tiny_runs import TINY_FINETUNE
 
 from ma2cl.collect.registry import EnvConfig, make_env
 from ma2cl.core.errors import UserError
@@ -29,26 +30,7 @@ CHEETAH = EnvConfig(env="mamujoco/HalfCheetah-2x3", episode_steps=8)
 
 def tiny(out: Path, env: EnvConfig = CHEETAH, **kw) -> FinetuneConfig:
     """2 updates of 2 envs x 8 steps, episodes of 8 steps, small networks."""
-    base = dict(
-        env=env,
-        steps=32,
-        envs=2,
-        rollout=8,
-        epochs=1,
-        minibatches=2,
-        aux_batch=8,
-        eval_every=0,
-        eval_episodes=1,
-        checkpoint_every=10**9,
-        workers=0,
-        tensorboard=False,
-        progress=False,
-        embed_dim=16,
-        hidden=16,
-        out=out,
-    )
-    base.update(kw)
-    return FinetuneConfig(**base)
+    return FinetuneConfig(**{**TINY_FINETUNE, "env": env, "out": out, **kw})
 
 
 # ----------------------------------------------------------------------------- A1: the PPO ratio

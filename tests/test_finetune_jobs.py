@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 import torch
 from safetensors.torch import load_file
+from tiny_runs import TINY_FINETUNE
 
 from ma2cl.collect.registry import EnvConfig, make_env
 from ma2cl.core.cli import main
@@ -26,26 +27,7 @@ torch.set_num_threads(1)
 
 def tiny(env: EnvConfig, out: Path, **kw) -> FinetuneConfig:
     """A budget of 2 updates of 2 envs x 8 steps, episodes of 8 steps."""
-    base = dict(
-        env=env,
-        steps=32,
-        envs=2,
-        rollout=8,
-        epochs=1,
-        minibatches=2,
-        aux_batch=8,
-        eval_every=0,
-        eval_episodes=1,
-        checkpoint_every=10**9,
-        workers=0,
-        tensorboard=False,
-        progress=False,
-        embed_dim=16,
-        hidden=16,
-        out=out,
-    )
-    base.update(kw)
-    return FinetuneConfig(**base)
+    return FinetuneConfig(**{**TINY_FINETUNE, "env": env, "out": out, **kw})
 
 
 def drones(obs: str) -> EnvConfig:

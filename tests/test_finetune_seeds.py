@@ -9,6 +9,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from tiny_runs import TINY_FINETUNE
 
 from ma2cl.collect.registry import EnvConfig, make_env
 from ma2cl.core.config import load_json
@@ -27,24 +28,7 @@ DEVICES = ["cpu", pytest.param("cuda", marks=needs_cuda)]
 
 def tiny(out: Path, **kw) -> FinetuneConfig:
     """3 updates of 2 envs x 8 steps (episodes of 6 steps end inside rollouts), 2 epochs of 2 minibatches."""
-    base = dict(
-        env=ENV,
-        steps=UPDATES * 16,
-        envs=2,
-        rollout=8,
-        epochs=2,
-        minibatches=2,
-        aux_batch=8,
-        eval_every=0,
-        final_eval=False,
-        checkpoint_every=10**9,
-        workers=0,
-        tensorboard=False,
-        progress=False,
-        embed_dim=16,
-        hidden=16,
-        out=out,
-    )
+    base = {**TINY_FINETUNE, "env": ENV, "steps": UPDATES * 16, "epochs": 2, "final_eval": False, "out": out}
     return FinetuneConfig(**{**base, **kw})
 
 
