@@ -21,9 +21,14 @@ from ma2cl.core.stats import Curve, Improvement, Profile
 
 def new_axes(width: float = 5.0, height: float = 3.6) -> Any:
     """One Axes on a new Agg figure of ``width`` x ``height`` inches."""
-    fig = Figure(figsize=(width, height))
+    return new_grid(1, 1, width, height)[0, 0]
+
+
+def new_grid(rows: int, cols: int, width: float = 5.0, height: float = 3.6) -> Any:
+    """A ``[rows, cols]`` array of Axes (shared y axis) on a new Agg figure, ``width`` x ``height`` inches each."""
+    fig = Figure(figsize=(width * cols, height * rows))
     FigureCanvasAgg(fig)
-    return fig.add_subplot(1, 1, 1)
+    return fig.subplots(rows, cols, squeeze=False, sharey=True)
 
 
 def _finished(ax: Any, own: bool) -> Figure:

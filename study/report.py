@@ -22,9 +22,9 @@ from ma2cl.study.spec import Job, Study
 BASELINE = "scratch"
 """The variant the others are compared with."""
 PROFILE_POINTS = 50
+"""Thresholds of the performance profile, evenly spaced over the range of the final returns."""
 PANEL = 3
 """Variants beside scratch in one panel of the curves and profile figures."""
-"""Thresholds of the performance profile, evenly spaced over the range of the final returns."""
 
 
 def eval_curve(run: Path) -> tuple[np.ndarray, np.ndarray]:
@@ -202,17 +202,15 @@ def panels(names: list[str]) -> list[list[str]]:
     return [base + others[i : i + PANEL] for i in range(0, len(others), PANEL)]
 
 
-def panel_figure(names: list[str], draw: Callable[..., Any], values: dict[str, Any]) -> Any:
-    """A figure of :func:`panels`, two per row (shared y axis), each drawn by ``draw(its variants' values, ax=ax)``."""
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
+def panel_figure(values: dict[str, Any], draw: Callable[..., Any]) -> Any:
+    """A figure of :func:`panels` of the variants of ``values``, two per row (shared y axis), each drawn by
+    ``draw(its variants' values, ax=ax)``."""
+    from ma2cl.core.stats_plots import new_grid
 
-    groups = panels(names)
+    groups = panels(list(values))
     cols = min(2, len(groups))
-    rows = -(-len(groups) // cols)
-    fig = Figure(figsize=(5.0 * cols, 3.6 * rows))
-    FigureCanvasAgg(fig)
-    axes = fig.subplots(rows, cols, squeeze=False, sharey=True)
+    axes = new_grid(-(-len(groups) // cols), cols)
+    fig = axes.flat[0].figure
     for ax, group in zip(axes.flat, groups):
         draw({n: values[n] for n in group}, ax=ax)
     for ax in axes.flat[len(groups) :]:
@@ -235,14 +233,14 @@ def write_report(study: Study, out: Path) -> dict:
         slug = key.replace("/", "-")
         if "curves" in rep:
             iqm, steps = rep["curves"]["iqm"], rep["curves"]["steps"]
-            fig = panel_figure(list(iqm), partial(plot_sample_efficiency, steps=steps), iqm)
+            fig = panel_figure(iqm, partial(plot_sample_efficiency, steps=steps))
             fig.savefig(figures / f"curves-{slug}.png", dpi=120)
         if rep.get("improvement_over_scratch"):
             pairs = {f"{v} > scratch": p for v, p in rep["improvement_over_scratch"].items()}
             plot_probability_of_improvement(pairs).savefig(figures / f"improvement-{slug}.png", dpi=120)
         if "profile" in rep:
             draw = partial(plot_performance_profile, xlabel=f"{rep['profile_of']} tau")
-            panel_figure(list(rep["profile"]), draw, rep["profile"]).savefig(figures / f"profile-{slug}.png", dpi=120)
+            panel_figure(rep["profile"], draw).savefig(figures / f"profile-{slug}.png", dpi=120)
     report = {"study": study.name, "cells": cells, "compute": compute(out)}
     write_json(out / "report.json", report)
     (out / "report.md").write_text(markdown(study, cells))

@@ -93,8 +93,6 @@ def recorded_args(done: dict, job: Job, out: Path) -> list[str] | None:
 def changed_jobs(study: Study, out: Path) -> dict[str, str]:
     """Jobs whose outputs the spec no longer describes: id -> why (a finished job's arguments differ from those it
     ran with, or a finished or interrupted job uses the output of such a job)."""
-    from ma2cl.core.jsonio import read_json
-
     why: dict[str, str] = {}
     for job in study.jobs:  # stage order: a job's dependencies come first unless the spec lists them later
         marker = done_marker(out, job)

@@ -339,9 +339,9 @@ def _normalise(r: SpecReader, table: dict, outputs: dict) -> dict[str, tuple[Pat
     for env, pair in refs.items():
         if len(pair) != 2:
             raise r.fail(where, f"{env}: expected [low dataset, high dataset] (e.g. the random and expert tiers)")
-        paths, _ = _references(r, f"{where}.{env}", pair, outputs, None)
         if any(REFERENCE.search(a) is None for a in pair):
             raise r.fail(where, f"{env}: {pair}: expected references to datasets such as {{collect.random}}")
+        paths, _ = _references(r, f"{where}.{env}", pair, outputs, None)
         found[env_slug(env)] = (Path(paths[0]), Path(paths[1]))
     return found
 
