@@ -58,7 +58,9 @@ class FinetuneBenchConfig:
     """Seed (with --seeds S: seeds seed .. seed + S - 1)."""
     seeds: int = 0
     """S > 0: instead, aggregate steps/s of S seeds trained as one batched run (--seeds) against the same S seeds
-    run one after another as single runs, with the same workers and presets (``speedup`` = their ratio)."""
+    run one after another as single runs, with the same workers and presets (``speedup`` = their ratio;
+    ``speedup_bound`` = raw environment steps/s of the batched run's environments / separate steps/s, the speedup
+    if the batched learner took no time at all)."""
     json_out: Path | None = None
     """Also write the results as JSON here."""
 
@@ -148,12 +150,16 @@ def seeds_row(env_id: str, env: EnvOptions, algo: str, cfg: FinetuneBenchConfig)
         "speedup": batched["train_sps"] / separate_sps,
         "learner_share": 1.0 - batched["train_sps"] / raw,
         "raw_sps": raw,
+        "speedup_bound": raw / separate_sps,
     }
 
 
 def bench_seeds(cfg: FinetuneBenchConfig) -> list[dict]:
     """``--seeds S``: one row per env x algorithm (printed; ``--json-out`` writes ``{"results": rows}``)."""
-    print(f"{'env':<28} {'algo':<6} {'seeds':>5} {'batched/s':>10} {'separate/s':>11} {'speedup':>8} {'learner':>8}")
+    print(
+        f"{'env':<28} {'algo':<6} {'seeds':>5} {'batched/s':>10} {'separate/s':>11} {'speedup':>8} {'learner':>8} "
+        f"{'bound':>7}"
+    )
     results = []
     for env_id in cfg.envs:
         env = env_options(env_id)
@@ -162,7 +168,8 @@ def bench_seeds(cfg: FinetuneBenchConfig) -> list[dict]:
             results.append(row)
             print(
                 f"{env_id:<28} {algo:<6} {cfg.seeds:>5} {row['batched_steps_per_s']:>10.0f} "
-                f"{row['separate_steps_per_s']:>11.0f} {row['speedup']:>7.2f}x {100 * row['learner_share']:>7.0f}%",
+                f"{row['separate_steps_per_s']:>11.0f} {row['speedup']:>7.2f}x {100 * row['learner_share']:>7.0f}% "
+                f"{row['speedup_bound']:>6.2f}x",
                 flush=True,
             )
     if cfg.json_out is not None:
