@@ -19,8 +19,9 @@ dataset's own split; features are standardised with train statistics; one ridge 
 target with the regularisation picked on val from a grid (closed form for all targets and all
 values at once, from one eigendecomposition of the train covariance); R^2 and MSE on test. Targets
 whose train standard deviation is below ``--min-std`` are skipped and listed as such.
-Baselines: ``random`` = the same architecture as the (first) encoder at random init; ``raw`` = the
-agent's observation itself (images: 4x4 average-pooled, flattened).
+Baselines: ``random`` = the same architecture as the first encoder at random init, and ``random-<kind>`` (e.g.
+``random-mat``) for each other architecture among the encoders, so that every encoder has its own random-init
+reference; ``raw`` = the agent's observation itself (images: 4x4 average-pooled, flattened).
 
 Two probes isolate teammate information (docs/probe.md, "Teammate information"):
 
@@ -74,7 +75,8 @@ class ProbeConfig:
     data: Path = Path("data")
     """Dataset directory with labels (its train/val/test split is used)."""
     baseline: tyro.conf.UseAppendAction[tuple[Literal["random", "raw"], ...]] = ()
-    """Baselines to add (repeatable): random = same architecture at random init; raw = the observation itself."""
+    """Baselines to add (repeatable): random = each encoder's architecture at random init (random, random-<kind>
+    for other architectures); raw = the observation itself."""
     out: Path | None = None
     """Report directory (probe.json, probe.md, probe.png); none = print only."""
     json: bool = False
@@ -88,7 +90,7 @@ class ProbeConfig:
     batch: int = 2048
     """Steps per feature-extraction batch."""
     seed: int = 0
-    """Seed of the random-init baseline."""
+    """Seed of the random-init baselines (each is built right after seeding with it)."""
     device: Literal["auto", "cpu", "cuda"] = "auto"
     """Where encoders run: auto = cuda when available."""
 
@@ -254,7 +256,7 @@ def _names(paths: tuple[Path, ...]) -> list[str]:
         if base.isdigit() or base == "last":
             base = Path(p).resolve().parent.parent.name
         name, i = base, 2
-        while name in names or name in ("random", "raw"):
+        while name in names or name in ("random", "raw") or name.startswith("random-"):
             name, i = f"{base}-{i}", i + 1
         names.append(name)
     return names
@@ -273,6 +275,20 @@ def _check_config(cfg: ProbeConfig) -> torch.device:
     return torch.device(device_kind(cfg.device))
 
 
+def random_baselines(descriptions: list[dict]) -> dict[str, dict]:
+    """The random-init baselines of the encoders with these descriptions: name -> architecture, one per distinct
+    architecture in order, ``random`` for the first and ``random-<kind>`` (``-2``, ... if taken) for each other."""
+    out: dict[str, dict] = {}
+    for d in descriptions:
+        if any(d["config"] == seen["config"] for seen in out.values()):
+            continue
+        name, i = ("random" if not out else f"random-{d['config']['kind']}"), 2
+        while name in out:
+            name, i = f"random-{d['config']['kind']}-{i}", i + 1
+        out[name] = d
+    return out
+
+
 def _featurizers(cfg: ProbeConfig, spec, device: torch.device) -> dict:
     """name -> feature extractor: the encoders of the runs, then the baselines."""
     from ma2cl.pretrain.encoders import check_encoder_fits, encoder_from_description, load_encoder
@@ -283,9 +299,9 @@ def _featurizers(cfg: ProbeConfig, spec, device: torch.device) -> dict:
         check_encoder_fits(enc.describe(), spec, str(path))
         featurizers[name] = enc.to(device).eval()
     if "random" in cfg.baseline:
-        torch.manual_seed(cfg.seed)
-        first = next(iter(featurizers.values()))
-        featurizers["random"] = encoder_from_description(first.describe()).to(device).eval()
+        for name, description in random_baselines([enc.describe() for enc in featurizers.values()]).items():
+            torch.manual_seed(cfg.seed)
+            featurizers[name] = encoder_from_description(description).to(device).eval()
     if "raw" in cfg.baseline:
         featurizers["raw"] = RawFeatures(spec)
     return featurizers

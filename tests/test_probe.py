@@ -15,7 +15,15 @@ from ma2cl.core.errors import UserError
 from ma2cl.datasets.reader import open_dataset
 from ma2cl.datasets.writer import write_dataset
 from ma2cl.pretrain.encoders import EncoderConfig
-from ma2cl.pretrain.probe import ProbeConfig, label_category, probe, ridge_probe, target_set
+from ma2cl.pretrain.probe import (
+    ProbeConfig,
+    _featurizers,
+    label_category,
+    probe,
+    random_baselines,
+    ridge_probe,
+    target_set,
+)
 from ma2cl.pretrain.synthetic import drone_like_spec, linear_team_episodes
 from ma2cl.pretrain.train import PretrainConfig, pretrain
 
@@ -122,6 +130,37 @@ def test_probe_end_to_end_report(probe_data, tmp_path, capsys):
     assert report["rows"]["test"] == int(ds.episode_length[ds.split("test")].sum()) * 3
     saved = load_json(ProbeConfig, out / "config.json")  # the resolved job, loadable with --config
     assert list(saved.baseline) == ["random", "raw"] and Path(saved.data) == probe_data and saved.json
+
+
+def test_each_architecture_has_its_random_init_baseline(probe_data, tmp_path):
+    """--baseline random: one random-init copy per distinct encoder architecture, each from --seed."""
+    from ma2cl.pretrain.encoders import build_encoder, encoder_from_description
+
+    spec = open_dataset(probe_data).spec
+    runs = {name: tmp_path / name for name in "abc"}
+    for name, kind in zip("abc", ("mlp", "mat", "mlp")):
+        pretrain(
+            PretrainConfig(
+                data=probe_data,
+                out=runs[name],
+                encoder=EncoderConfig(kind=kind),
+                steps=1,
+                batch=8,
+                progress=False,
+                tensorboard=False,
+                val_every=0,
+            )
+        )
+    names = random_baselines([build_encoder(EncoderConfig(kind=k), spec).describe() for k in ("mat", "mlp", "mat")])
+    assert [(n, d["config"]["kind"]) for n, d in names.items()] == [("random", "mat"), ("random-mlp", "mlp")]
+    cfg = ProbeConfig(data=probe_data, encoders=tuple(runs.values()), baseline=("random",), seed=3, device="cpu")
+    feats = _featurizers(cfg, spec, torch.device("cpu"))
+    assert list(feats) == ["a", "b", "c", "random", "random-mat"]
+    for name, run in [("random", "a"), ("random-mat", "b")]:
+        assert feats[name].cfg == feats[run].cfg
+        torch.manual_seed(3)
+        fresh = encoder_from_description(feats[run].describe())
+        assert all(torch.equal(x, y) for x, y in zip(feats[name].state_dict().values(), fresh.state_dict().values()))
 
 
 def test_splits_are_disjoint(probe_data):
