@@ -68,8 +68,10 @@ def done_marker(out: Path, job: Job) -> Path:
 
 
 def portable_args(args: list[str] | tuple[str, ...], root: str) -> list[str]:
-    """A job's arguments with the study directory written as ``{out}`` (however ``--out`` was spelled)."""
-    return [a.replace(root, "{out}") for a in args]
+    """A job's arguments with the study directory written as ``{out}`` (however ``--out`` was spelled): only where
+    an argument is that directory or a path under it (``runs/x2`` stays as it is for the study ``runs/x``)."""
+    root = root.rstrip("/")
+    return ["{out}" + a[len(root) :] if a == root or a.startswith(root + "/") else a for a in args]
 
 
 def recorded_args(done: dict, job: Job, out: Path) -> list[str] | None:

@@ -321,6 +321,18 @@ def test_recorded_arguments_of_older_markers_ignore_the_spelling_of_out(tmp_path
     assert "{out}/pretrain/ma2cl-mappo" in recorded_args(marker, job, tmp_path / "out")
 
 
+def test_portable_arguments_rewrite_only_paths_under_the_study_directory():
+    args = ["runs/x", "runs/x/collect/random", "runs/x2/collect/random", "other/runs/x/data", "--steps", "10"]
+    assert portable_args(args, "runs/x") == [
+        "{out}",
+        "{out}/collect/random",
+        "runs/x2/collect/random",
+        "other/runs/x/data",
+        "--steps",
+        "10",
+    ]
+
+
 def test_failed_job_blocks_its_dependents(tmp_path, capsys):
     spec = tiny_spec(tmp_path, FROZEN, collect_args=["drones/flock", "--agents", "0", "--workers", "0"])
     with pytest.raises(UserError, match="did not finish: collect/random"):
