@@ -364,6 +364,17 @@ def test_ray_backend_gives_the_local_results(local_study, tmp_path):
             assert a.keys() == b.keys() and all(bool((a[k] == b[k]).all()) for k in a)
 
 
+def test_the_1m_study_reuses_the_small_studys_upstream_jobs(tmp_path):
+    """cheetah6x1-1m.toml says its expert, tiers and encoders are cheetah6x1-small's jobs with the same arguments
+    (so a copy of that study's directory is reused as it is): every one of its jobs outside the grid is one of
+    cheetah6x1-small's, with the same id and the same arguments."""
+    specs = ROOT / "experiments" / "studies"
+    big, small = (load_study(specs / f"{name}.toml", tmp_path / "s") for name in ("cheetah6x1-1m", "cheetah6x1-small"))
+    upstream = [j for j in big.jobs if not j.id.startswith("finetune/")]
+    by_id = {j.id: j for j in small.jobs}
+    assert len(upstream) == 6 and all(j.id in by_id and by_id[j.id].args == j.args for j in upstream)
+
+
 def test_walltime_benchmark_reduces_only_the_finetuning_budget():
     """bench/study_walltime.py runs a committed spec at another --steps; --eval-every must divide it."""
     from ma2cl.bench.study_walltime import reduced_spec
