@@ -5,6 +5,7 @@ index once), a second writer refused, a dead lock holder releasing the lock, dis
 
 from __future__ import annotations
 
+import contextlib
 import errno
 import json
 import os
@@ -117,8 +118,9 @@ def test_killing_only_the_main_process_stops_its_workers_and_resume_stores_each_
         resume = _cfg(out, episodes=5000, workers=2, seed=3, resume=True)
         with pytest.raises(UserError, match=rf"--out {out}: is being written by collect \(pid {main.pid} on host "):
             collect(resume)  # the workers still hold the lock, though the main process is gone
-        for pid in below:
-            os.kill(pid, signal.SIGCONT)
+        for pid in below:  # one resumed first may already have ended another (the forkserver its children)
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGCONT)
         deadline = time.time() + 5
         while any(_running(pid) for pid in below) and time.time() < deadline:
             time.sleep(0.05)
