@@ -24,14 +24,14 @@ import time
 from pathlib import Path
 
 from ma2cl.core.errors import UserError
-from ma2cl.study.spec import read_spec_file
+from ma2cl.study.spec import spec_data
 
 MA2CL = str(Path(sys.executable).with_name("ma2cl"))
 
 
 def reduced_spec(spec: Path, steps: int) -> dict:
-    """The spec's table with every fine-tuning run's ``--steps`` set to ``steps``."""
-    data = read_spec_file(spec)
+    """The spec's table (its ``extends`` resolved) with every fine-tuning run's ``--steps`` set to ``steps``."""
+    data = spec_data(spec)
     args = list(data.get("finetune", {}).get("args", []))
     for flag in ("--steps", "--eval-every"):
         if flag not in args[:-1]:

@@ -43,6 +43,12 @@ starts as soon as the jobs it refers to are done. A variant given as a table may
 applies to and its own ``seeds`` (instead of the study's: e.g. more seeds for the variants a comparison hinges
 on). The runner adds ``--out`` and, for the fine-tuning grid and ``per_seed`` jobs, ``--seed``; those flags are
 refused in the spec.
+
+A spec may build on another: ``extends = "cheetah6x1-small.toml"`` in ``[study]`` (a path relative to the spec)
+takes the base's ``[collect.NAME]``, ``[pretrain.NAME]`` and ``[train.NAME]`` jobs that this spec refers to,
+directly or through each other, with the base's arguments (so a copy of the base study's directory is reused as
+it is); the base's other jobs, its ``[study]`` table and its ``[finetune]`` grid are not taken, and a job this spec
+defines under the same name replaces the base's.
 """
 
 from __future__ import annotations
@@ -181,10 +187,83 @@ NAMED_KINDS = {"collect": "collect", "pretrain": "pretrain", "train": "finetune"
 collects a tier's data; ``[probe.NAME]``: linear probes of pretrained encoders on a dataset)."""
 
 
-def load_study(path: Path, out: Path) -> Study:
-    """Parse and validate the spec at ``path``; the jobs' outputs are under ``out``."""
+def spec_data(path: Path, _seen: tuple[Path, ...] = ()) -> dict:
+    """The spec file's table with ``[study] extends`` resolved: the named jobs of the base spec (a path relative to
+    this file) that this spec refers to, directly or through each other, are added as the base defines them; a
+    name this spec defines itself is its own. The base is validated as a spec of its own first."""
     path = Path(path)
     data = read_spec_file(path)
+    meta = data.get("study", {})
+    if not isinstance(meta, dict) or "extends" not in meta:
+        return data
+    r = SpecReader(path, data)
+    if not isinstance(meta["extends"], str):
+        raise r.fail("study", f"extends: expected the path of another spec file, got {meta['extends']!r}")
+    base_path, chain = (path.parent / meta["extends"]).resolve(), (*_seen, path.resolve())
+    if base_path in chain:
+        raise r.fail("study", f"extends: {meta['extends']}: circular ({' -> '.join(p.name for p in chain)})")
+    if not base_path.is_file():
+        raise r.fail("study", f"extends: {base_path}: no such spec file")
+    load_study(base_path, Path("base"), chain)
+    base = spec_data(base_path, chain)
+    merged = {**data, "study": {k: v for k, v in meta.items() if k != "extends"}}
+    own = {kind: data.get(kind, {}) if isinstance(data.get(kind, {}), dict) else {} for kind in BASE_KINDS}
+    grid = _grid_values(data)
+    wanted = _references_in({k: v for k, v in data.items() if k != "study"}, base, grid)
+    todo = list(wanted)
+    while todo:
+        kind, name = todo.pop()
+        if name not in own[kind]:
+            found = _references_in(base[kind][name], base, grid) - wanted
+            todo, wanted = todo + list(found), wanted | found
+    for kind in BASE_KINDS:
+        inherited = {n: t for n, t in base.get(kind, {}).items() if (kind, n) in wanted and n not in own[kind]}
+        if inherited:
+            merged[kind] = {**inherited, **own[kind]}
+    return merged
+
+
+BASE_KINDS = ("collect", "pretrain", "train")
+"""The named jobs a spec can take from the one it extends (those that ``{KIND.NAME}`` refers to)."""
+PATTERN = re.compile(r"\{(collect|pretrain|train)\.((?:[A-Za-z0-9_-]|\{[a-z_]+\})+)\}")
+"""A reference before the grid's variables are replaced: ``{pretrain.ma2cl-medium-{algo}}``."""
+
+
+def _grid_values(data: dict) -> dict[str, list[str]]:
+    """The values ``{algo}``, ``{env}``, ``{variant}`` and ``{seed}`` take in a spec (its ``[finetune]`` grid)."""
+
+    def table(value: Any) -> dict:
+        return value if isinstance(value, dict) else {}
+
+    t, meta = table(data.get("finetune")), table(data.get("study"))
+    variants = table(t.get("variants"))
+    seeds = [meta.get("seeds", [0]), *(table(v).get("seeds", []) for v in variants.values())]
+    values = {"algo": t.get("algos", ["mappo"]), "env": t.get("envs", []), "variant": list(variants)}
+    values["seed"] = [s for group in seeds if isinstance(group, list) for s in group]
+    return {k: [str(v) for v in vs] for k, vs in values.items() if isinstance(vs, list)}
+
+
+def _references_in(value: Any, base: dict, grid: dict[str, list[str]]) -> set[tuple[str, str]]:
+    """(kind, name) of the base's jobs that the ``{collect.NAME}``-style references in the strings of a spec's
+    (nested) value name, with the grid's variables in a name taking each of their values."""
+    if isinstance(value, str):
+        found = set()
+        for m in PATTERN.finditer(value):
+            parts = re.split(r"(\{[a-z_]+\})", m.group(2))
+            name = "".join(
+                f"(?:{'|'.join(map(re.escape, grid.get(p[1:-1], [])))})" if p.startswith("{") else re.escape(p)
+                for p in parts
+            )
+            found |= {(m.group(1), n) for n in base.get(m.group(1), {}) if re.fullmatch(name, n)}
+        return found
+    items = value.values() if isinstance(value, dict) else value if isinstance(value, list) else []
+    return set().union(*(_references_in(v, base, grid) for v in items))
+
+
+def load_study(path: Path, out: Path, _seen: tuple[Path, ...] = ()) -> Study:
+    """Parse and validate the spec at ``path``; the jobs' outputs are under ``out``."""
+    path = Path(path)
+    data = spec_data(path, _seen)
     r = SpecReader(path, data)
     r.table("top level", data, ("study", *NAMED_KINDS, "finetune"))
     meta = r.table("study", data.get("study", {}), ("name", "description", "seeds", "cpus", "gpus"))

@@ -365,23 +365,85 @@ def test_ray_backend_gives_the_local_results(local_study, tmp_path):
 
 
 def test_the_1m_study_reuses_the_small_studys_upstream_jobs(tmp_path):
-    """cheetah6x1-1m.toml says its expert, tiers and encoders are cheetah6x1-small's jobs with the same arguments
-    (so a copy of that study's directory is reused as it is): every one of its jobs outside the grid is one of
-    cheetah6x1-small's, with the same id and the same arguments."""
+    """cheetah6x1-1m.toml extends cheetah6x1-small.toml (so a copy of that study's directory is reused as it is):
+    its jobs outside the grid are the six of cheetah6x1-small's that its variants and normalisation refer to,
+    directly or through each other, with the same ids and arguments."""
     specs = ROOT / "experiments" / "studies"
     big, small = (load_study(specs / f"{name}.toml", tmp_path / "s") for name in ("cheetah6x1-1m", "cheetah6x1-small"))
-    upstream = [j for j in big.jobs if not j.id.startswith("finetune/")]
+    upstream = sorted(j.id for j in big.jobs if not j.id.startswith("finetune/"))
+    assert upstream == [
+        "collect/expert",
+        "collect/medium",
+        "collect/random",
+        "pretrain/ma2cl-medium-mappo",
+        "pretrain/major-medium-mappo",
+        "train/expert",
+    ]
     by_id = {j.id: j for j in small.jobs}
-    assert len(upstream) == 6 and all(j.id in by_id and by_id[j.id].args == j.args for j in upstream)
+    assert all(by_id[j.id].args == j.args for j in big.jobs if j.id in upstream)
+
+
+def extends_base(tmp: Path) -> Path:
+    base = tmp / "base.toml"
+    base.write_text(
+        '[study]\nname = "base"\n[train.expert]\nargs = ["drones/flock", "--steps", "64"]\n'
+        '[collect.medium]\nargs = ["drones/flock", "--policy", "{train.expert}/checkpoints/last"]\n'
+        '[collect.random]\nargs = ["drones/flock", "--policy", "random"]\n'
+        '[collect.unused]\nargs = ["drones/flock", "--policy", "random", "--episodes", "3"]\n'
+        '[pretrain.ma2cl-medium-mappo]\nargs = ["{collect.medium}", "--steps", "5"]\n'
+        '[pretrain.ma2cl-medium-mat]\nargs = ["{collect.medium}", "--steps", "7"]\n'
+        '[finetune]\nenvs = ["drones/flock"]\n[finetune.variants]\nbase-only = []\n'
+    )
+    return base
+
+
+def test_extends_takes_the_base_jobs_a_spec_refers_to(tmp_path):
+    """``extends``: the base's jobs that the spec's references name (through ``{algo}``, and through each other),
+    with the base's arguments; not the base's other jobs nor its grid; a job the spec defines itself is its own."""
+    extends_base(tmp_path)
+    spec = write(
+        tmp_path,
+        '[study]\nname = "child"\nextends = "base.toml"\n[collect.random]\nargs = ["drones/flock", "--episodes", "9"]\n'
+        '[finetune]\nenvs = ["drones/flock"]\nalgos = ["mappo"]\n'
+        'normalise = {"drones/flock" = ["{collect.random}", "{collect.medium}"]}\n'
+        '[finetune.variants]\nft = {args = ["--encoder", "{pretrain.ma2cl-medium-{algo}}"]}\n',
+    )
+    study = load_study(spec, tmp_path / "out")
+    jobs = {j.id: j for j in study.jobs}
+    assert sorted(jobs) == [
+        "collect/medium",
+        "collect/random",
+        "finetune/flock/mappo/ft/seed-0",
+        "pretrain/ma2cl-medium-mappo",
+        "train/expert",
+    ]
+    assert jobs["collect/random"].args == ("drones/flock", "--episodes", "9")
+    assert jobs["pretrain/ma2cl-medium-mappo"].args == (str(tmp_path / "out" / "collect" / "medium"), "--steps", "5")
+    assert jobs["collect/medium"].deps == ("train/expert",) and study.name == "child"
+
+
+def test_extends_errors_name_the_file_and_what_was_expected(tmp_path):
+    extends_base(tmp_path)
+    grid = '[finetune]\nenvs = ["drones/flock"]\n[finetune.variants]\ns = []\n'
+    for extends, message in [
+        ('"missing.toml"', r"s.toml: \[study\]: extends: .*missing.toml: no such spec file"),
+        ("3", r"s.toml: \[study\]: extends: expected the path of another spec file, got 3"),
+        ('"s.toml"', r"s.toml: \[study\]: extends: s.toml: circular \(s.toml\)"),
+    ]:
+        with pytest.raises(UserError, match=message):
+            load_study(write(tmp_path, f"[study]\nextends = {extends}\n{grid}"), tmp_path / "out")
+    (tmp_path / "base.toml").write_text('[collect.x]\nargs = "not a list"\n')
+    with pytest.raises(UserError, match=r"base.toml: \[collect.x\]: expected a list of strings"):
+        load_study(write(tmp_path, f'[study]\nextends = "base.toml"\n{grid}'), tmp_path / "out")
 
 
 def test_walltime_benchmark_reduces_only_the_finetuning_budget():
     """bench/study_walltime.py runs a committed spec at another --steps; --eval-every must divide it."""
     from ma2cl.bench.study_walltime import reduced_spec
-    from ma2cl.study.spec import read_spec_file
+    from ma2cl.study.spec import spec_data
 
     spec = ROOT / "experiments" / "studies" / "cheetah6x1-small.toml"
-    full, small = read_spec_file(spec), reduced_spec(spec, 40000)
+    full, small = spec_data(spec), reduced_spec(spec, 40000)
     args = small["finetune"]["args"]
     assert args[args.index("--steps") + 1] == "40000"
     assert [a for a in args if a != "40000"] == [a for a in full["finetune"]["args"] if a != "200000"]
