@@ -31,6 +31,16 @@ FIGURES = {
 """What each kind of the report's figures (study/report.py) shows, for its caption."""
 
 
+def reused_note(compute: dict) -> str:
+    """``, of which N processes (X h) were another study's jobs, reused`` where the report counts some."""
+    n = compute.get("reused_processes", 0)
+    return (
+        f", of which {n} processes ({compute['reused_process_hours']:.2f} h) were another study's jobs, reused"
+        if n
+        else ""
+    )
+
+
 def study_block(out: Path, docs: Path = DOCS, results: Path = RESULTS) -> tuple[str, list[str]]:
     """(study name, the lines of its block) from the study directory ``out``; copies figures and the report JSON."""
     from ma2cl.core.errors import UserError
@@ -47,8 +57,8 @@ def study_block(out: Path, docs: Path = DOCS, results: Path = RESULTS) -> tuple[
     lines = [
         f"Command: `ma2cl study {record['spec_file']} --out {out}`, then `python experiments/make_results.py "
         f"--study {out}`. {compute.get('processes', '?')} processes (a batch of seeds is one), their wall times "
-        f"summing to {compute.get('process_hours', float('nan')):.2f} h (report: `experiments/results/"
-        f"study-{name}-report.json`).",
+        f"summing to {compute.get('process_hours', float('nan')):.2f} h{reused_note(compute)} (report: "
+        f"`experiments/results/study-{name}-report.json`).",
         "",
     ]
     lines += cell_tables(report["cells"], level=3)

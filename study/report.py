@@ -182,14 +182,26 @@ def cell_tables(cells: dict[str, dict], level: int = 2) -> list[str]:
 
 def compute(out: Path) -> dict:
     """What the study's finished jobs took: processes (a batch of seeds is one) and their summed hours, from the
-    done markers (``seconds`` of the process that finished each job)."""
+    done markers (``seconds`` of the process that finished each job); ``reused_*``: those of them that wrote under
+    another directory (a copy of another study's jobs, accepted as done here)."""
     from ma2cl.core.jsonio import read_json
 
     processes: dict[tuple, float] = {}
     for marker in sorted((out / ".study" / "done").glob("*.json")):
         done = read_json(marker)
         processes[tuple(done.get("argv", [done.get("id")]))] = float(done.get("seconds", 0.0))
-    return {"processes": len(processes), "process_hours": round(sum(processes.values()) / 3600, 3)}
+    here = Path(out).resolve()
+    reused = {
+        a: t
+        for a, t in processes.items()
+        if "--out" in a[:-1] and here not in Path(a[a.index("--out") + 1]).resolve().parents
+    }
+    hours = {"process_hours": sum(processes.values()), "reused_process_hours": sum(reused.values())}
+    return {
+        "processes": len(processes),
+        "reused_processes": len(reused),
+        **{k: round(v / 3600, 3) for k, v in hours.items()},
+    }
 
 
 def panels(names: list[str]) -> list[list[str]]:

@@ -507,6 +507,29 @@ def test_figures_of_many_variants_are_panels_each_with_scratch():
     assert panels(["a", "b", "c", "d", "e"]) == [["a", "b", "c"], ["d", "e"]]  # no scratch in the study
 
 
+def test_compute_counts_processes_and_those_reused_from_another_directory(tmp_path):
+    """compute(): one process per distinct command (a batch of seeds shares one), and apart the jobs whose --out
+    is outside the study (a copied study's done markers): those did not run here."""
+    from ma2cl.study.report import compute
+
+    done = tmp_path / "s" / ".study" / "done"
+    done.mkdir(parents=True)
+    batch = ["finetune", "x", "--seeds", "0", "1", "--out", str(tmp_path / "s" / "finetune" / "a")]
+    markers = {
+        "finetune__a__seed-0": (batch, 3600.0),
+        "finetune__a__seed-1": (batch, 3600.0),
+        "collect__r": (["collect", "x", "--out", str(tmp_path / "other" / "collect" / "r")], 1800.0),
+    }
+    for name, (argv, seconds) in markers.items():
+        (done / f"{name}.json").write_text(json.dumps({"id": name, "seconds": seconds, "argv": argv}))
+    assert compute(tmp_path / "s") == {
+        "processes": 2,
+        "reused_processes": 1,
+        "process_hours": 1.5,
+        "reused_process_hours": 0.5,
+    }
+
+
 def test_results_page_blocks_come_from_the_study_report(local_study, tmp_path):
     """experiments/make_results.py writes a study's block (command, compute, tables, figures) into the page and
     rewrites only that block on a second run; the report counts a batch of seeds as one process."""
