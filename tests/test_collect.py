@@ -83,6 +83,25 @@ def _ma2cl(capsys, *args) -> tuple[int, str, str]:
     return e.value.code, captured.out, captured.err
 
 
+def _wait_until_none_runs_in_group(pgid: int, timeout: float = 60) -> None:
+    """After SIGKILL to a process group: wait until none of its processes runs (zombies aside: they have closed
+    their files). The parent is reaped first; its workers may take a moment longer to die under load."""
+    deadline = time.time() + timeout
+    while time.time() < deadline:
+        running = []
+        for stat in Path("/proc").glob("[0-9]*/stat"):
+            try:
+                fields = stat.read_text().rsplit(")", 1)[1].split()
+            except OSError:
+                continue
+            if int(fields[2]) == pgid and fields[0] != "Z":
+                running.append(stat.parent.name)
+        if not running:
+            return
+        time.sleep(0.05)
+    raise AssertionError(f"processes {running} of group {pgid} still run {timeout} s after SIGKILL")
+
+
 def test_sigkill_then_info_then_resume(tmp_path, capsys):
     out = tmp_path / "d"
     args = [
@@ -120,6 +139,7 @@ def test_sigkill_then_info_then_resume(tmp_path, capsys):
         time.sleep(0.3)
     os.killpg(p.pid, signal.SIGKILL)  # the parent and both workers, mid-episode
     p.wait()
+    _wait_until_none_runs_in_group(p.pid)  # the workers hold the dataset's lock until they are gone
     code, stdout, stderr = _ma2cl(capsys, "info", str(out), "--json")
     assert code == 0, stderr
     summary = json.loads(stdout)
