@@ -47,8 +47,8 @@ refused in the spec.
 A spec may build on another: ``extends = "cheetah6x1-small.toml"`` in ``[study]`` (a path relative to the spec)
 takes the base's ``[collect.NAME]``, ``[pretrain.NAME]`` and ``[train.NAME]`` jobs that this spec refers to,
 directly or through each other, with the base's arguments (so a copy of the base study's directory is reused as
-it is; the default ``cpus`` / ``gpus`` of a job are this spec's); the base's other jobs, its ``[study]`` table and its ``[finetune]`` grid are not taken, and a job this spec
-defines under the same name replaces the base's.
+it is; the default ``cpus`` / ``gpus`` of a job are this spec's); the base's other jobs, its ``[study]`` table and
+its ``[finetune]`` grid are not taken, and a job this spec defines under the same name replaces the base's.
 """
 
 from __future__ import annotations
