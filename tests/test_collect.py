@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from procs import running_in_group
 
 from ma2cl.collect.collector import CollectConfig, collect
 from ma2cl.collect.registry import MamujocoOptions
@@ -87,19 +88,9 @@ def _wait_until_none_runs_in_group(pgid: int, timeout: float = 60) -> None:
     """After SIGKILL to a process group: wait until none of its processes runs (zombies aside: they have closed
     their files). The parent is reaped first; its workers may take a moment longer to die under load."""
     deadline = time.time() + timeout
-    while time.time() < deadline:
-        running = []
-        for stat in Path("/proc").glob("[0-9]*/stat"):
-            try:
-                fields = stat.read_text().rsplit(")", 1)[1].split()
-            except OSError:
-                continue
-            if int(fields[2]) == pgid and fields[0] != "Z":
-                running.append(stat.parent.name)
-        if not running:
-            return
+    while (left := running_in_group(pgid)) and time.time() < deadline:
         time.sleep(0.05)
-    raise AssertionError(f"processes {running} of group {pgid} still run {timeout} s after SIGKILL")
+    assert not left, f"processes {left} of group {pgid} still run {timeout} s after SIGKILL"
 
 
 def test_sigkill_then_info_then_resume(tmp_path, capsys):

@@ -20,6 +20,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 import pytest
+from procs import PROC, all_stats, running
 
 from ma2cl.collect.collector import CollectConfig, collect
 from ma2cl.collect.registry import DronesOptions, MamujocoOptions
@@ -31,7 +32,6 @@ from ma2cl.datasets.reader import open_dataset
 from ma2cl.datasets.writer import LOCK_FILE, ShardWriter
 
 ENV = MamujocoOptions(env="mamujoco/HalfCheetah-6x1", episode_steps=20)
-PROC = Path("/proc")
 needs_proc = pytest.mark.skipif(not (PROC / "self" / "stat").exists(), reason="reads process trees from /proc")
 
 
@@ -39,26 +39,11 @@ def _cfg(out, **kw) -> CollectConfig:
     return CollectConfig(env=ENV, out=out, progress=False, **{"episodes": 4, "workers": 0, **kw})
 
 
-def _stat(pid: int) -> list[str] | None:
-    """Fields of /proc/PID/stat after the command name (state, ppid, ...); None once the process is gone."""
-    try:
-        return (PROC / str(pid) / "stat").read_text().rsplit(")", 1)[1].split()
-    except OSError:
-        return None
-
-
-def _running(pid: int) -> bool:
-    fields = _stat(pid)
-    return fields is not None and fields[0] != "Z"
-
-
 def _descendants(pid: int) -> list[int]:
     """Every process below ``pid`` (the forkserver, the resource tracker, the workers)."""
     children: dict[int, list[int]] = {}
-    for d in PROC.iterdir():
-        fields = _stat(int(d.name)) if d.name.isdigit() else None
-        if fields is not None:
-            children.setdefault(int(fields[1]), []).append(int(d.name))
+    for child, fields in all_stats().items():
+        children.setdefault(int(fields[1]), []).append(child)
     found, todo = [], [pid]
     while todo:
         kids = children.get(todo.pop(), [])
@@ -122,9 +107,9 @@ def test_killing_only_the_main_process_stops_its_workers_and_resume_stores_each_
             with contextlib.suppress(ProcessLookupError):
                 os.kill(pid, signal.SIGCONT)
         deadline = time.time() + 5
-        while any(_running(pid) for pid in below) and time.time() < deadline:
+        while any(running(pid) for pid in below) and time.time() < deadline:
             time.sleep(0.05)
-        assert not [pid for pid in below if _running(pid)], "processes of the killed collection kept running"
+        assert not [pid for pid in below if running(pid)], "processes of the killed collection kept running"
         ds = open_dataset(out)
         killed_at, top = ds.n_episodes, int(ds.episode_index.max())
         final = top + 3
