@@ -184,6 +184,10 @@ def test_committed_studies_dry_run(spec, tmp_path, capsys):
             argv = task.argv()
             assert argv[argv.index("--out") + 1] == str(task.members[0].out.parent)
     assert not (tmp_path / "s").exists()  # a dry run writes nothing
+    # docs/study.md's table of committed specs names this spec with its job count
+    rows = [line.split("|") for line in (ROOT / "docs" / "study.md").read_text().splitlines()]
+    counts = {r[1].strip(): r[-2].strip() for r in rows if len(r) > 3 and r[1].strip().endswith(".toml`")}
+    assert counts.get(f"`{spec.name}`") == str(len(study.jobs)), f"docs/study.md's table: {spec.name}"
 
 
 def _cli(argv: list[str]) -> int:
