@@ -895,6 +895,9 @@ class FinetuneJob:
                 )
             )
         meta = {"policy": describe_policy(self.policy), "encoder": self.policy.encoder.describe()}
+        # counted before saving, so that a run resumed from this checkpoint knows it was written (no second one
+        # at its first update)
+        self.state["last_checkpoint"] = self.state["env_steps"]
         save_checkpoint(
             self.run.path,
             Checkpoint(
@@ -902,7 +905,6 @@ class FinetuneJob:
             ),
             self.np_rng,
         )
-        self.state["last_checkpoint"] = self.state["env_steps"]
 
     def finish(self) -> None:
         """After the last update: close the progress bar; checkpoint unless the last update did; say where the

@@ -147,6 +147,9 @@ def test_resume_after_a_crash_is_exact(tmp_path, monkeypatch, algo):
         torch.testing.assert_close(a[k], b[k], rtol=0, atol=0, msg=k)
     strip = lambda rows: [{k: v for k, v in r.items() if not k.startswith("perf/")} for r in rows]  # noqa: E731
     assert strip(read_metrics(straight)) == strip(read_metrics(part))
+    # the resumed run writes the checkpoints the straight one wrote, none more at its first update
+    names = lambda run: sorted(p.name for p in (run / "checkpoints").iterdir())  # noqa: E731
+    assert names(part) == names(straight)
 
 
 def test_resume_with_other_options_is_refused(tmp_path):
