@@ -34,6 +34,9 @@ pytestmark = pytest.mark.xdist_group("study")  # one worker runs the tiny study 
 
 ROOT = Path(__file__).resolve().parents[1]
 STUDIES = sorted((ROOT / "experiments" / "studies").glob("*.toml"))
+_ROWS = [line.split("|") for line in (ROOT / "docs" / "study.md").read_text().splitlines()]
+DOCUMENTED_JOBS = {r[1].strip(): r[-2].strip() for r in _ROWS if len(r) > 3 and r[1].strip().endswith(".toml`")}
+"""docs/study.md's table of committed specs: `name.toml` -> its jobs column."""
 
 TINY_ENV = ["--obs", "kin", "--act", "pid", "--agents", "2", "--episode-steps", "8"]
 TINY_FT = [
@@ -185,9 +188,7 @@ def test_committed_studies_dry_run(spec, tmp_path, capsys):
             assert argv[argv.index("--out") + 1] == str(task.members[0].out.parent)
     assert not (tmp_path / "s").exists()  # a dry run writes nothing
     # docs/study.md's table of committed specs names this spec with its job count
-    rows = [line.split("|") for line in (ROOT / "docs" / "study.md").read_text().splitlines()]
-    counts = {r[1].strip(): r[-2].strip() for r in rows if len(r) > 3 and r[1].strip().endswith(".toml`")}
-    assert counts.get(f"`{spec.name}`") == str(len(study.jobs)), f"docs/study.md's table: {spec.name}"
+    assert DOCUMENTED_JOBS.get(f"`{spec.name}`") == str(len(study.jobs)), f"docs/study.md's table: {spec.name}"
 
 
 def _cli(argv: list[str]) -> int:
