@@ -309,8 +309,9 @@ class RunDir:
         return last_checkpoint(self.path)
 
     def truncate_metrics(self, step: int) -> None:
-        """On resume: drop metric rows logged after the checkpoint being resumed, in ``metrics.jsonl`` and in
-        TensorBoard (a new event file whose ``purge_step`` makes TensorBoard discard the later events)."""
+        """On resume: drop metric rows logged after the checkpoint being resumed (``step``; -1 for a run with no
+        checkpoint, which starts over), in ``metrics.jsonl`` and in TensorBoard (a new event file whose
+        ``purge_step`` makes TensorBoard discard the later events)."""
         self._metrics.close()
         f = self.path / "metrics.jsonl"
         rows = [ln for ln in f.read_text().splitlines() if ln.strip() and json.loads(ln)["step"] <= step]

@@ -684,6 +684,7 @@ class FinetuneJob:
                     f"(training state is restored exactly)"
                 )
         elif cfg.resume:
+            run.truncate_metrics(-1)  # the rows of the attempt that stopped before its first checkpoint
             print(f"resume: {cfg.out} has no checkpoint yet; starting from the beginning")
 
     @property

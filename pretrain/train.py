@@ -602,8 +602,8 @@ def _open_run(cfg: PretrainConfig, dist_info: Dist, objective: Objective, opt, s
         start = int(state["step"])
         if dist_info.world > 1:  # every process restored rank 0's RNG
             torch.manual_seed(process_stream_seed(cfg.seed, dist_info.rank, start))
-        if run is not None:
-            run.truncate_metrics(start)
+    if run is not None and cfg.resume:  # without a checkpoint the run starts over: every earlier row goes
+        run.truncate_metrics(start if last is not None else -1)
     return run, ckpt, start
 
 

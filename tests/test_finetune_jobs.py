@@ -118,14 +118,16 @@ def _weights(run: Path) -> dict[str, torch.Tensor]:
     return out
 
 
-@pytest.mark.parametrize("algo", ["mappo", "mat"])
-def test_resume_after_a_crash_is_exact(tmp_path, monkeypatch, algo):
-    """A run killed after its checkpoint at step 32 and resumed equals one that ran straight through:
-    weights, optimiser moments, value normaliser, learning-rate schedule and metrics."""
+@pytest.mark.parametrize("algo,checkpoint_every", [("mappo", 32), ("mat", 32), ("mappo", 64)])
+def test_resume_after_a_crash_is_exact(tmp_path, monkeypatch, algo, checkpoint_every):
+    """A run killed after its checkpoint at step 32 (or, checkpointing every 64, before its first) and resumed
+    equals one that ran straight through: weights, optimiser moments, value normaliser, learning-rate schedule and
+    metrics (the rows the killed attempt logged are not repeated)."""
     import ma2cl.finetune.train as train
 
     env = EnvConfig(env="mamujoco/HalfCheetah-2x3", episode_steps=8)
-    kw = dict(algo=algo, steps=64, checkpoint_every=32, lr_decay=True, aux="ma2cl" if algo == "mat" else "none")
+    aux = "ma2cl" if algo == "mat" else "none"
+    kw = dict(algo=algo, steps=64, checkpoint_every=checkpoint_every, lr_decay=True, aux=aux)
     straight = finetune(tiny(env, tmp_path / "straight", **kw))
 
     real_update, calls = train.Learner.update, []
@@ -140,6 +142,7 @@ def test_resume_after_a_crash_is_exact(tmp_path, monkeypatch, algo):
     with pytest.raises(KeyboardInterrupt):
         finetune(tiny(env, tmp_path / "resumed", **kw))
     monkeypatch.setattr(train.Learner, "update", real_update)
+    assert read_metrics(tmp_path / "resumed")  # the killed attempt logged rows
     part = finetune(tiny(env, tmp_path / "resumed", resume=True, **kw))
     a, b = _weights(straight), _weights(part)
     assert a.keys() == b.keys()

@@ -248,6 +248,13 @@ def test_resume_reproduces_an_uninterrupted_run(team_data, tmp_path, objective):
         return [{k: v for k, v in r.items() if k != "samples_per_s"} for r in rows]
 
     assert strip(read_metrics(full)) == strip(read_metrics(part))
+    # Interrupted before its first checkpoint: the resumed run starts over and keeps none of the earlier rows.
+    if objective == "ma2cl":
+        early = tmp_path / "early"
+        shutil.copytree(full, early, symlinks=True)
+        shutil.rmtree(early / "checkpoints")
+        pretrain(_cfg(team_data, early, objective=objective, resume=True, workers=0))
+        assert strip(read_metrics(full)) == strip(read_metrics(early))
 
 
 def test_seeds_make_the_runs_of_each_seed_and_resume_the_unfinished_ones(team_data, tmp_path, capsys):
