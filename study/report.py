@@ -1,14 +1,14 @@
 """A study's results: per environment x algorithm, every variant's final evaluation return over its seeds (IQM with a
-stratified bootstrap 95% interval, ``core/stats.py``), the probability that it improves on ``scratch``, IQM
-sample-efficiency curves and the performance profile of the final returns; written as ``DIR/report.json``,
-``DIR/report.md`` and figures ``DIR/report/*.png``.
+stratified bootstrap 95% interval, ``core/stats.py``), the probability that it improves on ``scratch`` (and A on B
+for the spec's ``compare`` pairs), IQM sample-efficiency curves and the performance profile of the final returns;
+written as ``DIR/report.json``, ``DIR/report.md`` and figures ``DIR/report/*.png``.
 
     ma2cl study experiments/studies/pilot-flock.toml --out runs/studies/pilot-flock --report-only
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from functools import partial
 from pathlib import Path
 from typing import Any
@@ -68,10 +68,16 @@ def _variant_curves(jobs: list[Job]) -> tuple[np.ndarray, np.ndarray] | None:
     return values, np.array(common)
 
 
-def cell_report(variants: dict[str, list[Job]], seed: int = 0, reference: tuple[float, float] | None = None) -> dict:
+def cell_report(
+    variants: dict[str, list[Job]],
+    seed: int = 0,
+    reference: tuple[float, float] | None = None,
+    compare: Sequence[tuple[str, str]] = (),
+) -> dict:
     """One environment x algorithm: aggregates of the final returns, P(> scratch), the curves, the performance
     profile; with ``reference`` (the returns that score 0 and 1) also the normalised final returns, which the
-    profile is then of."""
+    profile is then of; for each pair (A, B) of ``compare`` that both ran here, P(A > B) of the final returns and
+    of the means over evaluations (``"A > B": {"final": ..., "mean_over_evals": ...}``)."""
     from ma2cl.core.stats import (
         aggregate,
         normalise,
@@ -96,6 +102,15 @@ def cell_report(variants: dict[str, list[Job]], seed: int = 0, reference: tuple[
         }
         report["improvement_over_scratch_mean_over_evals"] = {
             v: probability_of_improvement(x, overall[BASELINE], seed=seed) for v, x in overall.items() if v != BASELINE
+        }
+    pairs = [(a, b) for a, b in compare if a in finals and b in finals]
+    if pairs:
+        report["improvement"] = {
+            f"{a} > {b}": {
+                "final": probability_of_improvement(finals[a], finals[b], seed=seed),
+                "mean_over_evals": probability_of_improvement(overall[a], overall[b], seed=seed),
+            }
+            for a, b in pairs
         }
     scores = finals
     if reference is not None and finals:
@@ -139,7 +154,7 @@ def markdown(study: Study, cells: dict[str, dict]) -> str:
 def cell_tables(cells: dict[str, dict], level: int = 2) -> list[str]:
     """One table per environment x algorithm (a heading of ``level``): each variant's runs and final step; the IQM
     of its final return and of its mean return over all evaluations, each with its 95% interval and the
-    probability of beating scratch (with its interval)."""
+    probability of beating scratch (with its interval); then the spec's ``compare`` pairs, if any."""
 
     def interval(agg: dict | None) -> str:
         return f"{agg['iqm']:.1f} [{agg['iqm_ci'][0]:.1f}, {agg['iqm_ci'][1]:.1f}]" if agg else "-"
@@ -171,6 +186,11 @@ def cell_tables(cells: dict[str, dict], level: int = 2) -> list[str]:
                 + f"{probability(p_final)} | {interval(overall)} | {probability(p_overall)} |"
             )
         lines.append("")
+        if rep.get("improvement"):
+            lines += ["| comparison | P(final) | P(mean over evaluations) |", "| --- | --- | --- |"]
+            for pair, p in rep["improvement"].items():
+                lines.append(f"| {pair} | {probability(p['final'])} | {probability(p['mean_over_evals'])} |")
+            lines.append("")
         if norm:
             lines += [
                 f"Normalised final return: 0 at a return of {norm['low']:.1f}, 1 at {norm['high']:.1f} (the mean "
@@ -236,7 +256,7 @@ def write_report(study: Study, out: Path) -> dict:
     from ma2cl.core.stats_plots import plot_performance_profile, plot_probability_of_improvement, plot_sample_efficiency
 
     cells = {
-        f"{env}/{algo}": cell_report(v, reference=reference_returns(study, env))
+        f"{env}/{algo}": cell_report(v, reference=reference_returns(study, env), compare=study.compare)
         for (env, algo), v in sorted(_cells(study, out).items())
     }
     figures = out / "report"
@@ -247,8 +267,9 @@ def write_report(study: Study, out: Path) -> dict:
             iqm, steps = rep["curves"]["iqm"], rep["curves"]["steps"]
             fig = panel_figure(iqm, partial(plot_sample_efficiency, steps=steps))
             fig.savefig(figures / f"curves-{slug}.png", dpi=120)
-        if rep.get("improvement_over_scratch"):
-            pairs = {f"{v} > scratch": p for v, p in rep["improvement_over_scratch"].items()}
+        if rep.get("improvement_over_scratch") or rep.get("improvement"):
+            pairs = {f"{v} > scratch": p for v, p in rep.get("improvement_over_scratch", {}).items()}
+            pairs |= {pair: p["final"] for pair, p in rep.get("improvement", {}).items()}
             plot_probability_of_improvement(pairs).savefig(figures / f"improvement-{slug}.png", dpi=120)
         if "profile" in rep:
             draw = partial(plot_performance_profile, xlabel=f"{rep['profile_of']} tau")

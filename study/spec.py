@@ -24,6 +24,7 @@ A study is four stages of ordinary jobs (collect, pretrain, finetune, probe), ea
     algo_args = {mat = ["--clip", "0.2"]}  # runs of that algorithm
     env_args = {}                          # runs on that environment
     normalise = {"mamujoco/HalfCheetah-6x1" = ["{collect.random}", "{collect.expert}"]}  # score 0 and 1
+    compare = [["ma2cl-frozen", "untrained-frozen"]]  # P(A > B) in the report, beside every P(> scratch)
 
     [finetune.variants]
     scratch = []
@@ -108,6 +109,9 @@ class Study:
     """The ``[study]`` table (seeds, cpus, gpus, description, ...)."""
     normalise: dict[str, tuple[Path, Path]] = field(default_factory=dict)
     """``[finetune] normalise``: environment slug -> the datasets whose mean returns are its scores' 0 and 1."""
+    compare: list[tuple[str, str]] = field(default_factory=list)
+    """``[finetune] compare``: pairs of variants (A, B) whose probability P(A > B) the report gives, besides every
+    variant's P(> scratch)."""
 
     def stage(self, name: str) -> list[Job]:
         return [j for j in self.jobs if j.stage == name]
@@ -278,6 +282,7 @@ def load_study(path: Path, out: Path, _seen: tuple[Path, ...] = ()) -> Study:
     if "finetune" in data:
         study.jobs += _finetune_jobs(r, data["finetune"], Path(out), seeds, cpus, gpus, outputs)
         study.normalise = _normalise(r, data["finetune"], outputs)
+        study.compare = _compare(r, data["finetune"])
     if not study.jobs:
         raise UserError(
             f"{path}: no jobs (expected [collect.NAME], [pretrain.NAME], [train.NAME], [probe.NAME] or [finetune])"
@@ -425,6 +430,25 @@ def _normalise(r: SpecReader, table: dict, outputs: dict) -> dict[str, tuple[Pat
     return found
 
 
+def _compare(r: SpecReader, table: dict) -> list[tuple[str, str]]:
+    """``compare = [["A", "B"], ...]``: pairs of distinct variants of the grid (e.g. a pretrained encoder frozen
+    and the untrained one frozen, its control)."""
+    where = "finetune.compare"
+    pairs = table.get("compare", [])
+    if not isinstance(pairs, list):
+        raise r.fail(where, f"{pairs!r}: expected a list of [variant, variant] pairs")
+    names = list(table["variants"])
+    found = []
+    for pair in pairs:
+        if not (isinstance(pair, list) and len(pair) == 2 and pair[0] != pair[1]):
+            raise r.fail(where, f"{pair!r}: expected a pair of two different variant names")
+        unknown = [n for n in pair if n not in names]
+        if unknown:
+            raise r.fail(where, f"{unknown[0]!r}: not a variant of [finetune.variants] ({', '.join(names)})")
+        found.append((str(pair[0]), str(pair[1])))
+    return found
+
+
 def _per_key_args(r: SpecReader, where: str, table: Any, keys: list[str]) -> dict[str, list[str]]:
     """``algo_args`` / ``env_args``: a table of argument lists for keys of the grid."""
     t = r.table(where, table, tuple(keys))
@@ -435,7 +459,7 @@ def _finetune_jobs(
     r: SpecReader, table: Any, out: Path, seeds: list[int], cpus: float, gpus: float, outputs: dict
 ) -> list[Job]:
     """The grid env x algo x variant x seed."""
-    keys = ("envs", "algos", "args", "algo_args", "env_args", "variants", "cpus", "gpus", "normalise")
+    keys = ("envs", "algos", "args", "algo_args", "env_args", "variants", "cpus", "gpus", "normalise", "compare")
     t = r.table("finetune", table, keys)
     envs = r.strings("finetune.envs", t.get("envs", []), runner_flags=False)
     algos = r.strings("finetune.algos", t.get("algos", ["mappo"]), runner_flags=False)

@@ -486,6 +486,40 @@ def test_normalised_report_is_the_affine_map_of_the_returns(local_study):
     assert norm["profile"]["scratch"]["fraction"] == raw["profile"]["scratch"]["fraction"]  # same order of runs
 
 
+def test_compare_names_pairs_of_the_grids_variants(tmp_path):
+    head = '[finetune]\nenvs = ["drones/flock"]\n'
+    tail = "[finetune.variants]\nscratch = []\nfrozen = []\nuntrained = []\n"
+    spec = write(tmp_path, head + 'compare = [["frozen", "untrained"], ["untrained", "scratch"]]\n' + tail)
+    assert load_study(spec, tmp_path / "out").compare == [("frozen", "untrained"), ("untrained", "scratch")]
+    for bad, message in [
+        ('[["frozen", "nope"]]', "'nope': not a variant of \\[finetune.variants\\] \\(scratch, frozen, untrained\\)"),
+        ('[["frozen", "frozen"]]', "expected a pair of two different variant names"),
+        ('[["frozen"]]', "expected a pair of two different variant names"),
+        ('"frozen"', "expected a list of \\[variant, variant\\] pairs"),
+    ]:
+        spec = write(tmp_path, head + f"compare = {bad}\n" + tail)
+        with pytest.raises(UserError, match=r"\[finetune.compare\]: .*" + message):
+            load_study(spec, tmp_path / "out")
+
+
+def test_compared_pairs_are_the_probability_of_one_variant_over_another(local_study):
+    from ma2cl.study.report import _cells, cell_report, cell_tables
+
+    spec, out = local_study
+    variants = next(iter(_cells(load_study(spec, out), out).values()))
+    rep = cell_report(variants, compare=[("frozen", "scratch"), ("scratch", "frozen"), ("frozen", "absent")])
+    assert list(rep["improvement"]) == ["frozen > scratch", "scratch > frozen"]  # a pair that did not run is left out
+    forward, backward = rep["improvement"]["frozen > scratch"], rep["improvement"]["scratch > frozen"]
+    assert forward["final"] == rep["improvement_over_scratch"]["frozen"]  # the same comparison, the same bootstrap
+    assert forward["mean_over_evals"] == rep["improvement_over_scratch_mean_over_evals"]["frozen"]
+    for key in ("final", "mean_over_evals"):  # ties count one half: P(A > B) + P(B > A) = 1
+        assert forward[key]["probability"] + backward[key]["probability"] == pytest.approx(1.0)
+    p = forward["final"]
+    row = f"| frozen > scratch | {p['probability']:.2f} [{p['ci'][0]:.2f}, {p['ci'][1]:.2f}] |"
+    assert any(line.startswith(row) for line in cell_tables({"flock/mappo": rep}))
+    assert "improvement" not in cell_report(variants)
+
+
 def test_report_leaves_out_runs_not_finished(local_study, capsys):
     from ma2cl.study.report import _cells
 
