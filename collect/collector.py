@@ -28,7 +28,6 @@ import os
 import queue
 import re
 import shutil
-import signal
 import threading
 import time
 from collections.abc import Callable
@@ -44,7 +43,7 @@ from ma2cl.collect.policies import BehaviourPolicy, make_policy, policy_record
 from ma2cl.collect.registry import EnvOptions, make_env, options_from_json
 from ma2cl.core.config import to_dict
 from ma2cl.core.env import TeamEnv, TeamSpec
-from ma2cl.core.errors import UserError
+from ma2cl.core.errors import UserError, process_exit
 from ma2cl.core.progress import progress
 from ma2cl.core.seeds import collection_episode_seed
 from ma2cl.datasets.format import MANIFEST, SHARD_LIMITS, Episode
@@ -393,12 +392,8 @@ def _failure_message(out: Path, e: _ShardWriteFailed | _WorkerDied, reported: in
     if isinstance(e, _WorkerDied) and e.ray_reason:
         return f"collect: the Ray task writing {out / e.shard} died ({e.ray_reason}{_low_disk(out)}); {kept}: {rerun}"
     if isinstance(e, _WorkerDied):
-        code = e.exitcode
-        how = f"exit code {code}" if code >= 0 else f"killed by signal {-code}"
-        if -code in {int(sig) for sig in signal.Signals}:
-            how = f"killed by {signal.Signals(-code).name}"
-        hint = ", e.g. out of memory" if code == -signal.SIGKILL else ""
-        return f"collect: the worker writing {out / e.shard} died ({how}{hint}{_low_disk(out)}); {kept}: {rerun}"
+        how = process_exit(e.exitcode)
+        return f"collect: the worker writing {out / e.shard} died ({how}{_low_disk(out)}); {kept}: {rerun}"
     if e.code == errno.ENOSPC or "No space left" in e.reason:
         return f"--out {out}: disk full while writing {e.shard} ({e.reason}); {kept}: free space, then {rerun}"
     return f"--out {out}: writing {e.shard} failed ({e.reason}); {kept}: fix that, then {rerun}"

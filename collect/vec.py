@@ -21,6 +21,7 @@ import numpy as np
 
 from ma2cl.collect.registry import EnvOptions, make_env
 from ma2cl.core.env import TeamSpec, TeamStep
+from ma2cl.core.errors import UserError, process_exit
 from ma2cl.core.seeds import EpisodeSeeds
 
 
@@ -45,6 +46,10 @@ class TeamBatch:
     @property
     def done(self) -> np.ndarray:
         return self.terminated | self.truncated
+
+
+class WorkerDied(UserError):
+    """An environment worker process ended without being asked to (killed, e.g. by the out-of-memory killer)."""
 
 
 def _alive(pid: int) -> bool:
@@ -149,7 +154,7 @@ class VecTeamEnv:
     ):
         if n_envs < 1:
             raise ValueError(f"n_envs {n_envs}: expected at least 1")
-        self.n_envs = n_envs
+        self.n_envs, self.env_id = n_envs, cfg.env
         self.seed_fn = seed_fn or EpisodeSeeds(seed)
         self._procs, self._conns, self._local = [], [], []
         n_workers = default_workers(n_envs) if workers is None else min(int(workers), n_envs)
@@ -174,19 +179,39 @@ class VecTeamEnv:
             self.spec = self._local[0].env.spec
 
     def _recv(self, conn):
-        status, payload = conn.recv()
+        try:
+            status, payload = conn.recv()
+        except (EOFError, OSError):  # the worker's end of the pipe closed: it died
+            raise self._died(self._conns.index(conn)) from None
         if status == "error":
             self.close()
             raise payload
         return payload
+
+    def _send(self, p: int, message: tuple) -> None:
+        try:
+            self._conns[p].send(message)
+        except OSError:
+            raise self._died(p) from None
+
+    def _died(self, p: int) -> WorkerDied:
+        """The error for worker ``p``, which stopped answering; closes the others."""
+        proc, ks = self._procs[p], self.slices[p]
+        proc.join(timeout=5)
+        error = WorkerDied(
+            f"environment worker {p} of {len(self._procs)} (pid {proc.pid}, environments {ks[0]}-{ks[-1]} of "
+            f"{self.n_envs}, {self.env_id}) died ({process_exit(proc.exitcode)})"
+        )
+        self.close()
+        return error
 
     def _all(self, cmd: str, actions: np.ndarray | None = None) -> TeamBatch:
         if self._local:
             if cmd == "reset":
                 return _stack([e.reset() for e in self._local])
             return _stack([e.step(a) for e, a in zip(self._local, actions)])  # type: ignore[arg-type]
-        for c, ks in zip(self._conns, self.slices):
-            c.send((cmd, None if actions is None else actions[ks[0] : ks[-1] + 1]))
+        for p, ks in enumerate(self.slices):
+            self._send(p, (cmd, None if actions is None else actions[ks[0] : ks[-1] + 1]))
         return _concat([self._recv(c) for c in self._conns])
 
     def reset(self) -> TeamBatch:

@@ -38,6 +38,7 @@ from ma2cl.finetune.train import (
     FinetuneJob,
     NonFiniteUpdate,
     PhaseTimes,
+    continue_hint,
     epoch_minibatches,
     given,
     legacy_defaults,
@@ -546,12 +547,13 @@ def finetune_seeds(cfg: FinetuneConfig) -> Path:
                 flush=True,
             )
             return Path(cfg.out)
-        batch.start_envs()
-        while not batch.done:
-            times = PhaseTimes()
-            finished = batch.rollout(times)
-            metrics = batch.update(times)
-            batch.log(metrics, finished, times)
+        with continue_hint(Path(cfg.out)):
+            batch.start_envs()
+            while not batch.done:
+                times = PhaseTimes()
+                finished = batch.rollout(times)
+                metrics = batch.update(times)
+                batch.log(metrics, finished, times)
         batch.bar.close()
         for s, job in enumerate(batch.jobs):
             with batch.streams.use(s):

@@ -15,6 +15,7 @@ boundary), adds ``aux_weight`` x the auxiliary loss, and updates the EMA targets
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import math
 import time
@@ -935,6 +936,20 @@ class FinetuneJob:
             self.run.close()
 
 
+@contextlib.contextmanager
+def continue_hint(out: Path) -> Iterator[None]:
+    """An environment worker that died (e.g. killed out of memory) as one line saying how to continue."""
+    from ma2cl.collect.vec import WorkerDied
+
+    try:
+        yield
+    except WorkerDied as e:
+        raise UserError(
+            f"finetune: {e}; the checkpoints in {out} are kept: run the same command with --resume to continue "
+            f"from the last one (fewer --envs or --seeds per process need less memory)"
+        ) from None
+
+
 def finetune(cfg: FinetuneConfig) -> Path:
     """Train (or resume) one fine-tuning run; returns the run directory.
 
@@ -956,12 +971,13 @@ def finetune(cfg: FinetuneConfig) -> Path:
         )
         return job.run.path
     try:
-        job.start_envs()
-        while not job.done:
-            times = PhaseTimes()
-            finished = job.rollout(times)
-            metrics = job.update(times)
-            job.log(metrics, finished, times)
+        with continue_hint(job.run.path):
+            job.start_envs()
+            while not job.done:
+                times = PhaseTimes()
+                finished = job.rollout(times)
+                metrics = job.update(times)
+                job.log(metrics, finished, times)
         job.finish()
     finally:
         job.close()

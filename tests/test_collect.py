@@ -181,3 +181,22 @@ def test_vec_env_results_do_not_depend_on_the_number_of_workers():
         vec.reset()
         with pytest.raises(ValueError, match="expected 2 rows"):
             vec.step(actions[0])
+
+
+@pytest.mark.parametrize("kill", ["SIGKILL", "SIGTERM"])
+def test_a_killed_vec_env_worker_is_one_error_naming_it_and_how_it_ended(kill):
+    from ma2cl.collect.vec import VecTeamEnv, WorkerDied
+
+    cfg = MamujocoOptions(env="mamujoco/Hopper-3x1", episode_steps=4)
+    vec = VecTeamEnv(cfg, n_envs=3, seed=7, workers=2)
+    vec.reset()
+    victim, survivor = vec._procs
+    os.kill(victim.pid, getattr(signal, kill))
+    victim.join(timeout=10)
+    how = "killed by SIGKILL, e.g. out of memory" if kill == "SIGKILL" else "killed by SIGTERM"
+    with pytest.raises(WorkerDied) as e:
+        vec.step(np.zeros((3, 3, 1), np.float32))
+    assert str(e.value) == (
+        f"environment worker 0 of 2 (pid {victim.pid}, environments 0-1 of 3, mamujoco/Hopper-3x1) died ({how})"
+    )
+    assert not survivor.is_alive() and vec._procs == []  # the other worker is closed with it

@@ -175,6 +175,39 @@ def _assert_phase_timings_fit_between_log_rows(run: Path) -> None:
         assert r["perf/rollout_s"] + r["perf/update_s"] <= end - begin + 1e-9
 
 
+@pytest.mark.parametrize("seeds", [(), (0, 1)])
+def test_a_killed_env_worker_stops_the_run_in_one_line_and_resume_finishes_it(tmp_path, monkeypatch, seeds):
+    import os
+    import signal
+
+    from ma2cl.collect.vec import VecTeamEnv
+
+    real_step, calls = VecTeamEnv.step, []
+
+    def step_then_kill(self, actions):  # the worker dies (SIGKILL, as the out-of-memory killer does) mid-rollout
+        calls.append(1)
+        if len(calls) == 12:
+            os.kill(self._procs[0].pid, signal.SIGKILL)
+            self._procs[0].join(timeout=10)
+        return real_step(self, actions)
+
+    monkeypatch.setattr(VecTeamEnv, "step", step_then_kill)
+    cfg = tiny(drones("kin"), tmp_path / "run", workers=1, seeds=seeds)
+    with pytest.raises(UserError) as e:
+        finetune(cfg)
+    out = tmp_path / "run"
+    assert str(e.value).startswith("finetune: environment worker 0 of 1 (pid ")
+    assert str(e.value).endswith(
+        f"drones/leader_follower) died (killed by SIGKILL, e.g. out of memory); the checkpoints in "
+        f"{out} are kept: run the same command with --resume to continue from "
+        f"the last one (fewer --envs or --seeds per process need less memory)"
+    )
+    monkeypatch.undo()
+    finetune(dataclasses.replace(cfg, resume=True))
+    for run in [out / f"seed-{s}" for s in seeds] or [out]:
+        assert [r["step"] for r in read_metrics(run) if "train/policy_loss" in r] == [16, 32]
+
+
 def test_worker_processes_eval_cli_plot_and_behaviour_policy(tmp_path, capsys):
     env = EnvConfig(env="mamujoco/HalfCheetah-2x3", episode_steps=8)
     run = finetune(tiny(env, tmp_path / "run", algo="mat", workers=1))
