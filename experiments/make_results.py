@@ -25,7 +25,7 @@ DOCS = ROOT / "docs"
 RESULTS = ROOT / "experiments" / "results"
 FIGURES = {
     "curves": "IQM evaluation return vs steps, 95% bands",
-    "improvement": "P(> scratch)",
+    "improvement": "P(final return of A > B), 95% intervals",
     "profile": "fraction of runs with final return > tau, 95% bands",
 }
 """What each kind of the report's figures (study/report.py) shows, for its caption."""

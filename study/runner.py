@@ -58,6 +58,9 @@ class StudyConfig:
     batch_seeds: bool = True
     """Run the seeds of one fine-tuning configuration as one batched process (ma2cl finetune --seeds; each seed's
     run directory is the same as a separate run's); --no-batch-seeds = one process per seed."""
+    seeds_per_process: int = 0
+    """With batched seeds, at most this many in one process (0 = all of a configuration's seeds): e.g. 5 where
+    a batch's environments would not fit in memory (10 Flock seeds hold 200 PyBullet clients, about 6.4 GB)."""
     rerun_changed: bool = False
     """Run again the finished jobs whose arguments the spec has changed since, and every job that uses their
     outputs (their outputs are deleted first); without it such a study is refused."""
@@ -183,16 +186,22 @@ class Task:
         ]
 
 
-def group_tasks(jobs: list[Job], out: Path, batch_seeds: bool) -> list[Task]:
-    """The jobs as tasks: with ``batch_seeds``, fine-tuning runs that differ only in their seed (same arguments,
-    same parent directory, all new or all interrupted) share one process."""
+def group_tasks(jobs: list[Job], out: Path, seeds_per_process: int = 0) -> list[Task]:
+    """The jobs as tasks: fine-tuning runs that differ only in their seed (same arguments, same parent directory,
+    all new or all interrupted) share one process, at most ``seeds_per_process`` of them (0 = all; 1 = a process
+    per run)."""
     groups: dict[tuple, list[Job]] = {}
     for job in jobs:
         resume = job_status(out, job) == "resume"
-        seeded = batch_seeds and job.stage == "finetune" and job.seed is not None and job.out.name == f"seed-{job.seed}"
-        key = (job.stage, job.args, job.out.parent, resume) if seeded else (job.id, resume)
+        seeded = job.stage == "finetune" and job.seed is not None and job.out.name == f"seed-{job.seed}"
+        key = (job.stage, job.args, job.out.parent, resume) if seeded and seeds_per_process != 1 else (job.id, resume)
         groups.setdefault(key, []).append(job)
-    return [Task(tuple(members), key[-1]) for key, members in groups.items()]
+    size = seeds_per_process or max(map(len, groups.values()), default=1)
+    return [
+        Task(tuple(members[i : i + size]), key[-1])
+        for key, members in groups.items()
+        for i in range(0, len(members), size)
+    ]
 
 
 def command_line(task: Task) -> list[str]:
@@ -261,19 +270,19 @@ class RayBackend:
             self.ray.cancel(ref, force=True)
 
 
-def dry_run(study: Study, out: Path, batch_seeds: bool = True) -> None:
+def dry_run(study: Study, out: Path, seeds_per_process: int = 0) -> None:
     """One line per process the study would start (a job, or a configuration's seeds): its status and command."""
     changed = changed_jobs(study, out)
     pending = [j for j in study.jobs if job_status(out, j) != "done"]
     for job in (j for j in study.jobs if job_status(out, j) == "done"):
         note = f" (changed: {changed[job.id]}; --rerun-changed runs it again)" if job.id in changed else ""
         print(f"{'done':<6} {job.id}{note}")
-    for task in group_tasks(pending, out, batch_seeds):
+    for task in group_tasks(pending, out, seeds_per_process):
         print(f"{'resume' if task.resume else 'start':<6} {task.id}: ma2cl {' '.join(task.argv())}")
     counts = {s: sum(job_status(out, j) == s for j in study.jobs) for s in ("start", "resume", "done")}
     print(
         f"study {study.name}: {len(study.jobs)} jobs ({', '.join(f'{v} to {k}' for k, v in counts.items())}) in "
-        f"{len(group_tasks(pending, out, batch_seeds))} processes"
+        f"{len(group_tasks(pending, out, seeds_per_process))} processes"
     )
 
 
@@ -337,7 +346,7 @@ class Progress:
         print(f"study: [{self.finished}/{self.total}] {task.id} {state} in {seconds:.0f} s", flush=True)
 
 
-def schedule(study: Study, out: Path, backend, stages: tuple[str, ...], batch_seeds: bool = True) -> list[str]:
+def schedule(study: Study, out: Path, backend, stages: tuple[str, ...], seeds_per_process: int = 0) -> list[str]:
     """Start every unfinished job of ``stages`` as soon as the jobs it refers to are done (the ready ones grouped
     into tasks: :func:`group_tasks`); -> ids of the jobs that failed or could not start."""
     todo = {j.id: j for j in study.jobs if j.stage in stages and job_status(out, j) != "done"}
@@ -353,7 +362,7 @@ def schedule(study: Study, out: Path, backend, stages: tuple[str, ...], batch_se
                     blocked.append(todo.pop(job.id).id)
                 elif all(_is_done(out, study, d) for d in job.deps):
                     ready.append(todo.pop(job.id))
-            for task in group_tasks(ready, out, batch_seeds):
+            for task in group_tasks(ready, out, seeds_per_process):
                 backend.submit(task, command_line(task), str(out / "logs" / (task.id + ".log")))
             if not backend.running:  # what is left waits on jobs outside --stages that have not run
                 for job in todo.values():
@@ -371,10 +380,13 @@ def run_study(cfg: StudyConfig) -> Path:
     unknown = [s for s in cfg.stages if s not in STAGES]
     if unknown:
         raise UserError(f"--stages {' '.join(unknown)}: expected some of {', '.join(STAGES)}")
+    if cfg.seeds_per_process < 0:
+        raise UserError(f"--seeds-per-process {cfg.seeds_per_process}: expected 0 (all of a configuration's) or more")
+    per_process = cfg.seeds_per_process if cfg.batch_seeds else 1
     out = Path(cfg.out)
     study = load_study(cfg.spec, out)
     if cfg.dry_run:
-        dry_run(study, out, cfg.batch_seeds)
+        dry_run(study, out, per_process)
         return out
     if cfg.report_only:
         from ma2cl.study.report import write_report
@@ -388,7 +400,7 @@ def run_study(cfg: StudyConfig) -> Path:
         record(out, study)
         backend = RayBackend(cfg.ray) if cfg.ray else LocalBackend(cfg.jobs or default_slots(study))
         t0 = time.perf_counter()
-        failed = schedule(study, out, backend, tuple(cfg.stages), cfg.batch_seeds)
+        failed = schedule(study, out, backend, tuple(cfg.stages), per_process)
     finished = sum(job_status(out, j) == "done" for j in study.jobs)
     print(
         f"study {study.name}: {finished}/{len(study.jobs)} jobs done in {time.perf_counter() - t0:.0f} s; "

@@ -127,6 +127,26 @@ def test_a_variant_may_have_its_own_seeds(tmp_path):
         load_study(bad, tmp_path / "out")
 
 
+def test_seeds_per_process_splits_a_configurations_seeds_in_order(tmp_path):
+    spec = write(
+        tmp_path, '[study]\nseeds = [0, 1, 2, 3, 4]\n[finetune]\nenvs = ["drones/flock"]\n[finetune.variants]\na = []\n'
+    )
+    jobs = load_study(spec, tmp_path / "s").jobs
+    chunks = {n: [[j.seed for j in t.members] for t in group_tasks(jobs, tmp_path / "s", n)] for n in (0, 1, 2, 5, 9)}
+    assert chunks == {
+        0: [[0, 1, 2, 3, 4]],
+        1: [[0], [1], [2], [3], [4]],
+        2: [[0, 1], [2, 3], [4]],
+        5: [[0, 1, 2, 3, 4]],
+        9: [[0, 1, 2, 3, 4]],
+    }
+    argv = [t.argv() for t in group_tasks(jobs, tmp_path / "s", 2)]
+    assert [a[a.index("--seeds") + 1 : a.index("--out")] for a in argv[:2]] == [["0", "1"], ["2", "3"]]
+    assert "--seeds" not in argv[2] and argv[2][argv[2].index("--seed") + 1] == "4"  # one seed: a plain run
+    with pytest.raises(UserError, match=r"--seeds-per-process -1: expected 0 \(all of a configuration's\) or more"):
+        run_study(StudyConfig(spec=spec, out=tmp_path / "s", seeds_per_process=-1, dry_run=True))
+
+
 @pytest.mark.parametrize(
     "text, message",
     [
@@ -170,7 +190,7 @@ def test_committed_studies_dry_run(spec, tmp_path, capsys):
     main_code = _cli(["study", str(spec), "--out", str(tmp_path / "s"), "--dry-run"])
     lines = capsys.readouterr().out.splitlines()
     study = load_study(spec, tmp_path / "s")
-    tasks = group_tasks(study.jobs, tmp_path / "s", batch_seeds=True)
+    tasks = group_tasks(study.jobs, tmp_path / "s")
     assert main_code == 0
     assert len(lines) == len(tasks) + 1 and sum(len(t.members) for t in tasks) == len(study.jobs)
     assert all(line.startswith("start ") for line in lines[:-1])
