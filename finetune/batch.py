@@ -38,13 +38,13 @@ from ma2cl.finetune.train import (
     FinetuneJob,
     NonFiniteUpdate,
     PhaseTimes,
-    continue_hint,
     epoch_minibatches,
     given,
     legacy_defaults,
     nonfinite_tensors,
     ppo_loss_terms,
     resolve,
+    train_until_done,
 )
 
 
@@ -547,13 +547,7 @@ def finetune_seeds(cfg: FinetuneConfig) -> Path:
                 flush=True,
             )
             return Path(cfg.out)
-        with continue_hint(Path(cfg.out)):
-            batch.start_envs()
-            while not batch.done:
-                times = PhaseTimes()
-                finished = batch.rollout(times)
-                metrics = batch.update(times)
-                batch.log(metrics, finished, times)
+        train_until_done(batch, Path(cfg.out))
         batch.bar.close()
         for s, job in enumerate(batch.jobs):
             with batch.streams.use(s):

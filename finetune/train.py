@@ -15,7 +15,6 @@ boundary), adds ``aux_weight`` x the auxiliary loss, and updates the EMA targets
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import math
 import time
@@ -936,13 +935,19 @@ class FinetuneJob:
             self.run.close()
 
 
-@contextlib.contextmanager
-def continue_hint(out: Path) -> Iterator[None]:
-    """An environment worker that died (e.g. killed out of memory) as one line saying how to continue."""
+def train_until_done(job: Any, out: Path) -> None:
+    """Start the environments of ``job`` (a :class:`FinetuneJob`, or ``batch.SeedBatch`` for ``--seeds``), then
+    rollout, update and log until it holds its steps. An environment worker that dies (e.g. killed out of memory)
+    stops it with one line saying how to continue from the checkpoints in ``out``."""
     from ma2cl.collect.vec import WorkerDied
 
     try:
-        yield
+        job.start_envs()
+        while not job.done:
+            times = PhaseTimes()
+            finished = job.rollout(times)
+            metrics = job.update(times)
+            job.log(metrics, finished, times)
     except WorkerDied as e:
         raise UserError(
             f"finetune: {e}; the checkpoints in {out} are kept: run the same command with --resume to continue "
@@ -971,13 +976,7 @@ def finetune(cfg: FinetuneConfig) -> Path:
         )
         return job.run.path
     try:
-        with continue_hint(job.run.path):
-            job.start_envs()
-            while not job.done:
-                times = PhaseTimes()
-                finished = job.rollout(times)
-                metrics = job.update(times)
-                job.log(metrics, finished, times)
+        train_until_done(job, job.run.path)
         job.finish()
     finally:
         job.close()
