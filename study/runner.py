@@ -194,14 +194,13 @@ def group_tasks(jobs: list[Job], out: Path, seeds_per_process: int = 0) -> list[
     for job in jobs:
         resume = job_status(out, job) == "resume"
         seeded = job.stage == "finetune" and job.seed is not None and job.out.name == f"seed-{job.seed}"
-        key = (job.stage, job.args, job.out.parent, resume) if seeded and seeds_per_process != 1 else (job.id, resume)
+        key = (job.stage, job.args, job.out.parent, resume) if seeded else (job.id, resume)
         groups.setdefault(key, []).append(job)
-    size = seeds_per_process or max(map(len, groups.values()), default=1)
-    return [
-        Task(tuple(members[i : i + size]), key[-1])
-        for key, members in groups.items()
-        for i in range(0, len(members), size)
-    ]
+    tasks = []
+    for key, members in groups.items():
+        size = seeds_per_process or len(members)
+        tasks += [Task(tuple(members[i : i + size]), key[-1]) for i in range(0, len(members), size)]
+    return tasks
 
 
 def command_line(task: Task) -> list[str]:
