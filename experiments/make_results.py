@@ -32,13 +32,14 @@ FIGURES = {
 
 
 def reused_note(compute: dict) -> str:
-    """``, of which N processes (X h) were another study's jobs, reused`` where the report counts some."""
-    n = compute.get("reused_processes", 0)
-    return (
-        f", of which {n} processes ({compute['reused_process_hours']:.2f} h) were another study's jobs, reused"
-        if n
-        else ""
-    )
+    """``, of which N processes (X h) were another study's jobs, reused`` (and ``restored from a report's run
+    records``) where the report counts some."""
+    notes = [
+        f"{compute[f'{kind}_processes']} processes ({compute[f'{kind}_process_hours']:.2f} h) {what}"
+        for kind, what in (("reused", "were another study's jobs, reused"), ("restored", "were restored from a report"))
+        if compute.get(f"{kind}_processes", 0)
+    ]
+    return ", of which " + " and ".join(notes) if notes else ""
 
 
 def study_block(out: Path, docs: Path = DOCS, results: Path = RESULTS) -> tuple[str, list[str]]:

@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from ma2cl.core.jsonio import write_json
+from ma2cl.core.jsonio import read_json, write_json
 from ma2cl.core.runs import read_metrics
 from ma2cl.study.spec import Job, Study
 
@@ -129,14 +129,19 @@ def cell_report(
     return report
 
 
-def reference_returns(study: Study, env: str) -> tuple[float, float] | None:
-    """The mean returns of the spec's ``normalise`` datasets of ``env`` (its slug), once both exist (else None,
-    said on stdout)."""
+def reference_returns(study: Study, env: str, out: Path | None = None) -> tuple[float, float] | None:
+    """The mean returns of the spec's ``normalise`` datasets of ``env`` (its slug), once both exist; where they
+    do not, those a restored report recorded (``DIR/.study/restored.json``, :func:`ma2cl.study.runner.restore`);
+    else None, said on stdout."""
     from ma2cl.datasets.reader import open_dataset
 
     if env not in study.normalise:
         return None
     missing = [p for p in study.normalise[env] if not p.is_dir()]
+    restored = Path(out or ".") / ".study" / "restored.json"
+    if missing and out is not None and restored.is_file() and env in read_json(restored).get("references", {}):
+        low, high = read_json(restored)["references"][env]
+        return float(low), float(high)
     if missing:
         print(f"study {study.name}: {env} scores not normalised: {missing[0]} not collected yet", flush=True)
         return None
@@ -203,23 +208,31 @@ def cell_tables(cells: dict[str, dict], level: int = 2) -> list[str]:
 def compute(out: Path) -> dict:
     """What the study's finished jobs took: processes (a batch of seeds is one) and their summed hours, from the
     done markers (``seconds`` of the process that finished each job); ``reused_*``: those of them that wrote under
-    another directory (a copy of another study's jobs, accepted as done here)."""
-    from ma2cl.core.jsonio import read_json
-
+    another directory (a copy of another study's jobs, accepted as done here); ``restored_*``: those taken from a
+    report's run records (``--restore``), which ran where that report was written."""
     processes: dict[tuple, float] = {}
+    restored: set[tuple] = set()
     for marker in sorted((out / ".study" / "done").glob("*.json")):
         done = read_json(marker)
-        processes[tuple(done.get("argv", [done.get("id")]))] = float(done.get("seconds", 0.0))
+        key = tuple(done.get("argv", [done.get("id")]))
+        processes[key] = float(done.get("seconds", 0.0))
+        if "restored" in done:
+            restored.add(key)
     here = Path(out).resolve()
     reused = {
         a: t
         for a, t in processes.items()
-        if "--out" in a[:-1] and here not in Path(a[a.index("--out") + 1]).resolve().parents
+        if a not in restored and "--out" in a[:-1] and here not in Path(a[a.index("--out") + 1]).resolve().parents
     }
-    hours = {"process_hours": sum(processes.values()), "reused_process_hours": sum(reused.values())}
+    hours = {
+        "process_hours": sum(processes.values()),
+        "reused_process_hours": sum(reused.values()),
+        "restored_process_hours": sum(processes[a] for a in restored),
+    }
     return {
         "processes": len(processes),
         "reused_processes": len(reused),
+        "restored_processes": len(restored),
         **{k: round(v / 3600, 3) for k, v in hours.items()},
     }
 
@@ -251,13 +264,41 @@ def panel_figure(values: dict[str, Any], draw: Callable[..., Any]) -> Any:
     return fig
 
 
+def run_records(study: Study, out: Path, finished: dict[tuple[str, str], dict[str, list[Job]]]) -> list[dict]:
+    """One record per finished fine-tuning run of the grid: its job id, portable arguments, the seconds of the
+    process that ran it and its evaluations (steps, mean returns): what the report is computed from, so that a
+    report restores its runs into a study directory on another machine (``ma2cl study ... --restore``)."""
+    from ma2cl.study.runner import done_marker, portable_args
+
+    records = []
+    for variants in finished.values():
+        for jobs in variants.values():
+            for job in jobs:
+                steps, returns = eval_curve(job.out)
+                done = read_json(done_marker(out, job))
+                records.append(
+                    {
+                        "id": job.id,
+                        "args": portable_args(job.args, str(out)),
+                        "argv": done.get("argv", [job.id]),
+                        "seconds": float(done.get("seconds", 0.0)),
+                        "steps": steps.tolist(),
+                        "returns": returns.tolist(),
+                    }
+                )
+    return records
+
+
 def write_report(study: Study, out: Path) -> dict:
-    """Aggregate the finished fine-tuning runs of ``study`` under ``out``; -> the report (also written)."""
+    """Aggregate the finished fine-tuning runs of ``study`` under ``out``; -> the report (also written), with the
+    per-run records it is computed from (:func:`run_records`) and the normalisation references."""
     from ma2cl.core.stats_plots import plot_performance_profile, plot_probability_of_improvement, plot_sample_efficiency
 
+    finished = _cells(study, out)
+    references = {env: reference_returns(study, env, out) for env in sorted({env for env, _ in finished})}
     cells = {
-        f"{env}/{algo}": cell_report(v, reference=reference_returns(study, env), compare=study.compare)
-        for (env, algo), v in sorted(_cells(study, out).items())
+        f"{env}/{algo}": cell_report(v, reference=references[env], compare=study.compare)
+        for (env, algo), v in sorted(finished.items())
     }
     figures = out / "report"
     figures.mkdir(parents=True, exist_ok=True)
@@ -274,7 +315,13 @@ def write_report(study: Study, out: Path) -> dict:
         if "profile" in rep:
             draw = partial(plot_performance_profile, xlabel=f"{rep['profile_of']} tau")
             panel_figure(rep["profile"], draw).savefig(figures / f"profile-{slug}.png", dpi=120)
-    report = {"study": study.name, "cells": cells, "compute": compute(out)}
+    report = {
+        "study": study.name,
+        "cells": cells,
+        "compute": compute(out),
+        "references": {env: list(ref) for env, ref in references.items() if ref is not None},
+        "runs": run_records(study, out, finished),
+    }
     write_json(out / "report.json", report)
     (out / "report.md").write_text(markdown(study, cells))
     print(f"study {study.name}: report in {out / 'report.md'} (json, figures in {figures})", flush=True)

@@ -14,6 +14,7 @@ the call ends with the failed ids and exit code 2.
 
 from __future__ import annotations
 
+import json
 import os
 import shutil
 import subprocess
@@ -61,6 +62,11 @@ class StudyConfig:
     seeds_per_process: int = 0
     """With batched seeds, at most this many in one process (0 = all of a configuration's seeds): e.g. 5 where
     a batch's environments would not fit in memory (10 Flock seeds hold 200 PyBullet clients, about 6.4 GB)."""
+    restore: Path | None = None
+    """A study report (``report.json``, e.g. one committed under experiments/results/) whose fine-tuning runs are
+    taken as finished here where this spec's job has the same id and arguments: their evaluations are written
+    into the run directories (no checkpoints) and marked done, so that the report covers them and only the rest
+    runs. The jobs they used are not restored: those that new runs need run again."""
     rerun_changed: bool = False
     """Run again the finished jobs whose arguments the spec has changed since, and every job that uses their
     outputs (their outputs are deleted first); without it such a study is refused."""
@@ -135,6 +141,42 @@ def rerun_changed(study: Study, out: Path, changed: dict[str, str], rerun: bool)
         print(f"study: {job_id} runs again: {why}", flush=True)
         done_marker(out, by_id[job_id]).unlink(missing_ok=True)
         shutil.rmtree(by_id[job_id].out, ignore_errors=True)
+
+
+def restore(study: Study, out: Path, report: Path) -> int:
+    """Take ``report``'s run records (:func:`ma2cl.study.report.run_records`) as finished jobs of ``study`` in
+    ``out`` (the jobs not started here whose id and arguments match); -> how many. Its normalisation references
+    are kept in ``DIR/.study/restored.json`` for the datasets not collected here."""
+    if not report.is_file():
+        raise UserError(f"--restore {report}: not found (expected a study's report.json)")
+    saved = read_json(report)
+    if "runs" not in saved:
+        raise UserError(f"--restore {report}: has no 'runs' (a report written before run records were kept)")
+    if saved.get("study") != study.name:
+        raise UserError(f"--restore {report}: is study {saved.get('study')!r}'s report, not {study.name!r}'s")
+    by_id = {j.id: j for j in study.jobs}
+    taken = differs = 0
+    for rec in saved["runs"]:
+        job = by_id.get(rec["id"])
+        if job is None or job_status(out, job) != "start":
+            continue
+        if rec["args"] != portable_args(job.args, str(out)):
+            differs += 1
+            continue
+        job.out.mkdir(parents=True, exist_ok=True)
+        rows = [{"step": s, "eval/mean_return": r} for s, r in zip(rec["steps"], rec["returns"])]
+        (job.out / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+        write_json(job.out / "restored.json", {"from": str(report), "id": job.id})
+        done = {k: rec[k] for k in ("id", "seconds", "argv", "args")}
+        write_json(done_marker(out, job), {**done, "restored": str(report)})
+        taken += 1
+    write_json(out / ".study" / "restored.json", {"from": str(report), "references": saved.get("references", {})})
+    print(
+        f"study {study.name}: restored {taken} finished run(s) from {report}"
+        + (f"; {differs} left to run (their arguments differ from the spec's)" if differs else ""),
+        flush=True,
+    )
+    return taken
 
 
 def job_status(out: Path, job: Job) -> str:
@@ -384,17 +426,24 @@ def run_study(cfg: StudyConfig) -> Path:
     per_process = cfg.seeds_per_process if cfg.batch_seeds else 1
     out = Path(cfg.out)
     study = load_study(cfg.spec, out)
+    if cfg.restore is not None and cfg.dry_run:
+        raise UserError("--restore with --dry-run: --dry-run writes nothing; restore with --report-only first")
     if cfg.dry_run:
         dry_run(study, out, per_process)
         return out
     if cfg.report_only:
         from ma2cl.study.report import write_report
 
+        if cfg.restore is not None:
+            with study_lock(out):
+                restore(study, out, cfg.restore)
         write_report(study, out)
         return out
     if cfg.jobs is not None and cfg.jobs < 1:
         raise UserError(f"--jobs {cfg.jobs}: expected 1 or more")
     with study_lock(out):
+        if cfg.restore is not None:
+            restore(study, out, cfg.restore)
         rerun_changed(study, out, changed_jobs(study, out), cfg.rerun_changed)
         record(out, study)
         backend = RayBackend(cfg.ray) if cfg.ray else LocalBackend(cfg.jobs or default_slots(study))

@@ -584,8 +584,10 @@ def test_compute_counts_processes_and_those_reused_from_another_directory(tmp_pa
     assert compute(tmp_path / "s") == {
         "processes": 2,
         "reused_processes": 1,
+        "restored_processes": 0,
         "process_hours": 1.5,
         "reused_process_hours": 0.5,
+        "restored_process_hours": 0.0,
     }
 
 
@@ -636,3 +638,67 @@ def test_results_page_blocks_come_from_the_study_report(local_study, tmp_path):
     make_results.main(argv)
     second = page.read_text()
     assert second == first.replace("<!-- /study:tiny -->", "<!-- /study:tiny -->\n\nMore by hand.")
+
+
+def test_a_report_restores_its_runs_on_another_machine(local_study, tmp_path, capsys):
+    """The report's run records rebuild the same report in an empty directory (no run, no dataset), and a spec
+    that adds a variant runs only that variant's jobs beside the restored runs."""
+    spec, out = local_study
+    saved = json.loads((out / "report.json").read_text())
+    assert {r["id"] for r in saved["runs"]} == {
+        f"finetune/flock/mappo/{v}/seed-{s}" for v in ("scratch", "frozen") for s in (0, 1)
+    }
+    copy = tmp_path / "copy"
+    run_study(StudyConfig(spec=spec, out=copy, restore=out / "report.json", report_only=True))
+    again = json.loads((copy / "report.json").read_text())
+    assert again["cells"] == saved["cells"] and again["runs"] == saved["runs"]
+    processes = {tuple(r["argv"]) for r in saved["runs"]}  # a variant's two seeds ran as one process
+    assert again["compute"]["processes"] == again["compute"]["restored_processes"] == len(processes) < 4
+    assert not (copy / "collect").exists() and "restored 4 finished run(s)" in capsys.readouterr().out
+    # one more variant: it runs (with the jobs it needs), the restored runs do not
+    grown = tiny_spec(tmp_path, FROZEN + '\nslow = ["--encoder-lr-scale", "0.5"]', seeds="[0, 1]")
+    run_study(StudyConfig(spec=grown, out=tmp_path / "grown", restore=out / "report.json", jobs=2))
+    report = json.loads((tmp_path / "grown" / "report.json").read_text())
+    assert report["cells"]["flock/mappo"]["runs"] == {"scratch": 2, "frozen": 2, "slow": 2}
+    assert report["cells"]["flock/mappo"]["final"]["scratch"] == saved["cells"]["flock/mappo"]["final"]["scratch"]
+    logs = {p.relative_to(tmp_path / "grown" / "logs").as_posix() for p in (tmp_path / "grown" / "logs").rglob("*.log")}
+    assert "finetune/flock/mappo/slow/seeds-0-1.log" in logs and not any("scratch" in p for p in logs)
+    # a record whose arguments differ from the spec's is left to run
+    (tmp_path / "other").mkdir()
+    changed = tiny_spec(tmp_path / "other", FROZEN, seeds="[0, 1]")
+    changed.write_text(changed.read_text().replace('"--hidden", "16"', '"--hidden", "8"'))
+    capsys.readouterr()
+    run_study(StudyConfig(spec=changed, out=tmp_path / "changed", restore=out / "report.json", report_only=True))
+    said = capsys.readouterr().out
+    assert "restored 0 finished run(s)" in said and "4 left to run (their arguments differ from the spec's)" in said
+
+
+def test_restore_refuses_what_is_not_this_studys_report(local_study, tmp_path):
+    spec, out = local_study
+    for text, message in [
+        (None, "not found"),
+        ('{"study": "tiny", "cells": {}}', "has no 'runs'"),
+        ('{"study": "other", "cells": {}, "runs": []}', "is study 'other''s report, not 'tiny''s"),
+    ]:
+        path = tmp_path / "report.json"
+        path.unlink(missing_ok=True)
+        if text is not None:
+            path.write_text(text)
+        with pytest.raises(UserError, match=r"--restore .*report.json: " + message):
+            run_study(StudyConfig(spec=spec, out=tmp_path / "x", restore=path, report_only=True))
+    with pytest.raises(UserError, match="--restore with --dry-run"):
+        run_study(StudyConfig(spec=spec, out=tmp_path / "x", restore=out / "report.json", dry_run=True))
+
+
+def test_results_page_names_the_processes_reused_and_restored():
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("make_results", ROOT / "experiments" / "make_results.py")
+    make_results = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(make_results)
+    assert make_results.reused_note({"processes": 3, "reused_processes": 0, "restored_processes": 0}) == ""
+    both = {"reused_processes": 1, "reused_process_hours": 0.5, "restored_processes": 2, "restored_process_hours": 1.25}
+    assert make_results.reused_note(both) == (
+        ", of which 1 processes (0.50 h) were another study's jobs, reused and 2 processes (1.25 h) were restored "
+        "from a report"
+    )
