@@ -4,6 +4,8 @@ Layout::
 
     RUN/config.json                 fully resolved job config (loadable with --config)
     RUN/metrics.jsonl               one JSON object per logged step
+    RUN/machine.json                the machine of each start of the job (a resume appends one): CPU, the CPU
+                                    instruction set torch dispatches to, torch and Python versions
     RUN/tb/                         TensorBoard event files (same scalars)
     RUN/checkpoints/<step>/         one checkpoint, written atomically
         <module>.safetensors        weights of each named module (e.g. encoder, objective, policy)
@@ -37,6 +39,7 @@ from ma2cl.core.seeding import rng_state, set_rng_state
 
 CHECKPOINTS = "checkpoints"
 DATASET_MANIFEST = "manifest.json"
+MACHINE = "machine.json"
 """What marks a dataset directory (``ma2cl.datasets.format.MANIFEST``): a run never writes into one."""
 LAST = "last"
 
@@ -285,6 +288,8 @@ class RunDir:
                 )
         self.path.mkdir(parents=True, exist_ok=True)
         save_json(config, cfg_file)
+        starts = read_json(self.path / MACHINE) if resume and (self.path / MACHINE).is_file() else []
+        write_json(self.path / MACHINE, [*starts, machine()])
         self._metrics = open(self.path / "metrics.jsonl", "a")
         self._tb = None
         if tensorboard:
@@ -327,6 +332,21 @@ class RunDir:
         self._metrics.close()
         if self._tb is not None:
             self._tb.close()
+
+
+def machine() -> dict[str, str]:
+    """What makes a run's numbers bit-for-bit repeatable: the CPU, the instruction set torch's kernels dispatch
+    to (runs on AVX2 and on AVX-512 round differently: MAT's attention diverges within the first evaluation),
+    torch's and Python's versions."""
+    import platform
+
+    cpu = platform.processor() or platform.machine()
+    cpuinfo = Path("/proc/cpuinfo")
+    if cpuinfo.is_file():
+        names = [ln.split(":", 1)[1].strip() for ln in cpuinfo.read_text().splitlines() if ln.startswith("model name")]
+        cpu = names[0] if names else cpu
+    capability = torch.backends.cpu.get_cpu_capability()
+    return {"cpu": cpu, "cpu_capability": capability, "torch": torch.__version__, "python": platform.python_version()}
 
 
 def read_metrics(run: Path) -> list[dict]:

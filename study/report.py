@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 
 from ma2cl.core.jsonio import read_json, write_json
-from ma2cl.core.runs import read_metrics
+from ma2cl.core.runs import MACHINE, read_metrics
 from ma2cl.study.spec import Job, Study
 
 BASELINE = "scratch"
@@ -266,8 +266,9 @@ def panel_figure(values: dict[str, Any], draw: Callable[..., Any]) -> Any:
 
 def run_records(study: Study, out: Path, finished: dict[tuple[str, str], dict[str, list[Job]]]) -> list[dict]:
     """One record per finished fine-tuning run of the grid: its job id, portable arguments, the seconds of the
-    process that ran it and its evaluations (steps, mean returns): what the report is computed from, so that a
-    report restores its runs into a study directory on another machine (``ma2cl study ... --restore``)."""
+    process that ran it, its evaluations (steps, mean returns) and the machine of each of its starts
+    (``RUN/machine.json``): what the report is computed from, so that a report restores its runs into a study
+    directory on another machine (``ma2cl study ... --restore``)."""
     from ma2cl.study.runner import done_marker, portable_args
 
     records = []
@@ -276,6 +277,7 @@ def run_records(study: Study, out: Path, finished: dict[tuple[str, str], dict[st
             for job in jobs:
                 steps, returns = eval_curve(job.out)
                 done = read_json(done_marker(out, job))
+                machines = read_json(job.out / MACHINE) if (job.out / MACHINE).is_file() else []
                 records.append(
                     {
                         "id": job.id,
@@ -284,6 +286,7 @@ def run_records(study: Study, out: Path, finished: dict[tuple[str, str], dict[st
                         "seconds": float(done.get("seconds", 0.0)),
                         "steps": steps.tolist(),
                         "returns": returns.tolist(),
+                        "machine": machines,
                     }
                 )
     return records

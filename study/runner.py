@@ -147,6 +147,8 @@ def restore(study: Study, out: Path, report: Path) -> int:
     """Take ``report``'s run records (:func:`ma2cl.study.report.run_records`) as finished jobs of ``study`` in
     ``out`` (the jobs not started here whose id and arguments match); -> how many. Its normalisation references
     are kept in ``DIR/.study/restored.json`` for the datasets not collected here."""
+    from ma2cl.core.runs import MACHINE, machine
+
     if not report.is_file():
         raise UserError(f"--restore {report}: not found (expected a study's report.json)")
     saved = read_json(report)
@@ -155,7 +157,8 @@ def restore(study: Study, out: Path, report: Path) -> int:
     if saved.get("study") != study.name:
         raise UserError(f"--restore {report}: is study {saved.get('study')!r}'s report, not {study.name!r}'s")
     by_id = {j.id: j for j in study.jobs}
-    taken = differs = 0
+    taken = differs = elsewhere = 0
+    here = machine()["cpu_capability"]
     for rec in saved["runs"]:
         job = by_id.get(rec["id"])
         if job is None or job_status(out, job) != "start":
@@ -167,6 +170,8 @@ def restore(study: Study, out: Path, report: Path) -> int:
         rows = [{"step": s, "eval/mean_return": r} for s, r in zip(rec["steps"], rec["returns"])]
         (job.out / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
         write_json(job.out / "restored.json", {"from": str(report), "id": job.id})
+        write_json(job.out / MACHINE, rec.get("machine", []))
+        elsewhere += any(m.get("cpu_capability") != here for m in rec.get("machine", []))
         done = {k: rec[k] for k in ("id", "seconds", "argv", "args")}
         write_json(done_marker(out, job), {**done, "restored": str(report)})
         taken += 1
@@ -176,6 +181,13 @@ def restore(study: Study, out: Path, report: Path) -> int:
         + (f"; {differs} left to run (their arguments differ from the spec's)" if differs else ""),
         flush=True,
     )
+    if elsewhere:
+        print(
+            f"study {study.name}: {elsewhere} restored run(s) ran on CPUs whose instruction set is not this machine's "
+            f"({here}): a run made here is not bit-for-bit the one such a machine makes (each is still a seed "
+            f"of the same configuration); RUN/machine.json names each run's machine",
+            flush=True,
+        )
     return taken
 
 

@@ -169,6 +169,15 @@ def test_run_dir_refuses_to_overwrite_and_resume_needs_a_run(tmp_path):
         RunDir(tmp_path / "r", _Job(name="other"), resume=True, tensorboard=False)
 
 
+def test_a_run_records_the_machine_of_each_start(tmp_path):
+    RunDir(tmp_path / "r", _Job(), tensorboard=False).close()
+    RunDir(tmp_path / "r", _Job(), resume=True, tensorboard=False).close()
+    starts = json.loads((tmp_path / "r" / "machine.json").read_text())
+    assert len(starts) == 2 and starts[0] == starts[1]  # a resume appends its own start
+    assert starts[0]["cpu_capability"] == torch.backends.cpu.get_cpu_capability()
+    assert starts[0]["torch"] == torch.__version__ and starts[0]["python"] == ".".join(map(str, sys.version_info[:3]))
+
+
 @pytest.mark.parametrize("damage", ["garbled", "truncated", "empty", "not_safetensors"])
 def test_a_damaged_safetensors_file_is_a_one_line_error_naming_it(tmp_path, damage):
     from safetensors.torch import save_file

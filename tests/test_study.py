@@ -654,7 +654,17 @@ def test_a_report_restores_its_runs_on_another_machine(local_study, tmp_path, ca
     assert again["cells"] == saved["cells"] and again["runs"] == saved["runs"]
     processes = {tuple(r["argv"]) for r in saved["runs"]}  # a variant's two seeds ran as one process
     assert again["compute"]["processes"] == again["compute"]["restored_processes"] == len(processes) < 4
-    assert not (copy / "collect").exists() and "restored 4 finished run(s)" in capsys.readouterr().out
+    said = capsys.readouterr().out
+    assert not (copy / "collect").exists() and "restored 4 finished run(s)" in said and "instruction set" not in said
+    run = copy / "finetune" / "flock" / "mappo" / "scratch" / "seed-0"
+    record = next(r for r in saved["runs"] if r["id"] == "finetune/flock/mappo/scratch/seed-0")
+    assert json.loads((run / "machine.json").read_text()) == record["machine"] != []
+    # runs made on a CPU of another instruction set are said to be so
+    other = json.loads(json.dumps(saved))
+    other["runs"][0]["machine"][0]["cpu_capability"] = "NOT-" + other["runs"][0]["machine"][0]["cpu_capability"]
+    (tmp_path / "other.json").write_text(json.dumps(other))
+    run_study(StudyConfig(spec=spec, out=tmp_path / "copy2", restore=tmp_path / "other.json", report_only=True))
+    assert "1 restored run(s) ran on CPUs whose instruction set is not this machine's" in capsys.readouterr().out
     # one more variant: it runs (with the jobs it needs), the restored runs do not
     grown = tiny_spec(tmp_path, FROZEN + '\nslow = ["--encoder-lr-scale", "0.5"]', seeds="[0, 1]")
     run_study(StudyConfig(spec=grown, out=tmp_path / "grown", restore=out / "report.json", jobs=2))
