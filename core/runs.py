@@ -39,8 +39,9 @@ from ma2cl.core.seeding import rng_state, set_rng_state
 
 CHECKPOINTS = "checkpoints"
 DATASET_MANIFEST = "manifest.json"
-MACHINE = "machine.json"
 """What marks a dataset directory (``ma2cl.datasets.format.MANIFEST``): a run never writes into one."""
+MACHINE = "machine.json"
+"""A run's record of the machine of each of its starts (:func:`machine`)."""
 LAST = "last"
 
 
@@ -336,8 +337,8 @@ class RunDir:
 
 def machine() -> dict[str, str]:
     """What makes a run's numbers bit-for-bit repeatable: the CPU, the instruction set torch's kernels dispatch
-    to (runs on AVX2 and on AVX-512 round differently: MAT's attention diverges within the first evaluation),
-    torch's and Python's versions."""
+    to (runs on AVX2 and on AVX-512 CPUs round differently: MAT's runs on HalfCheetah diverge before their first
+    evaluation), torch's and Python's versions."""
     import platform
 
     cpu = platform.processor() or platform.machine()

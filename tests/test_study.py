@@ -493,6 +493,22 @@ def test_normalised_scores_name_two_datasets_per_environment(tmp_path):
             load_study(spec, tmp_path / "out")
 
 
+def test_a_restored_report_keeps_its_normalisation_references(tmp_path, capsys):
+    from ma2cl.study.report import reference_returns
+
+    head = '[collect.r]\nargs = ["x"]\n[collect.e]\nargs = ["x"]\n[finetune]\nenvs = ["drones/flock"]\n'
+    spec = write(
+        tmp_path, head + 'normalise = {"drones/flock" = ["{collect.r}", "{collect.e}"]}\n[finetune.variants]\ns = []\n'
+    )
+    out = tmp_path / "out"
+    study = load_study(spec, out)
+    assert reference_returns(study, "flock", out) is None and "collect/r not collected yet" in capsys.readouterr().out
+    (out / ".study").mkdir(parents=True)
+    (out / ".study" / "restored.json").write_text(json.dumps({"references": {"flock": [-300.0, 100.0]}}))
+    assert reference_returns(study, "flock", out) == (-300.0, 100.0)  # the datasets are not here: the report's
+    assert reference_returns(study, "flock") is None
+
+
 def test_normalised_report_is_the_affine_map_of_the_returns(local_study):
     from ma2cl.study.report import _cells, cell_report
 
