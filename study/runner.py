@@ -170,8 +170,9 @@ def restore(study: Study, out: Path, report: Path) -> int:
         rows = [{"step": s, "eval/mean_return": r} for s, r in zip(rec["steps"], rec["returns"])]
         (job.out / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
         write_json(job.out / "restored.json", {"from": str(report), "id": job.id})
-        write_json(job.out / MACHINE, rec.get("machine", []))
-        elsewhere += any(m.get("cpu_capability") != here for m in rec.get("machine", []))
+        machines = rec.get("machine", [])
+        write_json(job.out / MACHINE, machines)
+        elsewhere += any(m.get("cpu_capability") != here for m in machines)
         done = {k: rec[k] for k in ("id", "seconds", "argv", "args")}
         write_json(done_marker(out, job), {**done, "restored": str(report)})
         taken += 1
@@ -438,24 +439,22 @@ def run_study(cfg: StudyConfig) -> Path:
     per_process = cfg.seeds_per_process if cfg.batch_seeds else 1
     out = Path(cfg.out)
     study = load_study(cfg.spec, out)
+    if cfg.jobs is not None and cfg.jobs < 1:
+        raise UserError(f"--jobs {cfg.jobs}: expected 1 or more")
     if cfg.restore is not None and cfg.dry_run:
         raise UserError("--restore with --dry-run: --dry-run writes nothing; restore with --report-only first")
     if cfg.dry_run:
         dry_run(study, out, per_process)
         return out
+    if cfg.restore is not None:
+        with study_lock(out):
+            restore(study, out, cfg.restore)
     if cfg.report_only:
         from ma2cl.study.report import write_report
 
-        if cfg.restore is not None:
-            with study_lock(out):
-                restore(study, out, cfg.restore)
         write_report(study, out)
         return out
-    if cfg.jobs is not None and cfg.jobs < 1:
-        raise UserError(f"--jobs {cfg.jobs}: expected 1 or more")
     with study_lock(out):
-        if cfg.restore is not None:
-            restore(study, out, cfg.restore)
         rerun_changed(study, out, changed_jobs(study, out), cfg.rerun_changed)
         record(out, study)
         backend = RayBackend(cfg.ray) if cfg.ray else LocalBackend(cfg.jobs or default_slots(study))
