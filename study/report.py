@@ -138,10 +138,10 @@ def reference_returns(study: Study, env: str, out: Path | None = None) -> tuple[
     if env not in study.normalise:
         return None
     missing = [p for p in study.normalise[env] if not p.is_dir()]
-    restored = out / ".study" / "restored.json" if out is not None else None
-    recorded = read_json(restored).get("references", {}) if restored is not None and restored.is_file() else {}
-    if missing and env in recorded:
-        return float(recorded[env][0]), float(recorded[env][1])
+    if missing and out is not None and (out / ".study" / "restored.json").is_file():
+        recorded = read_json(out / ".study" / "restored.json").get("references", {})
+        if env in recorded:
+            return float(recorded[env][0]), float(recorded[env][1])
     if missing:
         print(f"study {study.name}: {env} scores not normalised: {missing[0]} not collected yet", flush=True)
         return None
