@@ -14,6 +14,7 @@ the call ends with the failed ids and exit code 2.
 
 from __future__ import annotations
 
+import fnmatch
 import json
 import os
 import shutil
@@ -51,6 +52,9 @@ class StudyConfig:
     here). Needs the optional dependency ma2cl[ray]."""
     stages: tuple[str, ...] = STAGES
     """Stages to run (later stages need the outputs of earlier ones)."""
+    only: tuple[str, ...] = ()
+    """Run (or list) only the jobs whose ids match one of these shell patterns, and the jobs they need, e.g.
+    'finetune/flock/mappo/*' or '*/scratch/*' (ids as --dry-run prints them); empty = every job."""
     report: bool = True
     """After running, aggregate the finished fine-tuning runs into DIR/report.md, report.json and figures
     (study/report.py: IQM with bootstrap intervals, probability of improvement over scratch, IQM curves)."""
@@ -324,18 +328,42 @@ class RayBackend:
             self.ray.cancel(ref, force=True)
 
 
-def dry_run(study: Study, out: Path, seeds_per_process: int = 0) -> None:
-    """One line per process the study would start (a job, or a configuration's seeds): its status and command."""
+def selected_jobs(study: Study, patterns: tuple[str, ...]) -> set[str]:
+    """Ids of the jobs ``--only`` runs: those matching one of ``patterns`` (fnmatch) and every job they need."""
+    if not patterns:
+        return {j.id for j in study.jobs}
+    unmatched = [p for p in patterns if not any(fnmatch.fnmatchcase(j.id, p) for j in study.jobs)]
+    if unmatched:
+        raise UserError(
+            f"--only {' '.join(unmatched)}: no job id of study {study.name} matches; expected shell patterns "
+            f"over the ids --dry-run prints, e.g. 'finetune/*/scratch/*'"
+        )
+    deps = {j.id: j.deps for j in study.jobs}
+    todo = [j.id for j in study.jobs if any(fnmatch.fnmatchcase(j.id, p) for p in patterns)]
+    selected: set[str] = set()
+    while todo:
+        job_id = todo.pop()
+        if job_id not in selected:
+            selected.add(job_id)
+            todo += deps[job_id]
+    return selected
+
+
+def dry_run(study: Study, out: Path, seeds_per_process: int = 0, only: set[str] | None = None) -> None:
+    """One line per process the study would start (a job, or a configuration's seeds): its status and command;
+    with ``only``, the jobs with those ids."""
     changed = changed_jobs(study, out)
-    pending = [j for j in study.jobs if job_status(out, j) != "done"]
-    for job in (j for j in study.jobs if job_status(out, j) == "done"):
+    jobs = [j for j in study.jobs if only is None or j.id in only]
+    pending = [j for j in jobs if job_status(out, j) != "done"]
+    for job in (j for j in jobs if job_status(out, j) == "done"):
         note = f" (changed: {changed[job.id]}; --rerun-changed runs it again)" if job.id in changed else ""
         print(f"{'done':<6} {job.id}{note}")
     for task in group_tasks(pending, out, seeds_per_process):
         print(f"{'resume' if task.resume else 'start':<6} {task.id}: ma2cl {' '.join(task.argv())}")
-    counts = {s: sum(job_status(out, j) == s for j in study.jobs) for s in ("start", "resume", "done")}
+    counts = {s: sum(job_status(out, j) == s for j in jobs) for s in ("start", "resume", "done")}
+    of = f" of {len(study.jobs)}" if len(jobs) < len(study.jobs) else ""
     print(
-        f"study {study.name}: {len(study.jobs)} jobs ({', '.join(f'{v} to {k}' for k, v in counts.items())}) in "
+        f"study {study.name}: {len(jobs)}{of} jobs ({', '.join(f'{v} to {k}' for k, v in counts.items())}) in "
         f"{len(group_tasks(pending, out, seeds_per_process))} processes"
     )
 
@@ -400,10 +428,22 @@ class Progress:
         print(f"study: [{self.finished}/{self.total}] {task.id} {state} in {seconds:.0f} s", flush=True)
 
 
-def schedule(study: Study, out: Path, backend, stages: tuple[str, ...], seeds_per_process: int = 0) -> list[str]:
-    """Start every unfinished job of ``stages`` as soon as the jobs it refers to are done (the ready ones grouped
-    into tasks: :func:`group_tasks`); -> ids of the jobs that failed or could not start."""
-    todo = {j.id: j for j in study.jobs if j.stage in stages and job_status(out, j) != "done"}
+def schedule(
+    study: Study,
+    out: Path,
+    backend,
+    stages: tuple[str, ...],
+    seeds_per_process: int = 0,
+    only: set[str] | None = None,
+) -> list[str]:
+    """Start every unfinished job of ``stages`` (and, given ``only``, among those ids) as soon as the jobs it
+    refers to are done (the ready ones grouped into tasks: :func:`group_tasks`); -> ids of the jobs that failed
+    or could not start."""
+    todo = {
+        j.id: j
+        for j in study.jobs
+        if j.stage in stages and (only is None or j.id in only) and job_status(out, j) != "done"
+    }
     progress = Progress(out, len(todo))
     blocked: list[str] = []
     try:
@@ -439,12 +479,13 @@ def run_study(cfg: StudyConfig) -> Path:
     per_process = cfg.seeds_per_process if cfg.batch_seeds else 1
     out = Path(cfg.out)
     study = load_study(cfg.spec, out)
+    only = selected_jobs(study, cfg.only) if cfg.only else None
     if cfg.jobs is not None and cfg.jobs < 1:
         raise UserError(f"--jobs {cfg.jobs}: expected 1 or more")
     if cfg.restore is not None and cfg.dry_run:
         raise UserError("--restore with --dry-run: --dry-run writes nothing; restore with --report-only first")
     if cfg.dry_run:
-        dry_run(study, out, per_process)
+        dry_run(study, out, per_process, only)
         return out
     if cfg.restore is not None:
         with study_lock(out):
@@ -459,7 +500,7 @@ def run_study(cfg: StudyConfig) -> Path:
         record(out, study)
         backend = RayBackend(cfg.ray) if cfg.ray else LocalBackend(cfg.jobs or default_slots(study))
         t0 = time.perf_counter()
-        failed = schedule(study, out, backend, tuple(cfg.stages), per_process)
+        failed = schedule(study, out, backend, tuple(cfg.stages), per_process, only)
     finished = sum(job_status(out, j) == "done" for j in study.jobs)
     print(
         f"study {study.name}: {finished}/{len(study.jobs)} jobs done in {time.perf_counter() - t0:.0f} s; "

@@ -26,6 +26,7 @@ from ma2cl.study.runner import (
     portable_args,
     recorded_args,
     run_study,
+    selected_jobs,
     study_lock,
 )
 from ma2cl.study.spec import load_study
@@ -365,6 +366,33 @@ def test_failed_job_blocks_its_dependents(tmp_path, capsys):
     out = capsys.readouterr().out
     assert "collect/random FAILED" in out and "pretrain/ma2cl-mappo not started" in out
     assert "--agents" in (tmp_path / "out" / "logs" / "collect" / "random.log").read_text()
+
+
+def test_only_runs_the_matching_jobs_and_what_they_need(tmp_path, capsys):
+    spec = tiny_spec(tmp_path, FROZEN)
+    out = tmp_path / "out"
+    study = load_study(spec, out)
+    frozen = selected_jobs(study, ("finetune/*/frozen/*",))
+    assert frozen == {"finetune/flock/mappo/frozen/seed-0", "pretrain/ma2cl-mappo", "collect/random"}
+    assert selected_jobs(study, ("*/scratch/*", "probe/*")) == {
+        "finetune/flock/mappo/scratch/seed-0",
+        "probe/random-data",
+        "pretrain/ma2cl-mappo",
+        "collect/random",
+    }
+    with pytest.raises(UserError, match=r"--only finetune/\*/aux/\*: no job id of study tiny matches"):
+        run_study(StudyConfig(spec=spec, out=out, only=("finetune/*/scratch/*", "finetune/*/aux/*"), dry_run=True))
+    run_study(StudyConfig(spec=spec, out=out, only=("collect/*",)))
+    assert [j.id for j in study.jobs if job_status(out, j) == "done"] == ["collect/random"]
+    capsys.readouterr()
+    run_study(StudyConfig(spec=spec, out=out, only=("finetune/*/frozen/*",), dry_run=True))
+    lines = capsys.readouterr().out.splitlines()
+    assert [line.split()[:2] for line in lines[:-1]] == [
+        ["done", "collect/random"],
+        ["start", "pretrain/ma2cl-mappo:"],
+        ["start", "finetune/flock/mappo/frozen/seed-0:"],
+    ]
+    assert lines[-1].startswith("study tiny: 3 of 5 jobs (2 to start, 0 to resume, 1 to done)")
 
 
 def test_ray_backend_gives_the_local_results(local_study, tmp_path):
