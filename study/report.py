@@ -132,7 +132,7 @@ def cell_report(
 def reference_returns(study: Study, env: str, out: Path | None = None) -> tuple[float, float] | None:
     """The mean returns of the spec's ``normalise`` datasets of ``env`` (its slug), once both exist; where they
     do not, those a restored report recorded (``DIR/.study/restored.json``, :func:`ma2cl.study.runner.restore`);
-    else None, said on stdout."""
+    else None, said on stdout: also while a dataset holds fewer episodes than its collection asked for."""
     from ma2cl.datasets.reader import open_dataset
 
     if env not in study.normalise:
@@ -145,7 +145,17 @@ def reference_returns(study: Study, env: str, out: Path | None = None) -> tuple[
     if missing:
         print(f"study {study.name}: {env} scores not normalised: {missing[0]} not collected yet", flush=True)
         return None
-    low, high = (open_dataset(p).behaviour()["mean_return"] for p in study.normalise[env])
+    datasets = [open_dataset(p) for p in study.normalise[env]]
+    for d in datasets:  # a collection still running or interrupted would score against a part of its episodes
+        wanted = (d.meta.get("collector") or {}).get("episodes")
+        if wanted is not None and d.n_episodes < int(wanted):
+            print(
+                f"study {study.name}: {env} scores not normalised: {d.path} holds {d.n_episodes} of its "
+                f"{wanted} episodes (still collecting, or interrupted: rerun the study to finish it)",
+                flush=True,
+            )
+            return None
+    low, high = (d.behaviour()["mean_return"] for d in datasets)
     if low is None or high is None or low == high:
         print(f"study {study.name}: {env} scores not normalised: reference returns {low} and {high}", flush=True)
         return None

@@ -537,6 +537,31 @@ def test_a_restored_report_keeps_its_normalisation_references(tmp_path, capsys):
     assert reference_returns(study, "flock") is None
 
 
+def test_references_wait_until_their_collection_has_every_episode(tmp_path, capsys):
+    from ma2cl.collect.collector import CollectConfig, collect
+    from ma2cl.collect.registry import DronesOptions
+    from ma2cl.study.report import reference_returns
+
+    env = DronesOptions(env="drones/flock", obs="kin", act="pid", agents=2, episode_steps=8)
+    head = '[collect.r]\nargs = ["x"]\n[collect.e]\nargs = ["x"]\n[finetune]\nenvs = ["drones/flock"]\n'
+    spec = write(
+        tmp_path, head + 'normalise = {"drones/flock" = ["{collect.r}", "{collect.e}"]}\n[finetune.variants]\ns = []\n'
+    )
+    out = tmp_path / "out"
+    study = load_study(spec, out)
+    for name, seed in (("r", 0), ("e", 1)):
+        collect(CollectConfig(env=env, out=out / "collect" / name, episodes=2, workers=0, seed=seed, progress=False))
+    low, high = (open_dataset(out / "collect" / n).behaviour()["mean_return"] for n in ("r", "e"))
+    assert reference_returns(study, "flock", out) == (low, high)
+    manifest = out / "collect" / "e" / "manifest.json"  # as a collection of 4 episodes stopped after 2 leaves it
+    data = json.loads(manifest.read_text())
+    data["meta"]["collector"]["episodes"] = 4
+    manifest.write_text(json.dumps(data))
+    capsys.readouterr()
+    assert reference_returns(study, "flock", out) is None
+    assert f"{out / 'collect' / 'e'} holds 2 of its 4 episodes" in capsys.readouterr().out
+
+
 def test_normalised_report_is_the_affine_map_of_the_returns(local_study):
     from ma2cl.study.report import _cells, cell_report
 
