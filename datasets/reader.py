@@ -383,6 +383,13 @@ class TrajectoryDataset:
         """Windows (t-k, ..., t) inside one episode of ``split``; see :class:`WindowDataset`."""
         return WindowDataset(self, k=k, episodes=self.split(split), fields=tuple(fields), cache=cache, split_name=split)
 
+    def missing_episodes(self) -> int:
+        """Episodes the collection that wrote this dataset asked for (``meta.collector.episodes``, updated by each
+        ``--resume``) and does not hold yet: > 0 while it collects or after it was interrupted; 0 otherwise and for
+        datasets written by other means."""
+        wanted = (self.meta.get("collector") or {}).get("episodes")
+        return max(0, int(wanted) - self.n_episodes) if wanted is not None else 0
+
     def behaviour(self) -> dict:
         """What made the data: ``policy``, the manifest's ``meta.policy`` (None where the dataset does not record
         it), and ``mean_return``, the mean return of the stored episodes (computed from the data, so it holds for

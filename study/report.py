@@ -147,11 +147,11 @@ def reference_returns(study: Study, env: str, out: Path | None = None) -> tuple[
         return None
     datasets = [open_dataset(p) for p in study.normalise[env]]
     for d in datasets:  # a collection still running or interrupted would score against a part of its episodes
-        wanted = (d.meta.get("collector") or {}).get("episodes")
-        if wanted is not None and d.n_episodes < int(wanted):
+        if d.missing_episodes():
             print(
                 f"study {study.name}: {env} scores not normalised: {d.path} holds {d.n_episodes} of its "
-                f"{wanted} episodes (still collecting, or interrupted: rerun the study to finish it)",
+                f"{d.n_episodes + d.missing_episodes()} episodes (still collecting, or interrupted: rerun the study "
+                f"to finish it)",
                 flush=True,
             )
             return None

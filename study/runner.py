@@ -328,10 +328,11 @@ class RayBackend:
             self.ray.cancel(ref, force=True)
 
 
-def selected_jobs(study: Study, patterns: tuple[str, ...]) -> set[str]:
-    """Ids of the jobs ``--only`` runs: those matching one of ``patterns`` (fnmatch) and every job they need."""
+def selected_jobs(study: Study, patterns: tuple[str, ...]) -> set[str] | None:
+    """Ids of the jobs ``--only`` runs: those matching one of ``patterns`` (fnmatch) and every job they need;
+    None (every job) without patterns."""
     if not patterns:
-        return {j.id for j in study.jobs}
+        return None
     unmatched = [p for p in patterns if not any(fnmatch.fnmatchcase(j.id, p) for j in study.jobs)]
     if unmatched:
         raise UserError(
@@ -479,7 +480,7 @@ def run_study(cfg: StudyConfig) -> Path:
     per_process = cfg.seeds_per_process if cfg.batch_seeds else 1
     out = Path(cfg.out)
     study = load_study(cfg.spec, out)
-    only = selected_jobs(study, cfg.only) if cfg.only else None
+    only = selected_jobs(study, cfg.only)
     if cfg.jobs is not None and cfg.jobs < 1:
         raise UserError(f"--jobs {cfg.jobs}: expected 1 or more")
     if cfg.restore is not None and cfg.dry_run:
