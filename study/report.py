@@ -215,6 +215,64 @@ def cell_tables(cells: dict[str, dict], level: int = 2) -> list[str]:
     return lines
 
 
+MEASURES = {"final": "final", "mean_over_evals": "mean over evaluations"}
+"""The two measures every comparison is made on: the final return and the mean return over all evaluations."""
+
+
+def comparisons(rep: dict) -> list[tuple[str, str, str, dict]]:
+    """Every comparison of one environment x algorithm: (A, B, measure, P(A > B) with its interval), against
+    scratch first, then the spec's ``compare`` pairs."""
+    rows = [
+        (v, BASELINE, measure, p)
+        for measure, key in (
+            ("final", "improvement_over_scratch"),
+            ("mean_over_evals", "improvement_over_scratch_mean_over_evals"),
+        )
+        for v, p in rep.get(key, {}).items()
+    ]
+    for pair, ps in rep.get("improvement", {}).items():
+        a, b = pair.split(" > ")
+        rows += [(a, b, measure, ps[measure]) for measure in MEASURES]
+    return rows
+
+
+def separated(p: dict) -> int:
+    """+1 where P(A > B)'s 95% interval lies above 0.5, -1 where below, 0 where it holds 0.5."""
+    return 1 if p["ci"][0] > 0.5 else -1 if p["ci"][1] < 0.5 else 0
+
+
+def separated_tables(reports: dict[str, dict]) -> list[str]:
+    """Across studies (name -> report): how many comparisons each environment x algorithm makes and how many of
+    their 95% intervals exclude 0.5, above and below (and in all); then every comparison that does, with both IQMs
+    of its measure (``report.json``'s ``final`` or ``mean_over_evals``)."""
+    counts = [
+        "| study | cell | final step | comparisons | interval above 0.5 | interval below 0.5 |",
+        "| --- | --- | ---: | ---: | ---: | ---: |",
+    ]
+    rows = [
+        "| study | cell | final step | A | B | runs A / B | measure | IQM of the measure, A / B | P(A > B) [95% CI] |",
+        "| --- | --- | ---: | --- | --- | --- | --- | --- | --- |",
+    ]
+    every: list[int] = []
+    for name, report in reports.items():
+        for cell, rep in report["cells"].items():
+            found = comparisons(rep)
+            signs = [separated(p) for *_, p in found]
+            every += signs
+            step = max(rep["final_step"].values(), default=0)
+            counts.append(f"| {name} | {cell} | {step:,} | {len(found)} | {signs.count(1)} | {signs.count(-1)} |")
+            for (a, b, measure, p), sign in zip(found, signs):
+                if sign:
+                    iqm = f"{rep[measure][a]['iqm']:.1f} / {rep[measure][b]['iqm']:.1f}"
+                    rows.append(
+                        f"| {name} | {cell} | {rep['final_step'][a]:,} | {a} | {b} | {rep['runs'][a]} / "
+                        f"{rep['runs'][b]} | {MEASURES[measure]} | {iqm} | {p['probability']:.2f} "
+                        f"[{p['ci'][0]:.2f}, {p['ci'][1]:.2f}] |"
+                    )
+    counts.append(f"| all | | | {len(every)} | {every.count(1)} | {every.count(-1)} |")
+    return [*counts, "", *rows, ""]
+
+
 def compute(out: Path) -> dict:
     """What the study's finished jobs took: processes (a batch of seeds is one) and their summed hours, from the
     done markers (``seconds`` of the process that finished each job); ``reused_*``: those of them that wrote under

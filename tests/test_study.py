@@ -686,7 +686,10 @@ def test_results_page_blocks_come_from_the_study_report(local_study, tmp_path):
     assert "### flock/mappo" in first and "| frozen | 2 |" in first and "<!-- /study:tiny -->\n" in first
     # the probe job's block follows: its command, table and figure
     probe = first.split("<!-- study:tiny/probe:random-data -->\n", 1)[1]
-    assert probe.rstrip().endswith("<!-- /study:tiny/probe:random-data -->") and "ma2cl probe " in probe
+    probe, separated = probe.split("<!-- /study:tiny/probe:random-data -->\n", 1)
+    assert "ma2cl probe " in probe
+    # then the comparisons of every report in --results, this study's among them
+    assert separated.startswith("\n<!-- results:separated -->\n") and "\n| tiny | flock/mappo | " in separated
     assert "| ma2cl-mappo |" in probe and "| raw |" in probe
     figures = sorted(p.name for p in (tmp_path / "docs" / "img").iterdir())
     assert figures == [
@@ -781,3 +784,50 @@ def test_results_page_names_the_processes_reused_and_restored():
         ", of which 1 processes (0.50 h) were another study's jobs, reused and 2 processes (1.25 h) were restored "
         "from a report"
     )
+
+
+def test_separated_tables_list_the_comparisons_whose_interval_excludes_one_half():
+    """A variant whose returns all lie above scratch's is listed above 0.5, one whose returns all lie below is listed
+    below, one drawn like scratch is counted and not listed; a compare pair counts on both measures."""
+    import numpy as np
+
+    from ma2cl.core.stats import aggregate, probability_of_improvement
+    from ma2cl.study.report import separated_tables
+
+    rng = np.random.default_rng(0)
+    finals = {"scratch": rng.normal(0, 1, (10, 1))}
+    finals |= {"above": finals["scratch"] + 10, "level": rng.normal(0, 1, (10, 1)), "below": finals["scratch"] - 10}
+    overall = {v: x / 2 for v, x in finals.items()}  # another measure, the same order of runs
+
+    def against(scores: dict, b: str) -> dict:
+        return {v: probability_of_improvement(x, scores[b]) for v, x in scores.items() if v != b}
+
+    rep = {
+        "runs": {v: 10 for v in finals},
+        "final_step": {v: 1000 for v in finals},
+        "final": aggregate(finals),
+        "mean_over_evals": aggregate(overall),
+        "improvement_over_scratch": against(finals, "scratch"),
+        "improvement_over_scratch_mean_over_evals": against(overall, "scratch"),
+        "improvement": {
+            "below > level": {
+                "final": against(finals, "level")["below"],
+                "mean_over_evals": against(overall, "level")["below"],
+            }
+        },
+    }
+    lines = separated_tables({"s": {"cells": {"task/mappo": rep}}})
+    assert "| s | task/mappo | 1,000 | 8 | 2 | 4 |" in lines  # 3 variants and 1 pair, on 2 measures each
+    assert "| all | | | 16 | 4 | 8 |" in separated_tables({"s": {"cells": {"a/mappo": rep, "b/mat": rep}}})
+    listed = [line.split(" | ")[3:6] for line in lines if line.startswith("| s | task/mappo | 1,000 | ")][1:]
+    assert listed == [
+        ["above", "scratch", "10 / 10"],
+        ["below", "scratch", "10 / 10"],
+        ["above", "scratch", "10 / 10"],
+        ["below", "scratch", "10 / 10"],
+        ["below", "level", "10 / 10"],
+        ["below", "level", "10 / 10"],
+    ]
+    half = f"{overall['above'].mean():.1f}"  # the mean over evaluations' rows show that measure's IQMs
+    assert any("| mean over evaluations | " in line and f"| {half} / " in line for line in lines)
+    assert not any("| level | scratch |" in line for line in lines)
