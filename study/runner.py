@@ -15,6 +15,7 @@ the call ends with the failed ids and exit code 2.
 from __future__ import annotations
 
 import fnmatch
+import heapq
 import json
 import os
 import shutil
@@ -285,20 +286,34 @@ def run_child(argv: list[str], log: str, env: dict[str, str]) -> tuple[int, floa
 
 
 class LocalBackend:
-    """A thread pool of ``slots`` threads, each waiting on one child process."""
+    """A thread pool of ``slots`` threads, each waiting on one child process. Submitted tasks wait for a free slot
+    in order of ``first`` (tasks that other jobs need go before the rest), then of submission: an upstream job that
+    becomes ready late does not wait behind every fine-tuning run already submitted."""
 
     def __init__(self, slots: int):
+        self.slots = slots
         self.pool = ThreadPoolExecutor(max_workers=slots)
         self.running: dict[Future, Task] = {}
+        self.waiting: list[tuple[bool, int, Task, list[str], str]] = []  # a heap: (not first, submission, ...)
+        self.submitted = 0
 
-    def submit(self, job: Task, argv: list[str], log: str) -> None:
-        self.running[self.pool.submit(run_child, argv, log, child_env(job))] = job
+    def submit(self, job: Task, argv: list[str], log: str, first: bool = False) -> None:
+        heapq.heappush(self.waiting, (not first, self.submitted, job, argv, log))
+        self.submitted += 1
+        self._start()
+
+    def _start(self) -> None:
+        while self.waiting and len(self.running) < self.slots:
+            _, _, job, argv, log = heapq.heappop(self.waiting)
+            self.running[self.pool.submit(run_child, argv, log, child_env(job))] = job
 
     def wait_one(self) -> tuple[Task, int, float]:
-        """Block until one submitted task ends; -> (task, exit code, seconds)."""
+        """Block until one started task ends, then start the next waiting ones; -> (task, exit code, seconds)."""
         finished, _ = wait(self.running, return_when=FIRST_COMPLETED)
         future = next(iter(finished))
-        return self.running.pop(future), *future.result()
+        task = self.running.pop(future)
+        self._start()
+        return task, *future.result()
 
     def close(self) -> None:
         self.pool.shutdown(wait=True, cancel_futures=True)
@@ -315,7 +330,8 @@ class RayBackend:
         self.remote = self.ray.remote(run_child)
         self.running: dict = {}
 
-    def submit(self, job: Task, argv: list[str], log: str) -> None:
+    def submit(self, job: Task, argv: list[str], log: str, first: bool = False) -> None:
+        """``first`` is left to Ray's scheduler, which starts tasks as the cluster's resources allow."""
         ref = self.remote.options(num_cpus=job.cpus, num_gpus=job.gpus).remote(argv, log, child_env(job))
         self.running[ref] = job
 
@@ -446,6 +462,7 @@ def schedule(
         if j.stage in stages and (only is None or j.id in only) and job_status(out, j) != "done"
     }
     progress = Progress(out, len(todo))
+    needed = {d for j in study.jobs for d in j.deps}  # jobs that others wait on start first
     blocked: list[str] = []
     try:
         while todo or backend.running:
@@ -458,7 +475,8 @@ def schedule(
                 elif all(_is_done(out, study, d) for d in job.deps):
                     ready.append(todo.pop(job.id))
             for task in group_tasks(ready, out, seeds_per_process):
-                backend.submit(task, command_line(task), str(out / "logs" / (task.id + ".log")))
+                log = str(out / "logs" / (task.id + ".log"))
+                backend.submit(task, command_line(task), log, first=any(j.id in needed for j in task.members))
             if not backend.running:  # what is left waits on jobs outside --stages that have not run
                 for job in todo.values():
                     print(f"study: {job.id} not started: needs {', '.join(job.deps)} (not in --stages)", flush=True)

@@ -831,3 +831,27 @@ def test_separated_tables_list_the_comparisons_whose_interval_excludes_one_half(
     half = f"{overall['above'].mean():.1f}"  # the mean over evaluations' rows show that measure's IQMs
     assert any("| mean over evaluations | " in line and f"| {half} / " in line for line in lines)
     assert not any("| level | scratch |" in line for line in lines)
+
+
+def test_local_backend_starts_the_jobs_others_need_first(tmp_path):
+    """With one slot busy, a task submitted later with ``first`` (a job other jobs wait on) starts before one
+    submitted earlier without it; tasks of the same kind start in submission order."""
+    import sys
+
+    from ma2cl.study.runner import LocalBackend, Task
+
+    spec = write(tmp_path, '[finetune]\nenvs = ["drones/flock"]\n[finetune.variants]\nscratch = []\n')
+    job = load_study(spec, tmp_path / "out").jobs[0]
+    order = tmp_path / "order"
+
+    def argv(name: str) -> list[str]:
+        return [sys.executable, "-c", f"import time; open({str(order)!r}, 'a').write('{name} '); time.sleep(0.2)"]
+
+    backend = LocalBackend(1)
+    for name, first in [("busy", False), ("late", False), ("later", False), ("upstream", True)]:
+        backend.submit(Task((job,), False), argv(name), str(tmp_path / f"{name}.log"), first=first)
+    assert len(backend.running) == 1
+    for _ in range(4):
+        assert backend.wait_one()[1] == 0
+    backend.close()
+    assert order.read_text().split() == ["busy", "upstream", "late", "later"]
