@@ -176,11 +176,12 @@ class BatchedLearner:
         self.state = StackedState(copies)
         self.call = _Call(first.policy)
         self.value_norm_call = _Call(first.value_norm) if first.value_norm is not None else None
-        eps = given(self.cfg.adam_eps)
         self.optimizers = {
             name: torch.optim.Adam(
-                [{"params": [self.state.stacked(p) for p in g["params"]], "lr": g["lr"]} for g in opt.param_groups],
-                eps=eps,
+                [
+                    {"params": [self.state.stacked(p) for p in g["params"]], "lr": g["lr"], "eps": g["eps"]}
+                    for g in opt.param_groups
+                ],
                 fused=True,
             )
             for name, opt in first.optimizers.items()
@@ -189,6 +190,8 @@ class BatchedLearner:
         self.params = {"actor": [self.state.stacked(p) for p in first.actor_params]}
         if "critic" in self.optimizers:
             self.params["critic"] = [self.state.stacked(p) for p in first.critic_params]
+        if "aux" in self.optimizers:  # --aux-optimizer separate
+            self.params["aux"] = [self.state.stacked(p) for p in first.aux_params]
         self._load_optimizer_states()
 
     # ---------------------------------------------------------------- optimiser state <-> the seeds' learners
@@ -314,6 +317,30 @@ class BatchedLearner:
             self.objective.options.tau,
         )
 
+    def step(self, losses: Tensor, names: list[str], where: str) -> dict[str, Tensor]:
+        """Every seed's gradient step of the optimisers ``names`` on its loss (``losses`` [S]), each optimiser's
+        gradients clipped per seed -> their norms before clipping, ``NAME_grad_norm`` [S]."""
+        finite = torch.isfinite(losses.detach())
+        if not bool(finite.all()):
+            bad = (~finite).nonzero().flatten().tolist()
+            raise NonFiniteUpdate(f"the loss of seed index(es) {bad} is non-finite at {where}")
+        for name in names:
+            self.optimizers[name].zero_grad(set_to_none=True)
+        losses.sum().backward()
+        norms = {
+            f"{name}_grad_norm": clip_grad_norms(self.params[name], given(self.cfg.max_grad_norm), self.seeds)
+            for name in names
+        }
+        for name, n in norms.items():
+            if not bool(torch.isfinite(n).all()):
+                raise NonFiniteUpdate(
+                    f"the gradient norm is non-finite ({name}) at {where} for seed index(es) "
+                    f"{(~torch.isfinite(n)).nonzero().flatten().tolist()}"
+                )
+        for name in names:
+            self.optimizers[name].step()
+        return norms
+
     # ---------------------------------------------------------------- the update
     def update(self, bufs, streams: SeedStreams) -> list[dict[str, float]]:
         """PPO epochs x minibatches over every seed's rollout at once (``Learner.update`` per seed) -> per-seed
@@ -360,27 +387,17 @@ class BatchedLearner:
         if cfg.value_norm_update == "minibatch":
             self.value_norm_update(batch["returns"], batch["active"])
         losses, terms = self.ppo_losses(batch)
-        aux, aux_metrics = self.aux_losses(bufs, starts, streams)
+        separate = "aux" in self.optimizers
+        aux: Tensor | None = None
+        aux_metrics: list[dict[str, float]] = [{} for _ in range(self.seeds)]
+        if not separate:
+            aux, aux_metrics = self.aux_losses(bufs, starts, streams)
         total = losses if aux is None else losses + cfg.aux_weight * aux
-        finite = torch.isfinite(total.detach())
-        if not bool(finite.all()):
-            bad = (~finite).nonzero().flatten().tolist()
-            raise NonFiniteUpdate(f"the loss of seed index(es) {bad} is non-finite at {where}")
-        for opt in self.optimizers.values():
-            opt.zero_grad(set_to_none=True)
-        total.sum().backward()
-        norms = {
-            f"{name}_grad_norm": clip_grad_norms(p, given(cfg.max_grad_norm), self.seeds)
-            for name, p in self.params.items()
-        }
-        for name, n in norms.items():
-            if not bool(torch.isfinite(n).all()):
-                raise NonFiniteUpdate(
-                    f"the gradient norm is non-finite ({name}) at {where} for seed index(es) "
-                    f"{(~torch.isfinite(n)).nonzero().flatten().tolist()}"
-                )
-        for opt in self.optimizers.values():
-            opt.step()
+        norms = self.step(total, [n for n in self.optimizers if n != "aux"], where)
+        if separate:  # the authors' code: the auxiliary loss's own step on the weights the PPO step left
+            aux, aux_metrics = self.aux_losses(bufs, starts, streams)
+            if aux is not None and aux.requires_grad:  # no seed's rollout has a window: nothing to step
+                norms |= self.step(cfg.aux_weight * aux, ["aux"], where)
         self.ema_update()
         names = [*terms, *norms]
         values = torch.stack([*terms.values(), *norms.values()]).tolist()  # [metrics, S]

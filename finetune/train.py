@@ -153,6 +153,10 @@ class FinetuneConfig:
     """Auxiliary minibatch size (windows drawn from the rollout buffer)."""
     aux_tau: float | None = None
     """EMA coefficient of the auxiliary targets (theta_bar <- (1 - tau) theta_bar + tau theta)."""
+    aux_optimizer: Literal["joint", "separate"] = "joint"
+    """joint = the auxiliary loss joins the PPO loss (one backward, one gradient clipping, the actor's optimiser);
+    separate = the MA2CL authors' code: its own Adam (eps 1e-8) over the encoder and the objective, its own
+    clipping at --max-grad-norm, one step after every PPO minibatch step."""
 
     # --- evaluation, checkpoints, logging
     eval_every: int = 50_000
@@ -256,6 +260,8 @@ def resolve(cfg: FinetuneConfig) -> FinetuneConfig:
             f"--aux {cfg.aux}: expected none or one of {', '.join(aux_names)} (the pretraining "
             f"objectives usable as auxiliary losses)"
         )
+    if cfg.aux_optimizer not in ("joint", "separate"):
+        raise UserError(f"--aux-optimizer {cfg.aux_optimizer}: expected joint or separate")
     if cfg.aux != "none" and cfg.encoder_mode == "frozen":
         raise UserError(
             f"--aux {cfg.aux} trains the encoder, but --encoder-mode frozen keeps it fixed; "
@@ -391,7 +397,8 @@ class Learner:
         groups: list[dict[str, Any]] = [{"params": actor_rest, "lr": lr}]
         if cfg.encoder_mode == "finetune":
             groups.append({"params": encoder_params, "lr": lr * cfg.encoder_lr_scale})
-        if aux_params:
+        separate = self.objective is not None and cfg.aux_optimizer == "separate"
+        if aux_params and not separate:
             groups.append({"params": aux_params, "lr": lr})
         # fused: one kernel per step for all parameters (about 4x faster than foreach for these small nets)
         self.optimizers = {"actor": torch.optim.Adam(groups, eps=eps, fused=True)}
@@ -399,6 +406,14 @@ class Learner:
         if critic:
             self.optimizers["critic"] = torch.optim.Adam([{"params": critic, "lr": cfg.critic_lr}], eps=eps, fused=True)
         self.actor_params = [p for g in groups for p in g["params"]]
+        self.aux_params: list[torch.nn.Parameter] = []
+        if separate:  # the authors' code: the auxiliary loss's own Adam, at torch's default eps (1e-8)
+            # a new group (the optimiser writes its defaults into the dicts it is given, the actor's eps among them)
+            aux_groups: list[dict[str, Any]] = [{"params": encoder_params, "lr": lr * cfg.encoder_lr_scale}]
+            if aux_params:
+                aux_groups.append({"params": aux_params, "lr": lr})
+            self.optimizers["aux"] = torch.optim.Adam(aux_groups, fused=True)
+            self.aux_params = [p for g in aux_groups for p in g["params"]]
         self.base_lrs = {name: [g["lr"] for g in opt.param_groups] for name, opt in self.optimizers.items()}
         self.dims = action_mask(spec).to(self.device)
         """[N, A] 1 for each agent's real action dimensions (the per-dimension ratios and entropies that count)."""
@@ -488,7 +503,8 @@ class Learner:
         if not math.isfinite(loss.item()):
             terms = ", ".join(f"{k} {v:.4g}" for k, v in metrics.items() if k.endswith("loss") or k == "entropy")
             raise NonFiniteUpdate(f"the loss is {loss.item()} at {where} ({terms})")
-        for opt in self.optimizers.values():
+        ppo = [opt for name, opt in self.optimizers.items() if name != "aux"]
+        for opt in ppo:
             opt.zero_grad(set_to_none=True)
         loss.backward()
         metrics["actor_grad_norm"] = grad_norm_clip(self.actor_params, given(cfg.max_grad_norm))
@@ -499,25 +515,53 @@ class Learner:
             raise NonFiniteUpdate(
                 f"the gradient norm is non-finite ({', '.join(bad)}) at {where}, loss {loss.item():.4g}"
             )
-        for opt in self.optimizers.values():
+        for opt in ppo:
             opt.step()
+        if "aux" in self.optimizers:
+            metrics.update(self.aux_step(buf, window_starts, where))
         if self.objective is not None:
             self.objective.ema_update()
         return metrics
 
+    def aux_term(self, buf, window_starts) -> tuple[torch.Tensor | None, dict[str, float]]:
+        """The auxiliary loss on windows of ``buf`` (None where the rollout has none) and its metrics."""
+        objective = self.objective
+        assert objective is not None, "aux_term is called only with --aux"
+        window = buf.sample_windows(objective.window_k, given(self.cfg.aux_batch), starts=window_starts)
+        if window is None:
+            return None, {}
+        aux_loss, aux_metrics = objective.loss({k: v.to(self.device) for k, v in window.items()})
+        return aux_loss, {"aux_loss": aux_loss.item(), **{f"aux_{k}": float(v) for k, v in aux_metrics.items()}}
+
+    def aux_step(self, buf, window_starts, where: str) -> dict[str, float]:
+        """``--aux-optimizer separate``: one step of the auxiliary optimiser on the weights the PPO step left."""
+        from ma2cl.finetune.ppo import grad_norm_clip
+
+        aux_loss, metrics = self.aux_term(buf, window_starts)
+        if aux_loss is None:
+            return metrics
+        if not math.isfinite(aux_loss.item()):
+            raise NonFiniteUpdate(f"the auxiliary loss is {aux_loss.item()} at {where}")
+        opt = self.optimizers["aux"]
+        opt.zero_grad(set_to_none=True)
+        (self.cfg.aux_weight * aux_loss).backward()
+        metrics["aux_grad_norm"] = grad_norm_clip(self.aux_params, given(self.cfg.max_grad_norm))
+        if not math.isfinite(metrics["aux_grad_norm"]):
+            raise NonFiniteUpdate(f"the gradient norm is non-finite (aux_grad_norm) at {where}")
+        opt.step()
+        return metrics
+
     def loss(self, batch: dict[str, torch.Tensor], buf, window_starts) -> tuple[torch.Tensor, dict[str, float]]:
-        """The minibatch's PPO loss (policy - entropy bonus + value, plus ``--aux-weight`` x the auxiliary loss on
-        windows of ``buf``) and its terms as metrics."""
+        """The minibatch's PPO loss (policy - entropy bonus + value, plus, with ``--aux-optimizer joint``,
+        ``--aux-weight`` x the auxiliary loss on windows of ``buf``) and its terms as metrics."""
         cfg = self.cfg
         loss, terms = ppo_loss_terms(self.policy.evaluate_actions, batch, cfg, self.dims, self.value_norm)
         metrics = {k: v.item() for k, v in terms.items()}
-        if self.objective is not None:
-            window = buf.sample_windows(self.objective.window_k, given(cfg.aux_batch), starts=window_starts)
-            if window is not None:
-                aux_loss, aux_metrics = self.objective.loss({k: v.to(self.device) for k, v in window.items()})
+        if self.objective is not None and "aux" not in self.optimizers:
+            aux_loss, aux_metrics = self.aux_term(buf, window_starts)
+            if aux_loss is not None:
                 loss = loss + cfg.aux_weight * aux_loss
-                metrics["aux_loss"] = aux_loss.item()
-                metrics.update({f"aux_{k}": float(v) for k, v in aux_metrics.items()})
+            metrics.update(aux_metrics)
         return loss, metrics
 
 

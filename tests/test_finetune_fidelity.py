@@ -237,6 +237,40 @@ def test_the_auxiliary_loss_sees_the_clipped_actions(monkeypatch):
     torch.testing.assert_close(window["actions"], raw.clamp(-1, 1))
 
 
+def test_a_separate_auxiliary_optimiser_steps_after_the_ppo_step_with_its_own_clipping():
+    """--aux-optimizer separate (the MA2CL authors' code): the PPO step's gradient is the PPO loss's alone (joint:
+    PPO + aux, clipped together), then the auxiliary loss takes its own Adam step (eps 1e-8) over the encoder
+    and the objective's parameters, its gradient clipped on its own."""
+    plain, spec = _learner("mat")
+    separate, _ = _learner("mat", aux="ma2cl", aux_optimizer="separate")
+    joint, _ = _learner("mat", aux="ma2cl")
+    for other in (separate, joint):  # one initialisation (the same seed, the policy built first)
+        for k, v in plain.policy.state_dict().items():
+            assert torch.equal(other.policy.state_dict()[k], v), k
+    buf = _rollout(plain, spec)
+    data = buf.flat()
+    data["advantages"] = torch.randn(data["advantages"].shape)
+    starts = buf.window_starts(separate.objective.window_k)
+    ppo_only = plain.minibatch_step(dict(data), None, None, "test")
+    encoder_before = {k: v.clone() for k, v in separate.policy.encoder.state_dict().items()}
+    m_sep = separate.minibatch_step(dict(data), buf, starts, "test")
+    m_joint = joint.minibatch_step(dict(data), buf, starts, "test")
+    assert m_sep["actor_grad_norm"] == pytest.approx(ppo_only["actor_grad_norm"], rel=1e-6)
+    assert m_joint["actor_grad_norm"] != pytest.approx(ppo_only["actor_grad_norm"], rel=1e-3)
+    assert "aux_grad_norm" in m_sep and "aux_grad_norm" not in m_joint and "aux_loss" in m_sep
+    aux_opt = separate.optimizers["aux"]
+    assert [g["eps"] for g in aux_opt.param_groups] == [1e-8, 1e-8] and "aux" not in joint.optimizers
+    in_aux = {id(p) for g in aux_opt.param_groups for p in g["params"]}
+    in_actor = {id(p) for g in separate.optimizers["actor"].param_groups for p in g["params"]}
+    own = [p for p in separate.objective.parameters() if p.requires_grad and id(p) not in in_actor]
+    assert own and {id(p) for p in own} <= in_aux  # the objective's own parameters: the aux optimiser only
+    assert {id(p) for p in separate.policy.encoder.parameters()} <= in_aux & in_actor
+    # the encoder moved by two steps: the PPO step (as the plain learner's) and then the auxiliary one
+    moved = [k for k, v in separate.policy.encoder.state_dict().items() if not torch.equal(v, encoder_before[k])]
+    after_ppo = plain.policy.encoder.state_dict()
+    assert moved and any(not torch.equal(separate.policy.encoder.state_dict()[k], after_ppo[k]) for k in moved)
+
+
 # ----------------------------------------------------------------------------- A6: preset learning rates
 
 

@@ -88,6 +88,8 @@ CASES = {
     "mat-aux": dict(algo="mat", aux="ma2cl"),
     "mappo-frozen-encoder": dict(algo="mappo", encoder="mlp", encoder_mode="frozen"),
     "mat-encoder-aux": dict(algo="mat", encoder="mat", aux="ma2cl"),
+    "mat-aux-separate-optimiser": dict(algo="mat", aux="ma2cl", aux_optimizer="separate"),
+    "mappo-aux-separate-optimiser": dict(algo="mappo", aux="ma2cl", aux_optimizer="separate"),
 }
 
 
