@@ -113,21 +113,28 @@ def _weights(run: Path) -> dict[str, torch.Tensor]:
     last = run / "checkpoints" / "last"
     out = {f"policy.{k}": v for k, v in load_file(str(last / "policy.safetensors")).items()}
     out.update({f"vn.{k}": v for k, v in load_file(str(last / "value_norm.safetensors")).items()})
-    optimizer = load_file(str(last / "training_state" / "optimizer_actor.safetensors"))
-    out.update({f"opt.{k}": v for k, v in optimizer.items()})
+    for name in ("actor", "aux"):  # the auxiliary optimiser with --aux-optimizer separate
+        if (last / "training_state" / f"optimizer_{name}.safetensors").is_file():
+            optimizer = load_file(str(last / "training_state" / f"optimizer_{name}.safetensors"))
+            out.update({f"opt_{name}.{k}": v for k, v in optimizer.items()})
     return out
 
 
-@pytest.mark.parametrize("algo,checkpoint_every", [("mappo", 32), ("mat", 32), ("mappo", 64)])
-def test_resume_after_a_crash_is_exact(tmp_path, monkeypatch, algo, checkpoint_every):
+@pytest.mark.parametrize(
+    "algo,checkpoint_every,aux_optimizer",
+    [("mappo", 32, "joint"), ("mat", 32, "joint"), ("mappo", 64, "joint"), ("mat", 32, "separate")],
+)
+def test_resume_after_a_crash_is_exact(tmp_path, monkeypatch, algo, checkpoint_every, aux_optimizer):
     """A run killed after its checkpoint at step 32 (or, checkpointing every 64, before its first) and resumed
-    equals one that ran straight through: weights, optimiser moments, value normaliser, learning-rate schedule and
-    metrics (the rows the killed attempt logged are not repeated)."""
+    equals one that ran straight through: weights, optimiser moments (the auxiliary optimiser's too), value
+    normaliser, learning-rate schedule and metrics (the rows the killed attempt logged are not repeated)."""
     import ma2cl.finetune.train as train
 
     env = EnvConfig(env="mamujoco/HalfCheetah-2x3", episode_steps=8)
     aux = "ma2cl" if algo == "mat" else "none"
-    kw = dict(algo=algo, steps=64, checkpoint_every=checkpoint_every, lr_decay=True, aux=aux)
+    kw = dict(
+        algo=algo, steps=64, checkpoint_every=checkpoint_every, lr_decay=True, aux=aux, aux_optimizer=aux_optimizer
+    )
     straight = finetune(tiny(env, tmp_path / "straight", **kw))
 
     real_update, calls = train.Learner.update, []
@@ -145,7 +152,7 @@ def test_resume_after_a_crash_is_exact(tmp_path, monkeypatch, algo, checkpoint_e
     assert read_metrics(tmp_path / "resumed")  # the killed attempt logged rows
     part = finetune(tiny(env, tmp_path / "resumed", resume=True, **kw))
     a, b = _weights(straight), _weights(part)
-    assert a.keys() == b.keys()
+    assert a.keys() == b.keys() and any(k.startswith("opt_aux.") for k in a) == (aux_optimizer == "separate")
     for k in a:
         torch.testing.assert_close(a[k], b[k], rtol=0, atol=0, msg=k)
     strip = lambda rows: [{k: v for k, v in r.items() if not k.startswith("perf/")} for r in rows]  # noqa: E731
