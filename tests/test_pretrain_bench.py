@@ -28,7 +28,8 @@ def test_median_ms_is_the_middle_timed_run_in_ms_per_function():
 
 def test_bench_reports_each_batch_and_the_objective_costs_more_than_its_encoder(tmp_path):
     out = tmp_path / "bench.json"
-    res = bench_pretrain(PretrainBenchConfig(case="mlp", mlp_batches=(8, 16), iters=2, warmup=1, device="cpu", out=out))
+    # 7 timed runs: their median holds when the machine preempts this process for up to 3 of them
+    res = bench_pretrain(PretrainBenchConfig(case="mlp", mlp_batches=(8, 16), iters=7, warmup=1, device="cpu", out=out))
     assert json.loads(out.read_text()) == json.loads(json.dumps(res))
     assert res["objective"] == "ma2cl" and res["device"] == "cpu"
     assert [r["batch"] for r in res["results"]] == [8, 16]
