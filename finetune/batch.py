@@ -447,7 +447,7 @@ class SeedBatch:
             job.buf = RolloutBuffer(job.spec, job.rollout_steps, K)
             job.episode_step = np.zeros(K, np.int64)
             job.bar = progress(1, desc="", enabled=False)
-            job.t_start, job.steps_start = time.perf_counter(), job.state["env_steps"]
+            job.start_clock()
         seed_fn = BatchSeeds([EpisodeSeeds(job.cfg.seed, job.state["episodes"]) for job in self.jobs], K)
         self.vec = vec = VecTeamEnv(self.cfg.env, S * K, workers=self.cfg.workers, seed_fn=seed_fn)
         first = vec.reset()

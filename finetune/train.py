@@ -628,6 +628,10 @@ class TrainState(TypedDict):
     """Every environment was at an episode boundary when the state was saved."""
     last_eval: int
     last_checkpoint: int
+    wall_s: float
+    """Wall-clock seconds of training up to this state, summed over the run's starts: what the run took as if it
+    had run in one start (a start's work after its last checkpoint is redone, and counted, by the next one).
+    Checkpoints written before this field restore it as 0."""
 
 
 @dataclass
@@ -688,6 +692,7 @@ class FinetuneJob:
             aligned=True,
             last_eval=0,
             last_checkpoint=0,
+            wall_s=0.0,
         )
         self._restore()
         self.last_eval_return = float("nan")
@@ -764,8 +769,16 @@ class FinetuneJob:
             initial=self.state["env_steps"],
             enabled=cfg.progress,
         )
-        self.t_start = time.perf_counter()
-        self.steps_start = self.state["env_steps"]
+        self.start_clock()
+
+    def start_clock(self) -> None:
+        """Start timing this start of the run: ``perf/steps_per_s`` counts from here, ``wall_s`` continues."""
+        self.t_start, self.steps_start = time.perf_counter(), self.state["env_steps"]
+        self.wall_start = self.state["wall_s"]
+
+    def elapsed(self) -> float:
+        """``wall_s`` now: the restored state's seconds plus this start's."""
+        return self.wall_start + time.perf_counter() - self.t_start
 
     def rollout(self, times: PhaseTimes) -> list[float]:
         """Act for ``rollout`` steps in every environment into the buffer, then GAE; -> returns of finished episodes."""
@@ -892,6 +905,7 @@ class FinetuneJob:
                 "perf/rollout_s": times.rollout_s,
                 "perf/env_s": times.env_s,
                 "perf/update_s": times.update_s,
+                "perf/wall_s": self.elapsed(),
             }
         )
         if finished:
@@ -943,6 +957,7 @@ class FinetuneJob:
         # counted before saving, so that a run resumed from this checkpoint knows it was written (no second one
         # at its first update)
         self.state["last_checkpoint"] = self.state["env_steps"]
+        self.state["wall_s"] = round(self.elapsed(), 3)
         save_checkpoint(
             self.run.path,
             Checkpoint(

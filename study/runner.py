@@ -433,7 +433,14 @@ class Progress:
         self.failed: list[str] = []
 
     def report(self, task: Task, rc: int, seconds: float) -> None:
+        """``seconds``: the process's wall time. A job's done marker keeps the larger of that and its run's
+        training time summed over the starts it was resumed through (``perf/wall_s``): the cost of a run whose
+        earlier starts were stopped, not only of the start that finished it."""
+        from ma2cl.core.runs import trained_seconds
+
         self.finished += len(task.members)
+        if rc == 0:
+            seconds = max([seconds, *(trained_seconds(job.out) for job in task.members)])
         for job in task.members:
             if rc == 0:
                 args = portable_args(job.args, str(self.out))

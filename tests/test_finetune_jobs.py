@@ -215,6 +215,46 @@ def test_a_killed_env_worker_stops_the_run_in_one_line_and_resume_finishes_it(tm
         assert [r["step"] for r in read_metrics(run) if "train/policy_loss" in r] == [16, 32]
 
 
+@pytest.mark.parametrize("seeds", [(), (0, 1)])
+def test_wall_time_continues_across_resume(tmp_path, monkeypatch, seeds):
+    """perf/wall_s counts a run's training time over its starts: the first start's updates are slowed by 0.5 s
+    and it is killed after its step-32 checkpoint; the resumed start's rows continue from the checkpoint's time
+    instead of restarting at 0, and the checkpoint holds it."""
+    import time
+
+    import ma2cl.finetune.train as train
+
+    real_log = train.FinetuneJob.log
+
+    def slow_then_crash(self, metrics, finished, times):
+        if self.state["env_steps"] == 48:
+            raise KeyboardInterrupt
+        time.sleep(0.5)
+        real_log(self, metrics, finished, times)
+
+    cfg = tiny(
+        EnvConfig(env="mamujoco/HalfCheetah-2x3", episode_steps=8),
+        tmp_path / "run",
+        steps=64,
+        checkpoint_every=32,
+        seeds=seeds,
+    )
+    monkeypatch.setattr(train.FinetuneJob, "log", slow_then_crash)
+    with pytest.raises(KeyboardInterrupt):
+        finetune(cfg)
+    monkeypatch.undo()
+    finetune(dataclasses.replace(cfg, resume=True))
+    for run in [tmp_path / "run" / f"seed-{s}" for s in seeds] or [tmp_path / "run"]:
+        wall = {r["step"]: r["perf/wall_s"] for r in read_metrics(run) if "perf/wall_s" in r}
+        assert list(wall) == [16, 32, 48, 64]
+        assert 0.5 <= wall[16] < wall[32] < wall[48] < wall[64]
+        assert wall[32] >= 1.0  # both slowed updates
+        ckpts = run / "checkpoints"
+        state = {n: json.loads((ckpts / f"{n:09d}" / "training_state" / "state.json").read_text()) for n in (32, 64)}
+        assert wall[32] <= state[32]["wall_s"] <= wall[48]
+        assert state[64]["wall_s"] >= wall[64]
+
+
 def test_worker_processes_eval_cli_plot_and_behaviour_policy(tmp_path, capsys):
     env = EnvConfig(env="mamujoco/HalfCheetah-2x3", episode_steps=8)
     run = finetune(tiny(env, tmp_path / "run", algo="mat", workers=1))

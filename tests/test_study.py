@@ -660,6 +660,32 @@ def test_compute_counts_processes_and_those_reused_from_another_directory(tmp_pa
     }
 
 
+def test_a_resumed_runs_done_marker_counts_its_training_time_over_every_start(tmp_path, capsys):
+    """A job's done marker holds the larger of the finishing process's seconds and its run's perf/wall_s (the
+    training time summed over the starts it was resumed through): a batch whose finishing start took 3 s after
+    earlier starts trained 500 s counts 500 s; a run without perf/wall_s keeps the process's."""
+    from ma2cl.study.runner import Progress, Task
+
+    out = tmp_path / "s"
+    study = load_study(tiny_spec(tmp_path, FROZEN, seeds="[0, 1]"), out)
+    scratch = tuple(j for j in study.jobs if "/scratch/" in j.id)
+    frozen = tuple(j for j in study.jobs if "/frozen/" in j.id)
+    for job, wall in zip(scratch, (480.0, 500.0)):
+        job.out.mkdir(parents=True)
+        rows = [
+            {"step": 16, "perf/wall_s": wall / 2},
+            {"step": 16, "eval/mean_return": 1.0},
+            {"step": 32, "perf/wall_s": wall},
+        ]
+        (job.out / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    progress = Progress(out, len(scratch) + len(frozen))
+    progress.report(Task(scratch, resume=True), 0, 3.0)
+    progress.report(Task(frozen, resume=False), 0, 7.0)
+    seconds = {j.id: json.loads(done_marker(out, j).read_text())["seconds"] for j in scratch + frozen}
+    assert seconds == {**{j.id: 500.0 for j in scratch}, **{j.id: 7.0 for j in frozen}}
+    assert "seeds-0-1 done in 500 s" in capsys.readouterr().out
+
+
 def test_results_page_blocks_come_from_the_study_report(local_study, tmp_path):
     """experiments/make_results.py writes a study's block (command, compute, tables, figures) into the page and
     rewrites only that block on a second run; the report counts a batch of seeds as one process."""
