@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import importlib
 import sys
+from collections.abc import Callable
 
 from ma2cl.core.errors import UserError
 
@@ -135,20 +136,24 @@ def _dispatch(argv: list[str]) -> int:
     return 0
 
 
-def main(argv: list[str] | None = None) -> None:
-    argv = sys.argv[1:] if argv is None else argv
+def exit_code(run: Callable[[], int | None], prog: str) -> int:
+    """Run ``run`` as a command named ``prog``: a UserError is one line on stderr (2), Ctrl-C says so (130)."""
     try:
-        code = _dispatch(argv)
+        return run() or 0
     except UserError as e:
-        print(f"ma2cl: error: {e}", file=sys.stderr)
-        code = 2
+        print(f"{prog}: error: {e}", file=sys.stderr)
+        return 2
     except KeyboardInterrupt:
-        print("ma2cl: interrupted", file=sys.stderr)
-        code = 130
+        print(f"{prog}: interrupted", file=sys.stderr)
+        return 130
     except BrokenPipeError:  # output piped into a command that stopped reading (e.g. head)
         sys.stderr.close()
-        code = 0
-    sys.exit(code)
+        return 0
+
+
+def main(argv: list[str] | None = None) -> None:
+    args = sys.argv[1:] if argv is None else argv
+    sys.exit(exit_code(lambda: _dispatch(args), "ma2cl"))
 
 
 if __name__ == "__main__":

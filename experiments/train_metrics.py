@@ -14,10 +14,12 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
 
 import numpy as np
 
+from ma2cl.core.cli import exit_code
 from ma2cl.core.errors import UserError
 from ma2cl.core.runs import read_metrics
 
@@ -67,4 +69,4 @@ def main(argv: list[str] | None = None) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(exit_code(main, "experiments/train_metrics.py"))
