@@ -136,6 +136,19 @@ def _dispatch(argv: list[str]) -> int:
     return 0
 
 
+def step_window(text: str) -> tuple[int, int]:
+    """An argparse type for a window of steps: ``"A-B"`` -> (A, B), A <= B (both ends included where used)."""
+    import argparse
+
+    try:
+        low, high = (int(x) for x in text.split("-"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected a window of steps A-B, e.g. 300000-1000000") from None
+    if low > high:
+        raise argparse.ArgumentTypeError(f"{text!r}: the window's start is after its end")
+    return low, high
+
+
 def exit_code(run: Callable[[], int | None], prog: str) -> int:
     """Run ``run`` as a command named ``prog``: a UserError is one line on stderr (2), Ctrl-C says so (130)."""
     try:

@@ -19,20 +19,9 @@ from pathlib import Path
 
 import numpy as np
 
-from ma2cl.core.cli import exit_code
+from ma2cl.core.cli import exit_code, step_window
 from ma2cl.core.errors import UserError
 from ma2cl.core.jsonio import read_json
-
-
-def steps_window(text: str) -> tuple[int, int]:
-    """``"A-B"`` -> (A, B), A <= B."""
-    try:
-        low, high = (int(x) for x in text.split("-"))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r}: expected a window of steps A-B, e.g. 300000-1000000") from None
-    if low > high:
-        raise argparse.ArgumentTypeError(f"{text!r}: the window's start is after its end")
-    return low, high
 
 
 def cell_curves(report: dict, source: Path, cell: str) -> tuple[np.ndarray, dict[str, np.ndarray]]:
@@ -69,7 +58,7 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("cell", help="ENV/ALGO, e.g. flock/mat")
     ap.add_argument("a", help="a variant of the cell")
     ap.add_argument("b", help="the variant it is compared with, e.g. scratch")
-    ap.add_argument("--steps", type=steps_window, default=None, help="only the evaluations in A-B")
+    ap.add_argument("--steps", type=step_window, default=None, help="only the evaluations in A-B")
     ap.add_argument("--json", type=Path, default=None, help="also write the comparison here")
     args = ap.parse_args(argv)
     if not args.report.is_file():

@@ -19,20 +19,9 @@ from pathlib import Path
 
 import numpy as np
 
-from ma2cl.core.cli import exit_code
+from ma2cl.core.cli import exit_code, step_window
 from ma2cl.core.errors import UserError
 from ma2cl.core.runs import read_metrics
-
-
-def window(text: str) -> tuple[int, int]:
-    """``"A-B"`` -> (A, B), A <= B."""
-    try:
-        low, high = (int(x) for x in text.split("-"))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r}: expected a window of steps A-B, e.g. 300000-1000000") from None
-    if low > high:
-        raise argparse.ArgumentTypeError(f"{text!r}: the window's start is after its end")
-    return low, high
 
 
 def window_means(rows: list[dict], keys: list[str], windows: list[tuple[int, int]]) -> dict[str, dict[str, float]]:
@@ -50,7 +39,7 @@ def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("runs", type=Path, nargs="+", help="run directories of ma2cl finetune")
     ap.add_argument("--keys", nargs="+", required=True, help="metrics of metrics.jsonl, e.g. train/value_loss")
-    ap.add_argument("--windows", type=window, nargs="+", required=True, help="windows of steps, A-B")
+    ap.add_argument("--windows", type=step_window, nargs="+", required=True, help="windows of steps, A-B")
     ap.add_argument("--json", type=Path, default=None, help="also write the means here")
     args = ap.parse_args(argv)
     logs = {str(run): read_metrics(run) for run in args.runs}
