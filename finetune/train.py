@@ -696,6 +696,7 @@ class FinetuneJob:
         )
         self._restore()
         self.last_eval_return = float("nan")
+        self.start_clock()  # started again once the environments are up (start_envs)
 
     def _check_resume_steps(self) -> None:
         """``--resume`` with ``--steps`` below what the run has already trained: a UserError, before anything is
