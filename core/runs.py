@@ -360,6 +360,5 @@ def read_metrics(run: Path) -> list[dict]:
 def trained_seconds(run: Path) -> float:
     """The seconds a run has trained, summed over its starts: the last ``perf/wall_s`` of its metrics (written by
     fine-tuning); 0 for a run without one."""
-    f = Path(run) / "metrics.jsonl"
-    rows = [json.loads(ln) for ln in f.read_text().splitlines() if ln.strip()] if f.is_file() else []
+    rows = read_metrics(run) if (Path(run) / "metrics.jsonl").is_file() else []
     return max((float(r["perf/wall_s"]) for r in rows if "perf/wall_s" in r), default=0.0)
