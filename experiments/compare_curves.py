@@ -39,8 +39,8 @@ def cell_curves(report: dict, source: Path, cell: str) -> tuple[np.ndarray, dict
 def compare(steps: np.ndarray, a: np.ndarray, b: np.ndarray, window: tuple[int, int] | None) -> dict:
     """A against B over the evaluations whose step lies in ``window`` (all where None)."""
     inside = np.ones(len(steps), bool) if window is None else (steps >= window[0]) & (steps <= window[1])
-    if not inside.any():
-        raise UserError(f"--steps {window[0]}-{window[1]}: no evaluation step of the cell lies in it")  # type: ignore[index]
+    if window is not None and not inside.any():
+        raise UserError(f"--steps {window[0]}-{window[1]}: no evaluation step of the cell lies in it")
     diff = (a - b)[inside]
     above = steps[inside][diff > 0]
     return {

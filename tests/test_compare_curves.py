@@ -68,8 +68,9 @@ def test_reads_every_committed_report():
     reports = sorted((ROOT / "experiments" / "results").glob("study-*-report.json"))
     assert reports
     for path in reports:
-        for cell, rep in json.loads(path.read_text())["cells"].items():
-            steps, iqm = script.cell_curves(json.loads(path.read_text()), path, cell)
+        report = json.loads(path.read_text())
+        for cell, rep in report["cells"].items():
+            steps, iqm = script.cell_curves(report, path, cell)
             for variant in set(iqm) - {"scratch"}:
                 result = script.compare(steps, iqm[variant], iqm["scratch"], None)
                 assert result["evaluations"] == len(rep["curves"]["steps"]) == len(iqm[variant])
